@@ -1,0 +1,35 @@
+"""`compact-agent bench {env,efficiency,suite}`: each benchmark lives in its own module."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+_BENCHES = {
+    "env": ("compact_agent.bench.env_speed", "steps/s of memdrive envs vs highway-env intersection-v0"),
+    "efficiency": ("compact_agent.bench.efficiency", "latency and peak memory: dense vs compact memory"),
+    "suite": ("compact_agent.bench.suite", "behavioural benchmark of policies across the scenario suite"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add one sub-subcommand per benchmark."""
+    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    for name, (module, help_text) in _BENCHES.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            p.set_defaults(_bench_run=None, _bench_missing=module)
+            continue
+        mod.add_arguments(p)
+        p.set_defaults(_bench_run=mod.run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the chosen benchmark."""
+    if args._bench_run is None:
+        raise ValueError(f"benchmark {args.bench!r} is not available in this build ({args._bench_missing})")
+    return int(args._bench_run(args) or 0)

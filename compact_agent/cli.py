@@ -1,0 +1,58 @@
+"""The `compact-agent` command: one subcommand per job, each implemented in the module that owns it."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+# (subcommand, module, help). Each module defines `add_arguments(parser)` and `run(args) -> int`,
+# imported lazily so `compact-agent eval --help` does not pay for importing torch.
+_COMMANDS: list[tuple[str, str, str]] = [
+    ("collect", "compact_agent.collect", "roll out a policy and write a Minari dataset"),
+    ("data", "compact_agent.data_cli", "inspect and check datasets (`data check PATH`)"),
+    ("train", "compact_agent.train.cli", "run a YAML training recipe (BC, DAgger, PPO)"),
+    ("eval", "compact_agent.evaluate", "closed-loop evaluation of a policy on a memdrive env"),
+    ("bench", "compact_agent.bench.cli", "benchmarks: `bench env`, `bench efficiency`, `bench suite`"),
+    ("render", "compact_agent.render", "render episodes of a policy to a GIF"),
+]
+
+
+class UsageError(Exception):
+    """A bad command line or input file: reported as one line, exit code 2, no traceback."""
+
+
+def _load(module: str) -> tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]:
+    mod = importlib.import_module(module)
+    return mod.add_arguments, mod.run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(prog="compact-agent", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, module, help_text in _COMMANDS:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_arguments, run = _load(module)
+        add_arguments(p)
+        p.set_defaults(_run=run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `compact-agent` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except (UsageError, FileNotFoundError, ValueError) as exc:
+        print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"compact-agent {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

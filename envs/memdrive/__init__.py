@@ -1,0 +1,1 @@
+"""memdrive: memory-dependent intersection scenarios on highway-env (numpy + gymnasium only)."""
