@@ -1,0 +1,248 @@
+"""Training checkpoints (DESIGN.md section 4): one directory per save, written atomically, never unpickled.
+
+Layout of `<out>/checkpoints/<phase>-<counter>/`:
+
+- `config.json` + `model.safetensors`: the actor, as `compact_agent.save` writes it (what
+  `compact-agent eval --policy checkpoint:DIR` and `compact_agent.load` read);
+- `<name>.safetensors`: any other module of the run (the PPO critic, the frozen BC reference);
+- `optimizer.pt`: optimizer state dicts and the torch RNG state, plain tensors and containers only, loaded
+  with `torch.load(weights_only=True)`;
+- `metadata.json`: recipe, data, git commit, metrics at save, step counters, numpy and Python RNG states.
+
+`<out>/latest` is a relative symlink to the newest complete checkpoint, replaced atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+CHECKPOINTS = "checkpoints"
+LATEST = "latest"
+METADATA = "metadata.json"
+OPTIMIZER = "optimizer.pt"
+
+
+def git_commit(repo: str | Path | None = None) -> str | None:
+    """The current git commit of the package source, or None when it is not a git checkout."""
+    repo = Path(repo) if repo is not None else Path(__file__).resolve().parents[2]
+    try:
+        out = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def rng_state(np_rng: np.random.Generator | None = None) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Capture Python, numpy (legacy and the run's Generator) and torch RNG states as (JSON part, tensors)."""
+    py = random.getstate()
+    legacy = np.random.get_state()
+    js: dict[str, Any] = {
+        "python": [py[0], list(py[1]), py[2]],
+        "numpy_legacy": [legacy[0], legacy[1].tolist(), int(legacy[2]), int(legacy[3]), float(legacy[4])],
+        "numpy_generator": np_rng.bit_generator.state if np_rng is not None else None,
+    }
+    return js, {"torch": torch.get_rng_state()}
+
+
+def set_rng_state(js: Mapping[str, Any], tensors: Mapping[str, torch.Tensor],
+                  np_rng: np.random.Generator | None = None) -> None:
+    """Restore what `rng_state` captured."""
+    py = js["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    leg = js["numpy_legacy"]
+    np.random.set_state((leg[0], np.asarray(leg[1], dtype=np.uint32), leg[2], leg[3], leg[4]))
+    if np_rng is not None and js.get("numpy_generator") is not None:
+        np_rng.bit_generator.state = js["numpy_generator"]
+    torch.set_rng_state(tensors["torch"])
+
+
+def _default_save_actor(actor: torch.nn.Module, path: Path) -> None:
+    import compact_agent
+
+    compact_agent.save(actor, path)
+
+
+def save_checkpoint(
+    out: str | Path,
+    tag: str,
+    actor: torch.nn.Module,
+    metadata: Mapping[str, Any],
+    *,
+    modules: Mapping[str, torch.nn.Module] | None = None,
+    optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
+    np_rng: np.random.Generator | None = None,
+    keep: int = 3,
+    save_actor: Callable[[torch.nn.Module, Path], None] = _default_save_actor,
+) -> Path:
+    """Write `<out>/checkpoints/<tag>` atomically, point `<out>/latest` at it, keep the newest `keep`."""
+    if not tag or "/" in tag or tag.startswith("."):
+        raise ValueError(f"checkpoint tag {tag!r}: expected a plain directory name")
+    root = Path(out) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / tag
+    tmp = root / f".tmp-{tag}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    save_actor(actor, tmp)
+    for name, module in (modules or {}).items():
+        save_file({k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()},
+                  str(tmp / f"{name}.safetensors"))
+    js_rng, tensor_rng = rng_state(np_rng)
+    torch.save({"optimizers": {k: o.state_dict() for k, o in (optimizers or {}).items()}, "rng": tensor_rng},
+               tmp / OPTIMIZER)
+    meta = dict(metadata)
+    meta.setdefault("git_commit", git_commit())
+    meta["saved_at"] = time.time()
+    meta["rng"] = js_rng
+    (tmp / METADATA).write_text(json.dumps(meta, indent=1, default=_json_default))
+    for f in tmp.iterdir():  # a checkpoint must survive a power cut, not only a killed process
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    if final.exists():  # re-saving the same tag after a resume: the older copy is replaced
+        old = root / f".old-{tag}-{os.getpid()}"
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, final)
+    _point_latest(Path(out), final)
+    _prune(root, keep, protect=final)
+    return final
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, (np.integer, np.floating)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"metadata value {obj!r} of type {type(obj).__name__} is not JSON-serialisable")
+
+
+def _point_latest(out: Path, target: Path) -> None:
+    link = out / LATEST
+    tmp = out / f".{LATEST}-{os.getpid()}"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    os.symlink(os.path.relpath(target, out), tmp)
+    os.replace(tmp, link)
+
+
+def _prune(root: Path, keep: int, protect: Path) -> None:
+    done = sorted((p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")),
+                  key=lambda p: json.loads((p / METADATA).read_text()).get("saved_at", 0.0))
+    for p in done[:-keep] if keep > 0 else []:
+        if p != protect and not p.name.startswith("final"):
+            shutil.rmtree(p)
+    for p in root.iterdir():  # temporaries left by a killed writer
+        if p.name.startswith((".tmp-", ".old-")) and not p.name.endswith(f"-{os.getpid()}"):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    """The checkpoint `<out>/latest` points at, or None when the run has none yet."""
+    link = Path(out) / LATEST
+    if not link.is_symlink():
+        return None
+    target = (link.parent / os.readlink(link)).resolve()
+    if not (target / METADATA).is_file():
+        raise ValueError(f"{link} points at {target}, which is not a complete checkpoint")
+    return target
+
+
+def list_checkpoints(out: str | Path) -> list[Path]:
+    """Every complete checkpoint directory of a run (temporaries excluded)."""
+    root = Path(out) / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def read_metadata(path: str | Path) -> dict[str, Any]:
+    """The metadata.json of a checkpoint directory."""
+    f = Path(path) / METADATA
+    if not f.is_file():
+        raise FileNotFoundError(f"{f} does not exist: {path} is not a training checkpoint")
+    return json.loads(f.read_text())
+
+
+def load_training_state(
+    path: str | Path,
+    *,
+    modules: Mapping[str, torch.nn.Module] | None = None,
+    optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
+    np_rng: np.random.Generator | None = None,
+    restore_rng: bool = True,
+) -> dict[str, Any]:
+    """Load extra modules, optimizer and RNG state from a checkpoint into live objects; return its metadata.
+
+    The actor itself is loaded with `compact_agent.load(path)` (or loaded into an existing actor by the caller).
+    """
+    path = Path(path)
+    meta = read_metadata(path)
+    for name, module in (modules or {}).items():
+        f = path / f"{name}.safetensors"
+        if not f.is_file():
+            raise FileNotFoundError(f"{f} does not exist: checkpoint {path} has no module {name!r}")
+        module.load_state_dict(load_file(str(f)))
+    blob = torch.load(path / OPTIMIZER, weights_only=True)
+    for name, opt in (optimizers or {}).items():
+        if name not in blob["optimizers"]:
+            raise ValueError(f"checkpoint {path} has no optimizer {name!r}; it has {sorted(blob['optimizers'])}")
+        opt.load_state_dict(blob["optimizers"][name])
+    if restore_rng:
+        set_rng_state(meta["rng"], blob["rng"], np_rng)
+    return meta
+
+
+def load_actor_weights(actor: torch.nn.Module, path: str | Path) -> None:
+    """Load `model.safetensors` of a checkpoint into an existing actor (strict: every key must match)."""
+    f = Path(path) / "model.safetensors"
+    if not f.is_file():
+        raise FileNotFoundError(f"{f} does not exist: {path} is not a model checkpoint")
+    actor.load_state_dict(load_file(str(f)))
+
+
+class RunState:
+    """Step counters of a run, saved in metadata.json and restored by --resume."""
+
+    FIELDS = ("bc_step", "dagger_round", "dagger_step", "ppo_iter", "ppo_frames")
+
+    def __init__(self, **counters: int) -> None:
+        unknown = set(counters) - set(self.FIELDS) - {"phases_done"}
+        if unknown:
+            raise ValueError(f"unknown run counters {sorted(unknown)}; expected {list(self.FIELDS)}")
+        self.counters: dict[str, int] = {k: int(counters.get(k, 0)) for k in self.FIELDS}
+        self.phases_done: list[str] = list(counters.get("phases_done", []))  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form."""
+        return {**self.counters, "phases_done": list(self.phases_done)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> RunState:
+        """Inverse of to_dict."""
+        return cls(**dict(data))
+
+    def __getitem__(self, key: str) -> int:
+        return self.counters[key]
+
+    def __setitem__(self, key: str, value: int) -> None:
+        if key not in self.counters:
+            raise KeyError(key)
+        self.counters[key] = int(value)

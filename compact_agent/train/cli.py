@@ -1,0 +1,242 @@
+"""`compact-agent train RECIPE.yaml`: dataset (collected if missing) -> BC -> DAgger -> PPO -> evaluation."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# Only light imports at module level: `compact-agent --help` builds every subcommand's parser.
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `compact-agent train`."""
+    parser.add_argument("recipe", help="YAML recipe (see recipes/ and docs/training.md)")
+    parser.add_argument("--out", default=None, help="run directory (default: runs/<recipe name>)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a recipe value, e.g. --set bc.lr=1e-3 (repeatable)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--json", default=None, metavar="PATH", help="also write the run summary here")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of `compact-agent train`."""
+    from compact_agent.train.recipe import load_recipe
+
+    recipe = load_recipe(args.recipe, args.overrides)  # every key and value checked before any work
+    out = Path(args.out) if args.out else Path("runs") / recipe.name
+    summary = train(recipe, out, resume=args.resume, progress=not args.no_progress)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(summary, indent=1))
+    print(format_summary(summary))
+    return 0
+
+
+@dataclass
+class Run:
+    """Everything a phase needs: the recipe, the run directory, the model, counters, logging, checkpoints."""
+
+    recipe: Any
+    out: Path
+    logger: Any
+    np_rng: Any
+    state: Any
+    actor: Any = None
+    data: dict[str, str] = field(default_factory=dict)  # env id -> dataset path
+    metrics: dict[str, Any] = field(default_factory=dict)
+    resume_from: Path | None = None  # the checkpoint a phase restores its optimizer/RNG from, then cleared
+    resume_meta: dict[str, Any] = field(default_factory=dict)
+    progress: bool = True
+
+    def save(self, tag: str, phase: str, modules: Mapping[str, Any] | None = None,
+             optimizers: Mapping[str, Any] | None = None) -> Path:
+        """Checkpoint the actor, extra modules, optimizers, RNG and counters under `checkpoints/<tag>`."""
+        from compact_agent.train.checkpoint import save_checkpoint
+
+        meta = {
+            "phase": phase,
+            "recipe": self.recipe.to_dict(),
+            "variant": self.recipe.variant,
+            "env": list(self.recipe.env),
+            "data": dict(self.data),
+            "metrics": dict(self.metrics),
+            "counters": self.state.to_dict(),
+        }
+        return save_checkpoint(self.out, tag, self.actor, meta, modules=modules, optimizers=optimizers,
+                               np_rng=self.np_rng, keep=self.recipe.keep_checkpoints)
+
+    def restore(self, phase: str, modules: Mapping[str, Any] | None = None,
+                optimizers: Mapping[str, Any] | None = None) -> bool:
+        """If resuming inside `phase`, load its modules, optimizers and RNG state; return whether it did."""
+        from compact_agent.train.checkpoint import load_training_state
+
+        if self.resume_from is None or self.resume_meta.get("phase") != phase:
+            return False
+        load_training_state(self.resume_from, modules=modules, optimizers=optimizers, np_rng=self.np_rng)
+        self.resume_from = None
+        return True
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        keys = sorted(set(a) | set(b))
+        return [d for k in keys for d in _diff(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [prefix.rstrip(".")] if a != b else []
+
+
+def dataset_path(recipe: Any, out: Path, env_id: str) -> Path:
+    """Where the dataset of `env_id` lives: `dataset.path` (one env) or `<path or out/data>/<short name>`."""
+    short = env_id.split("/")[-1]
+    if recipe.dataset.path is None:
+        return out / "data" / short
+    base = Path(recipe.dataset.path)
+    return base if len(recipe.env) == 1 else base / short
+
+
+def ensure_datasets(run: Run) -> dict[str, str]:
+    """Collect each env's expert dataset unless it already exists (resuming an interrupted collection)."""
+    from compact_agent.collect import collect
+
+    d = run.recipe.dataset
+    paths = {}
+    for i, env_id in enumerate(run.recipe.env):
+        path = dataset_path(run.recipe, run.out, env_id)
+        if not _dataset_complete(path):
+            # Each env gets its own block of seeds so that two scenarios never share a seed stream.
+            collect(env_id, d.policy, d.episodes, d.seed + i * 1_000_000, str(path), workers=d.workers,
+                    resume=path.exists())
+        paths[env_id] = str(path)
+    return paths
+
+
+def _dataset_complete(path: Path) -> bool:
+    return path.is_dir() and any(path.iterdir())
+
+
+def build_actor(recipe: Any) -> Any:
+    """A fresh actor for the recipe's first env, variant and model overrides (seeded by the caller)."""
+    from compact_agent.train.bc import make_model
+    from compact_agent.train.ppo import make_train_env
+
+    env = make_train_env(recipe.env[:1], seed=recipe.seed)
+    try:
+        return make_model(env, recipe.variant, recipe.model)
+    finally:
+        env.close()
+
+
+def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Run a validated recipe in `out` (or continue it with resume=True); return the summary."""
+    import numpy as np
+    import torch
+
+    from compact_agent.train import bc, ppo
+    from compact_agent.train.checkpoint import RunState, latest_checkpoint, read_metadata
+    from compact_agent.train.logging import RunLogger
+
+    out = Path(out)
+    recipe_file = out / "recipe.json"
+    latest = latest_checkpoint(out) if out.exists() else None
+    if resume:
+        if recipe_file.is_file():
+            stored = json.loads(recipe_file.read_text())
+            diff = _diff(stored, recipe.to_dict())
+            if diff:
+                raise ValueError(f"--resume: the recipe differs from the one {out} was started with at {diff}; "
+                                 "resume with the same recipe and --set values, or use another --out")
+    elif latest is not None or recipe_file.is_file():
+        raise ValueError(f"--out {str(out)!r} already holds a run; pass --resume to continue it or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    recipe_file.write_text(json.dumps(recipe.to_dict(), indent=1))
+
+    if recipe.threads:
+        torch.set_num_threads(recipe.threads)
+    random.seed(recipe.seed)
+    np.random.seed(recipe.seed)
+    torch.manual_seed(recipe.seed)
+    np_rng = np.random.default_rng(recipe.seed)
+    meta = read_metadata(latest) if latest is not None else {}
+    state = RunState.from_dict(meta["counters"]) if meta else RunState()
+
+    with RunLogger(out, progress=progress) as logger:
+        run_ = Run(recipe=recipe, out=out, logger=logger, np_rng=np_rng, state=state, progress=progress,
+                   resume_from=latest, resume_meta=meta, metrics=dict(meta.get("metrics", {})))
+        if latest is not None:
+            logger.log("resume", 0, {"checkpoint": str(latest), **state.to_dict()})
+        run_.data = ensure_datasets(run_)
+        run_.actor = build_actor(recipe)
+        if latest is not None:
+            from compact_agent.train.checkpoint import load_actor_weights
+
+            load_actor_weights(run_.actor, latest)
+        if "bc" not in state.phases_done:
+            bc.train_bc(run_)
+            state.phases_done.append("bc")
+        if recipe.dagger.rounds and "dagger" not in state.phases_done:
+            bc.train_dagger(run_)
+            state.phases_done.append("dagger")
+        if "bc_done" not in state.phases_done:
+            state.phases_done.append("bc_done")
+            run_.save("bc", "bc_done")  # the checkpoint PPO starts from, and "BC alone" in the comparison
+        if recipe.ppo.frames and "ppo" not in state.phases_done:
+            ppo.train_ppo(run_)
+            state.phases_done.append("ppo")
+        if "final" not in state.phases_done:
+            state.phases_done.append("final")
+            run_.save("final", "final")
+        if "eval" not in state.phases_done:
+            run_.metrics["eval"] = evaluate_run(run_)
+            state.phases_done.append("eval")
+            run_.save("final", "done")
+        summary = {"out": str(out), "recipe": recipe.to_dict(), "counters": state.to_dict(),
+                   "checkpoint": str(out / "checkpoints" / "final"), "metrics": run_.metrics}
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def evaluate_run(run_: Run) -> dict[str, Any]:
+    """Closed-loop evaluation of BC, BC+PPO and the recipe's baselines on held-out seeds, per env."""
+    from compact_agent.evaluate import evaluate
+
+    r = run_.recipe
+    if r.eval.episodes == 0:
+        return {}
+    policies = {"final": f"checkpoint:{run_.out / 'checkpoints' / 'final'}"}
+    if r.ppo.frames:
+        policies["bc"] = f"checkpoint:{run_.out / 'checkpoints' / 'bc'}"
+    for name in r.eval.baselines:
+        policies[name] = name
+    results: dict[str, Any] = {}
+    for env_id in r.env:
+        results[env_id] = {}
+        for label, policy in policies.items():
+            res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers)
+            results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
+            run_.logger.log("eval", 0, {"env": env_id, "policy": label, **res["metrics"]})
+    (run_.out / "eval.json").write_text(json.dumps(results, indent=1))
+    return results
+
+
+def format_summary(summary: Mapping[str, Any], keys: Sequence[str] = ("success_rate", "go_sr", "stop_sr",
+                                                                      "collision_rate", "violation_rate")) -> str:
+    """A plain-text table of the evaluation in a run summary."""
+    lines = [f"run: {summary['out']}  checkpoint: {summary['checkpoint']}"]
+    ev = summary.get("metrics", {}).get("eval", {})
+    for env_id, per_policy in ev.items():
+        lines.append(f"\n{env_id}")
+        lines.append(f"  {'policy':<18}" + "".join(f"{k:>16}" for k in keys))
+        for label, res in per_policy.items():
+            vals = "".join(f"{_fmt(res['metrics'].get(k)):>16}" for k in keys)
+            lines.append(f"  {label:<18}{vals}")
+    return "\n".join(lines)
+
+
+def _fmt(value: Any) -> str:
+    return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)

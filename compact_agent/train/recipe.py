@@ -1,0 +1,402 @@
+"""Training recipes: a YAML file parsed into dataclasses, refused before any work if a key or value is wrong."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ENV_IDS: tuple[str, ...] = (
+    "memdrive/AllWayStop-v0",
+    "memdrive/OccludedCrossing-v0",
+    "memdrive/UnprotectedLeft-v0",
+)
+VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont")
+DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
+
+
+@dataclass
+class DatasetSpec:
+    """Where the expert dataset lives, and how to collect it when it is missing."""
+
+    path: str | None = None  # None: `<out>/data/<env short name>`; relative paths are relative to the cwd
+    policy: str = "expert"
+    episodes: int = 50
+    seed: int = 0
+    workers: int = 1
+
+
+@dataclass
+class BCSpec:
+    """Behaviour cloning: the paper's loss over windows of T history frames and H future steps."""
+
+    steps: int = 1000
+    batch: int = 32
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: int = 50
+    lambda_kl: float = 0.1
+    lambda_commit: float = 0.25
+    T: int = 20
+    H: int = 8
+    grad_clip: float = 1.0
+    eval_every: int = 0  # 0: closed-loop evaluation only at the end of the phase
+    eval_episodes: int = 10
+    log_every: int = 10
+
+
+@dataclass
+class DaggerSpec:
+    """DAgger: the student drives, the privileged expert relabels every state it visits, data is aggregated."""
+
+    rounds: int = 0
+    episodes: int = 10
+    beta: float = 0.5  # probability that the expert's action (not the student's) is executed, decayed per round
+    beta_decay: float = 0.5
+    steps: int = 200  # BC steps on the aggregated data after each round
+    seed: int = 50_000
+
+
+@dataclass
+class PPOSpec:
+    """PPO fine-tuning from the BC checkpoint."""
+
+    frames: int = 0  # 0: no PPO phase
+    frames_per_batch: int = 256
+    epochs: int = 4
+    minibatch: int = 64  # slices of `slice_len` steps per minibatch are `minibatch // slice_len`
+    slice_len: int = 16
+    clip: float = 0.2
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    entropy: float = 0.01
+    critic_coef: float = 0.5
+    critic_warmup_iters: int = 2
+    kl_to_bc: float = 0.0
+    lr: float = 1e-4
+    critic_lr: float = 3e-4
+    grad_clip: float = 1.0
+    max_episode_steps: int = 0  # 0: the env's own time limit
+
+
+@dataclass
+class EvalSpec:
+    """Closed-loop evaluation on seeds disjoint from the training data."""
+
+    episodes: int = 20
+    seed: int = 100_000
+    workers: int = 1
+    baselines: list[str] = field(default_factory=lambda: ["rule-memoryless"])
+
+
+@dataclass
+class Recipe:
+    """A whole training run: env(s), dataset, model, BC, DAgger, PPO, evaluation."""
+
+    name: str = "run"
+    env: list[str] = field(default_factory=lambda: ["memdrive/OccludedCrossing-v0"])
+    variant: str = "compact"
+    model: dict[str, Any] = field(default_factory=dict)  # overrides of CompactVAConfig.small()
+    dataset: DatasetSpec = field(default_factory=DatasetSpec)
+    bc: BCSpec = field(default_factory=BCSpec)
+    dagger: DaggerSpec = field(default_factory=DaggerSpec)
+    ppo: PPOSpec = field(default_factory=PPOSpec)
+    eval: EvalSpec = field(default_factory=EvalSpec)
+    seed: int = 0
+    checkpoint_every: int = 200  # BC/DAgger steps between checkpoints; PPO checkpoints every iteration
+    keep_checkpoints: int = 3
+    threads: int = 0  # 0: leave torch's thread count alone
+
+    def to_dict(self) -> dict[str, Any]:
+        """The recipe as plain JSON-able data (what metadata.json records)."""
+        return dataclasses.asdict(self)
+
+
+# ----------------------------------------------------------------------------------------------- coercion
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """Convert `value` to type `tp` (YAML or --set input), or raise ValueError naming `key`."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(key, value, arg)
+            except ValueError as exc:
+                errors.append(str(exc))
+        raise ValueError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if isinstance(value, str):  # a single item where a list is expected (`env: memdrive/...`)
+            value = [value]
+        if not isinstance(value, Sequence) or isinstance(value, str):
+            raise ValueError(f"{key}: expected a list of {_type_name(item_tp)}, got {value!r}")
+        return [_coerce(f"{key}[{i}]", v, item_tp) for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{key}: expected a mapping, got {value!r}")
+        return dict(value)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no"):
+            return value.lower() in ("true", "yes")
+        raise ValueError(f"{key}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ValueError(f"{key}: expected an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, (float, str)):
+            try:
+                f = float(value)
+            except ValueError:
+                raise ValueError(f"{key}: expected an integer, got {value!r}") from None
+            if f.is_integer():  # `1e5` in YAML is a string; accept integral floats
+                return int(f)
+        raise ValueError(f"{key}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, bool):
+            raise ValueError(f"{key}: expected a number, got {value!r}")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)  # PyYAML reads `1e-3` (no dot) as a string
+            except ValueError:
+                pass
+        raise ValueError(f"{key}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ValueError(f"{key}: expected a string, got {value!r}")
+    raise TypeError(f"{key}: unsupported field type {tp!r}")  # a bug in this file, not bad input
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{prefix or 'recipe'}: expected a mapping, got {data!r}")
+    types_ = _field_types(cls)
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in types_:
+            raise ValueError(f"unknown recipe key {full!r}; expected one of {sorted(types_)}")
+        tp = types_[key]
+        if dataclasses.is_dataclass(tp):
+            kwargs[key] = _build(tp, value if value is not None else {}, f"{full}.")
+        else:
+            kwargs[key] = _coerce(full, value, tp)
+    return cls(**kwargs)
+
+
+# ----------------------------------------------------------------------------------------------- checks
+
+
+def _positive(key: str, value: float, allow_zero: bool = False) -> None:
+    if value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{key}: expected {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+
+
+def _unit(key: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{key}: expected a value in [0, 1], got {value!r}")
+
+
+def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
+    """Check `model:` keys against CompactVAConfig and coerce their values to the field types."""
+    if not model:
+        return {}
+    from compact_agent.config import CompactVAConfig  # the model package owns the config schema
+
+    types_ = _field_types(CompactVAConfig)
+    out = {}
+    for key, value in model.items():
+        if key not in types_:
+            raise ValueError(f"unknown recipe key 'model.{key}'; expected a CompactVAConfig field: {sorted(types_)}")
+        tp = types_[key]
+        try:
+            out[key] = _coerce(f"model.{key}", value, tp)
+        except TypeError:
+            out[key] = value  # a structured field (e.g. levels): CompactVAConfig validates it itself
+    return out
+
+
+def validate(recipe: Recipe) -> Recipe:
+    """Check every value's range and cross-field constraints; raise ValueError naming the key."""
+    if not recipe.env:
+        raise ValueError("env: expected at least one env id")
+    for i, env_id in enumerate(recipe.env):
+        if env_id not in ENV_IDS:
+            raise ValueError(f"env[{i}]: unknown env id {env_id!r}; expected one of {list(ENV_IDS)}")
+    if recipe.variant not in VARIANTS:
+        raise ValueError(f"variant: unknown variant {recipe.variant!r}; expected one of {list(VARIANTS)}")
+    if not recipe.name or "/" in recipe.name:
+        raise ValueError(f"name: expected a non-empty name without '/', got {recipe.name!r}")
+    recipe.model = _check_model_overrides(recipe.model)
+
+    d = recipe.dataset
+    if d.policy not in DATA_POLICIES:
+        raise ValueError(f"dataset.policy: expected one of {list(DATA_POLICIES)}, got {d.policy!r}")
+    _positive("dataset.episodes", d.episodes)
+    _positive("dataset.seed", d.seed, allow_zero=True)
+    _positive("dataset.workers", d.workers)
+
+    b = recipe.bc
+    _positive("bc.steps", b.steps, allow_zero=True)
+    _positive("bc.batch", b.batch)
+    _positive("bc.lr", b.lr)
+    _positive("bc.weight_decay", b.weight_decay, allow_zero=True)
+    _positive("bc.warmup", b.warmup, allow_zero=True)
+    _positive("bc.lambda_kl", b.lambda_kl, allow_zero=True)
+    _positive("bc.lambda_commit", b.lambda_commit, allow_zero=True)
+    _positive("bc.T", b.T)
+    _positive("bc.H", b.H)
+    _positive("bc.grad_clip", b.grad_clip)
+    _positive("bc.eval_every", b.eval_every, allow_zero=True)
+    _positive("bc.eval_episodes", b.eval_episodes, allow_zero=True)
+    _positive("bc.log_every", b.log_every)
+
+    g = recipe.dagger
+    _positive("dagger.rounds", g.rounds, allow_zero=True)
+    _positive("dagger.episodes", g.episodes)
+    _unit("dagger.beta", g.beta)
+    _unit("dagger.beta_decay", g.beta_decay)
+    _positive("dagger.steps", g.steps, allow_zero=True)
+    _positive("dagger.seed", g.seed, allow_zero=True)
+
+    p = recipe.ppo
+    _positive("ppo.frames", p.frames, allow_zero=True)
+    _positive("ppo.frames_per_batch", p.frames_per_batch)
+    _positive("ppo.epochs", p.epochs)
+    _positive("ppo.minibatch", p.minibatch)
+    _positive("ppo.slice_len", p.slice_len)
+    if p.frames_per_batch % len(recipe.env):
+        raise ValueError(f"ppo.frames_per_batch: expected a multiple of the number of envs ({len(recipe.env)}), "
+                         f"got {p.frames_per_batch}")
+    if p.minibatch % p.slice_len or p.minibatch > p.frames_per_batch:
+        raise ValueError(f"ppo.minibatch: expected a multiple of ppo.slice_len ({p.slice_len}) and <= "
+                         f"ppo.frames_per_batch ({p.frames_per_batch}), got {p.minibatch}")
+    _unit("ppo.clip", p.clip)
+    _unit("ppo.gamma", p.gamma)
+    _unit("ppo.lmbda", p.lmbda)
+    _positive("ppo.entropy", p.entropy, allow_zero=True)
+    _positive("ppo.critic_coef", p.critic_coef)
+    _positive("ppo.critic_warmup_iters", p.critic_warmup_iters, allow_zero=True)
+    _positive("ppo.kl_to_bc", p.kl_to_bc, allow_zero=True)
+    _positive("ppo.lr", p.lr)
+    _positive("ppo.critic_lr", p.critic_lr)
+    _positive("ppo.grad_clip", p.grad_clip)
+    _positive("ppo.max_episode_steps", p.max_episode_steps, allow_zero=True)
+
+    e = recipe.eval
+    _positive("eval.episodes", e.episodes, allow_zero=True)
+    _positive("eval.seed", e.seed, allow_zero=True)
+    _positive("eval.workers", e.workers)
+    for i, name in enumerate(e.baselines):
+        if name not in ("expert", "rule-history", "rule-memoryless", "random") and not name.startswith(
+            ("checkpoint:", "sb3:")
+        ):
+            raise ValueError(f"eval.baselines[{i}]: unknown policy {name!r}; expected expert, rule-history, "
+                             "rule-memoryless, random, checkpoint:PATH or sb3:PATH")
+    # Held-out evaluation: the seeds used for training must not overlap the evaluation seeds.
+    train_ranges = {"dataset": (d.seed, d.seed + d.episodes)}
+    if g.rounds:
+        train_ranges["dagger"] = (g.seed, g.seed + g.rounds * g.episodes)
+    eval_range = (e.seed, e.seed + max(e.episodes, b.eval_episodes))
+    for name, (lo, hi) in train_ranges.items():
+        if lo < eval_range[1] and eval_range[0] < hi:
+            raise ValueError(f"eval.seed: evaluation seeds [{eval_range[0]}, {eval_range[1]}) overlap the {name} "
+                             f"seeds [{lo}, {hi}); expected disjoint seeds")
+    if g.rounds and d.seed < g.seed + g.rounds * g.episodes and g.seed < d.seed + d.episodes:
+        raise ValueError(f"dagger.seed: DAgger seeds overlap the dataset seeds [{d.seed}, {d.seed + d.episodes})")
+
+    _positive("seed", recipe.seed, allow_zero=True)
+    _positive("checkpoint_every", recipe.checkpoint_every)
+    _positive("keep_checkpoints", recipe.keep_checkpoints)
+    _positive("threads", recipe.threads, allow_zero=True)
+    return recipe
+
+
+# ----------------------------------------------------------------------------------------------- entry points
+
+
+def _apply_override(data: dict[str, Any], assignment: str) -> None:
+    if "=" not in assignment:
+        raise ValueError(f"--set {assignment!r}: expected key=value, e.g. bc.lr=1e-3")
+    key, raw = assignment.split("=", 1)
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ValueError(f"--set {assignment!r}: expected a dotted key such as bc.lr")
+    # Check the path against the schema here so that a typo in a nested key is named as typed.
+    cls: Any = Recipe
+    for i, part in enumerate(parts):
+        full = ".".join(parts[: i + 1])
+        if cls is None:
+            raise ValueError(f"--set {key}: {'.'.join(parts[:i])!r} is not a section")
+        types_ = _field_types(cls)
+        if part not in types_:
+            raise ValueError(f"--set: unknown recipe key {full!r}; expected one of {sorted(types_)}")
+        if cls is Recipe and part == "model":
+            if len(parts) != 2:
+                raise ValueError(f"--set {key}: model overrides are one level deep (model.FIELD)")
+            break  # model fields are checked against CompactVAConfig by validate()
+        tp = types_[part]
+        cls = tp if dataclasses.is_dataclass(tp) else None
+    node = data
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"--set {key}: {part!r} is not a section in the recipe")
+    node[parts[-1]] = yaml.safe_load(raw) if raw.strip() else ""
+
+
+def parse_recipe(data: Mapping[str, Any], overrides: Sequence[str] = ()) -> Recipe:
+    """Build and validate a Recipe from parsed YAML plus `key=value` overrides."""
+    data = dict(data) if data is not None else {}
+    data = yaml.safe_load(yaml.safe_dump(data))  # deep copy, plain types only
+    for assignment in overrides:
+        _apply_override(data, assignment)
+    return validate(_build(Recipe, data, ""))
+
+
+def load_recipe(path: str | Path, overrides: Sequence[str] = ()) -> Recipe:
+    """Read a recipe YAML file, apply `--set` overrides and validate the result."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"recipe {str(path)!r} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ValueError(f"recipe {str(path)!r} is not valid YAML: {exc}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ValueError(f"recipe {str(path)!r}: expected a mapping at the top level, got {type(data).__name__}")
+    return parse_recipe(data, overrides)
+
+
+def recipe_from_dict(data: Mapping[str, Any]) -> Recipe:
+    """Rebuild a Recipe from `Recipe.to_dict()` output (used by --resume)."""
+    return parse_recipe(data)
