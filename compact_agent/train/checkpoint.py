@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import shutil
 import subprocess
 import time
@@ -32,6 +33,7 @@ CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 METADATA = "metadata.json"
 OPTIMIZER = "optimizer.pt"
+_PERIODIC = re.compile(r"[a-z]+[0-9]*-[0-9]+")
 
 
 def git_commit(repo: str | Path | None = None) -> str | None:
@@ -144,10 +146,11 @@ def _point_latest(out: Path, target: Path) -> None:
 
 
 def _prune(root: Path, keep: int, protect: Path) -> None:
-    done = sorted((p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")),
-                  key=lambda p: json.loads((p / METADATA).read_text()).get("saved_at", 0.0))
-    for p in done[:-keep] if keep > 0 else []:
-        if p != protect and not p.name.startswith("final"):
+    # Only periodic checkpoints (`<phase>-<counter>`) rotate; named ones (`bc`, `final`) are kept.
+    periodic = sorted((p for p in root.iterdir() if p.is_dir() and _PERIODIC.fullmatch(p.name)),
+                      key=lambda p: json.loads((p / METADATA).read_text()).get("saved_at", 0.0))
+    for p in periodic[:-keep] if keep > 0 else []:
+        if p != protect:
             shutil.rmtree(p)
     for p in root.iterdir():  # temporaries left by a killed writer
         if p.name.startswith((".tmp-", ".old-")) and not p.name.endswith(f"-{os.getpid()}"):

@@ -224,6 +224,11 @@ def _unit(key: str, value: float) -> None:
         raise ValueError(f"{key}: expected a value in [0, 1], got {value!r}")
 
 
+# CompactVAConfig fields that the recipe sets from elsewhere, so that one value has one place.
+_MODEL_FROM_RECIPE = {"variant": "variant", "lambda_kl": "bc.lambda_kl", "lambda_commit": "bc.lambda_commit",
+                      "horizon": "bc.H"}
+
+
 def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
     """Check `model:` keys against CompactVAConfig and coerce their values to the field types."""
     if not model:
@@ -233,14 +238,31 @@ def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
     types_ = _field_types(CompactVAConfig)
     out = {}
     for key, value in model.items():
+        if key in _MODEL_FROM_RECIPE:
+            raise ValueError(f"model.{key}: set it with the recipe key {_MODEL_FROM_RECIPE[key]!r} instead")
         if key not in types_:
             raise ValueError(f"unknown recipe key 'model.{key}'; expected a CompactVAConfig field: {sorted(types_)}")
         tp = types_[key]
         try:
             out[key] = _coerce(f"model.{key}", value, tp)
         except TypeError:
-            out[key] = value  # a structured field (e.g. levels): CompactVAConfig validates it itself
+            out[key] = value  # a structured field (levels, grid_shape): CompactVAConfig validates it itself
     return out
+
+
+def model_config(recipe: Recipe) -> Any:
+    """The CompactVAConfig a recipe describes: `CompactVAConfig.small(variant)` + `model:` + bc lambdas/H."""
+    from compact_agent.config import CompactVAConfig
+
+    try:
+        cfg = CompactVAConfig.small(recipe.variant, **recipe.model, lambda_kl=recipe.bc.lambda_kl,
+                                    lambda_commit=recipe.bc.lambda_commit, horizon=recipe.bc.H)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"model: {exc}") from None
+    if recipe.bc.T < cfg.span:
+        raise ValueError(f"bc.T: windows of {recipe.bc.T} frames are shorter than the {cfg.span} frames of "
+                         f"history variant {recipe.variant!r} reads; expected bc.T >= {cfg.span}")
+    return cfg
 
 
 def validate(recipe: Recipe) -> Recipe:
@@ -336,6 +358,7 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("checkpoint_every", recipe.checkpoint_every)
     _positive("keep_checkpoints", recipe.keep_checkpoints)
     _positive("threads", recipe.threads, allow_zero=True)
+    model_config(recipe)  # builds (and so validates) the model configuration
     return recipe
 
 

@@ -1,0 +1,124 @@
+"""Recipes: bad keys and values are refused before any work, naming the key; --set coerces types."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+import yaml
+
+from compact_agent.train import cli as train_cli
+from compact_agent.train.recipe import Recipe, load_recipe, parse_recipe, recipe_from_dict
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def test_defaults_validate() -> None:
+    r = parse_recipe({})
+    assert isinstance(r, Recipe)
+    assert r.env == ["memdrive/OccludedCrossing-v0"]
+
+
+@pytest.mark.parametrize(
+    ("data", "named"),
+    [
+        ({"bc": {"lrr": 1e-3}}, "bc.lrr"),
+        ({"foo": 1}, "foo"),
+        ({"bc": {"lr": "fast"}}, "bc.lr"),
+        ({"bc": {"steps": 1.5}}, "bc.steps"),
+        ({"bc": {"steps": True}}, "bc.steps"),
+        ({"bc": {"lr": -1.0}}, "bc.lr"),
+        ({"ppo": {"gamma": 1.5}}, "ppo.gamma"),
+        ({"ppo": {"minibatch": 10, "slice_len": 4}}, "ppo.minibatch"),
+        ({"dagger": {"beta": 2}}, "dagger.beta"),
+        ({"variant": "huge"}, "variant"),
+        ({"env": ["memdrive/Nope-v0"]}, "env[0]"),
+        ({"env": 3}, "env"),
+        ({"eval": {"seed": 10, "episodes": 5}}, "eval.seed"),  # overlaps dataset seeds [0, 50)
+        ({"eval": {"baselines": ["magic"]}}, "eval.baselines[0]"),
+        ({"dataset": {"policy": "random"}}, "dataset.policy"),
+        ({"bc": 5}, "bc"),
+    ],
+)
+def test_bad_recipe_names_the_key(data: dict, named: str) -> None:
+    with pytest.raises(ValueError, match=named.replace("[", r"\[").replace("]", r"\]")):
+        parse_recipe(data)
+
+
+def test_set_overrides_coerce_types() -> None:
+    r = parse_recipe({}, ["bc.lr=1e-3", "bc.steps=1e3", "ppo.frames=512", "env=memdrive/AllWayStop-v0",
+                          "dagger.rounds=2", "eval.baselines=[rule-history, rule-memoryless]"])
+    assert r.bc.lr == pytest.approx(1e-3) and isinstance(r.bc.lr, float)
+    assert r.bc.steps == 1000 and isinstance(r.bc.steps, int)
+    assert r.ppo.frames == 512
+    assert r.env == ["memdrive/AllWayStop-v0"]
+    assert r.eval.baselines == ["rule-history", "rule-memoryless"]
+
+
+@pytest.mark.parametrize(
+    ("assignment", "named"),
+    [("bc.lrr=1", "bc.lrr"), ("nope=1", "nope"), ("bc.lr.x=1", "bc.lr"), ("bc.lr", "key=value"),
+     ("bc.lr=abc", "bc.lr"), ("ppo.frames=-4", "ppo.frames")],
+)
+def test_bad_set_names_the_key(assignment: str, named: str) -> None:
+    with pytest.raises(ValueError, match=named):
+        parse_recipe({}, [assignment])
+
+
+def test_round_trip_through_dict() -> None:
+    r = parse_recipe({"bc": {"steps": 7}, "ppo": {"frames": 64, "frames_per_batch": 32, "minibatch": 16}})
+    assert recipe_from_dict(r.to_dict()) == r
+
+
+def test_shipped_recipes_parse() -> None:
+    files = sorted(RECIPES.glob("*.yaml"))
+    assert {f.name for f in files} >= {"quickstart.yaml", "occluded_crossing.yaml", "unprotected_left.yaml",
+                                       "all_way_stop.yaml"}
+    for f in files:
+        assert yaml.safe_load(f.read_text())  # non-empty
+        load_recipe(f)
+
+
+def test_cli_refuses_bad_recipe_before_any_work(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nbc:\n  stepz: 3\n")
+    out = tmp_path / "run"
+    args = argparse.Namespace(recipe=str(bad), out=str(out), overrides=[], resume=False, no_progress=True,
+                              json=None)
+    with pytest.raises(ValueError, match="bc.stepz"):
+        train_cli.run(args)
+    assert not out.exists()  # nothing was created
+    good = tmp_path / "good.yaml"
+    good.write_text("name: x\n")
+    args.recipe, args.overrides = str(good), ["bc.lr=slow"]
+    with pytest.raises(ValueError, match="bc.lr"):
+        train_cli.run(args)
+    assert not out.exists()
+
+
+def test_cli_missing_recipe_file(tmp_path: Path) -> None:
+    args = argparse.Namespace(recipe=str(tmp_path / "none.yaml"), out=None, overrides=[], resume=False,
+                              no_progress=True, json=None)
+    with pytest.raises(FileNotFoundError, match="none.yaml"):
+        train_cli.run(args)
+
+
+@pytest.mark.parametrize(
+    ("model", "named"),
+    [({"d_modle": 32}, "model.d_modle"), ({"d_model": "big"}, "model.d_model"), ({"variant": "dense"}, "variant"),
+     ({"lambda_kl": 0.5}, "bc.lambda_kl"), ({"levels": [[4, 16], [5, 4]]}, "levels")],
+)
+def test_bad_model_overrides(model: dict, named: str) -> None:
+    with pytest.raises(ValueError, match=named):
+        parse_recipe({"model": model})
+
+
+def test_model_config_takes_bc_values() -> None:
+    from compact_agent.train.recipe import model_config
+
+    r = parse_recipe({"variant": "short", "model": {"d_model": 32}, "bc": {"lambda_kl": 0.3, "H": 6}})
+    cfg = model_config(r)
+    assert (cfg.variant, cfg.d_model, cfg.lambda_kl, cfg.horizon) == ("short", 32, 0.3, 6)
+    with pytest.raises(ValueError, match="bc.T"):
+        parse_recipe({"bc": {"T": 4}})
