@@ -1,0 +1,236 @@
+"""Causal transformer backbone and the whole COMPACT-VA model (tokenizers + memory + latent + backbone).
+
+Sequence: [memory tokens (chronological), ego-history token, intent token (BOS for variants without one),
+trajectory tokens so far]. The output at the intent position predicts a1 (the action), the output at
+trajectory token i predicts token i+1 (teacher forcing); the value head reads the intent position.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from torch import nn
+
+from compact_agent.config import CompactVAConfig
+from compact_agent.frames import EgoHistoryEncoder, FrameTokenizer, mlp
+from compact_agent.latent import IntentLatent, gaussian_kl
+from compact_agent.memory import HierarchicalMemory, apply_rope, replay, rope_cos_sin, segment_starts
+
+OBS_KEYS: tuple[str, ...] = ("ego", "objects", "grid")
+
+
+class CausalBlock(nn.Module):
+    """Pre-LN transformer block; RoPE on q/k; causal SDPA without a materialised mask."""
+
+    def __init__(self, d: int, n_heads: int, mlp_ratio: int) -> None:
+        super().__init__()
+        self.h = n_heads
+        self.ln1 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.out = nn.Linear(d, d)
+        self.ln2 = nn.LayerNorm(d)
+        self.mlp = mlp(d, mlp_ratio * d, d)
+
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        """x [N, S, d] -> [N, S, d]."""
+        n, s, d = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(n, s, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(apply_rope(q, cos, sin), apply_rope(k, cos, sin), v, is_causal=True)
+        x = x + self.out(a.transpose(1, 2).flatten(2))
+        return x + self.mlp(self.ln2(x))
+
+
+class Backbone(nn.Module):
+    """The shared causal transformer with trajectory-token embeddings, token heads and the value head."""
+
+    def __init__(self, cfg: CompactVAConfig, positions: torch.Tensor) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.head_dim = d // cfg.n_heads
+        self.accel_emb = nn.Embedding(cfg.n_accel_bins, d)
+        self.curv_emb = nn.Embedding(cfg.n_curv_bins, d)
+        self.blocks = nn.ModuleList(CausalBlock(d, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(d)
+        self.accel_head = nn.Linear(d, cfg.n_accel_bins)
+        self.curv_head = nn.Linear(d, cfg.n_curv_bins)
+        self.value_head = mlp(d, d, 1)
+        cos, sin = rope_cos_sin(positions, self.head_dim)
+        self.register_buffer("cos", cos, persistent=False)
+        self.register_buffer("sin", sin, persistent=False)
+
+    def embed_traj(self, traj: torch.Tensor) -> torch.Tensor:
+        """Interleaved tokens [N, n] (even: accel, odd: curvature) -> [N, n, d], separate tables."""
+        n = traj.shape[1]
+        out = torch.empty(*traj.shape, self.accel_emb.embedding_dim, device=traj.device,
+                          dtype=self.accel_emb.weight.dtype)
+        out[:, 0::2] = self.accel_emb(traj[:, 0::2])
+        if n > 1:
+            out[:, 1::2] = self.curv_emb(traj[:, 1::2])
+        return out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Token sequence [N, S, d] at positions 0..S-1 of the fixed layout -> hidden states [N, S, d]."""
+        s = x.shape[1]
+        cos, sin = self.cos[:s], self.sin[:s]
+        for blk in self.blocks:
+            x = blk(x, cos, sin)
+        return self.ln_f(x)
+
+
+class CompactVA(nn.Module):
+    """The whole policy network. `steps` runs any number of steps given the state stored before each."""
+
+    def __init__(self, cfg: CompactVAConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.tokenizer = FrameTokenizer(cfg)
+        self.ego_enc = EgoHistoryEncoder(cfg)
+        self.memory = HierarchicalMemory(cfg)
+        self.latent = IntentLatent(cfg) if cfg.intent != "none" else None
+        self.bos = nn.Parameter(torch.randn(cfg.d_model) * 0.02)
+        base = float(cfg.span * cfg.n_cam * cfg.n_img)  # first position after the uncompressed frames
+        tail = base + torch.arange(2 + 2 * cfg.horizon, dtype=torch.float32)
+        self.backbone = Backbone(cfg, torch.cat([self.memory.positions, tail]))
+
+    # ------------------------------------------------------------------ state
+    def state_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """Recurrent state entries: name -> (shape without batch dims, dtype)."""
+        spec: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
+        for k, shape in enumerate(self.memory.buffer_shapes()):
+            spec[f"mem_l{k}"] = (shape, torch.float32)
+        spec["mem_ego"] = ((self.cfg.ego_history, self.cfg.ego_dim), torch.float32)
+        spec["mem_step"] = ((1,), torch.int64)
+        return spec
+
+    def initial_state(self, *batch: int) -> dict[str, torch.Tensor]:
+        """The empty memory (what the primer writes at reset)."""
+        dev = self.bos.device
+        return {k: torch.zeros(*batch, *s, dtype=dt, device=dev) for k, (s, dt) in self.state_spec().items()}
+
+    # ------------------------------------------------------------------ forward
+    def steps(self, obs: dict[str, torch.Tensor], state: dict[str, torch.Tensor], is_init: torch.Tensor,
+              traj: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Run B sequences of L steps. obs [B, L, ...]; state [B, L, ...] = state stored before each step;
+        is_init [B, L] bool (re-load the stored state there; step 0 always loads it).
+
+        Returns accel_logits [B, L, n_accel], value [B, L], next-state entries `next_<name>` [B, L, ...],
+        memory tokens and latent terms; with traj [B, L, 2H] also teacher-forced logits of every token.
+        """
+        cfg = self.cfg
+        b, length = is_init.shape
+        start, offset = segment_starts(is_init)
+        bi = torch.arange(b, device=is_init.device)[:, None]
+        n_seen = state["mem_step"][..., 0][bi, start] + offset + 1  # frames seen including this one
+        ego_buf = replay(state["mem_ego"], obs["ego"], start, offset)
+        ego_ages = torch.arange(cfg.ego_history - 1, -1, -1, device=is_init.device)
+        ego_valid = ego_ages < n_seen[..., None]
+        n = b * length
+        ego_tok = self.ego_enc(ego_buf.reshape(n, *ego_buf.shape[2:]), ego_valid.reshape(n, -1))
+        frame = self.tokenizer(obs["objects"].reshape(n, *obs["objects"].shape[2:]),
+                               obs["grid"].reshape(n, *obs["grid"].shape[2:]))
+        time_s = (n_seen.reshape(n) - 1).to(frame.dtype) * cfg.dt
+        comps = self.memory.compress(frame, time_s, ego_tok if cfg.qformer_ego else None)
+        bufs = [replay(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset)
+                for k, c in enumerate(comps)]
+        mem = self.memory.assemble([x.reshape(n, *x.shape[2:]) for x in bufs], n_seen.reshape(n))
+        out: dict[str, torch.Tensor] = {"memory_tokens": mem}
+        if self.latent is not None:
+            lat = self.latent.prior_token(mem)
+            out.update(lat)
+            intent = lat["token"]
+        else:
+            intent = self.bos.expand(n, -1)
+        seq = [mem, ego_tok[:, None], intent[:, None]]
+        if traj is not None:
+            seq.append(self.backbone.embed_traj(traj.reshape(n, -1)[:, :-1]))
+        h = self.backbone(torch.cat(seq, dim=1))
+        p = mem.shape[1] + 1  # intent position
+        out["accel_logits"] = self.backbone.accel_head(h[:, p]).view(b, length, -1)
+        out["value"] = self.backbone.value_head(h[:, p]).view(b, length)
+        if traj is not None:
+            ht = h[:, p:]  # predicts tokens 0..2H-1
+            out["traj_accel_logits"] = self.backbone.accel_head(ht[:, 0::2])
+            out["traj_curv_logits"] = self.backbone.curv_head(ht[:, 1::2])
+        for k, x in enumerate(bufs):
+            out[f"next_mem_l{k}"] = x
+        out["next_mem_ego"] = ego_buf
+        out["next_mem_step"] = n_seen[..., None]
+        return out
+
+
+def _as_bl(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    return x if batch_dims == 2 else x.unsqueeze(0)
+
+
+def compute_bc_loss(model: CompactVA, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Behaviour-cloning loss L_traj + lambda_KL*KL(q||p) + lambda_commit*L_commit (+ lambda_post_rec*L_rec).
+
+    `batch` is a TensorDict with batch dims [B, L] (or [L]) holding, per step:
+      "ego", "objects", "grid" (observations as in docs/contracts.md), "is_init" [.., 1] bool (episode or
+      slice start; optional, default: only step 0), "traj_tokens" [.., 2H] int64 (future [a1, k1, ...],
+      from compact_agent.trajectory), optional "loss_mask" [..] bool (steps that count, e.g. False during a
+      burn-in), optional state entries (`mem_l0`, ... as in CompactVA.state_spec; default: empty memory at
+      step 0, so slices should start at episode starts or mask a burn-in of `history` steps).
+    Returns a dict of scalars: loss, traj, kl, commit, post_rec, accel_acc (accuracy of the action token).
+    """
+    cfg = model.cfg
+    nd = batch.batch_dims
+    if nd not in (1, 2):
+        raise ValueError(f"batch: batch_dims={nd}, expected 1 ([L]) or 2 ([B, L])")
+    for key in (*OBS_KEYS, "traj_tokens"):
+        if key not in batch.keys():
+            raise ValueError(f"batch: missing key {key!r}; expected {(*OBS_KEYS, 'traj_tokens')}")
+    obs = {k: _as_bl(batch.get(k), nd).float() for k in OBS_KEYS}
+    b, length = obs["ego"].shape[:2]
+    traj = _as_bl(batch.get("traj_tokens"), nd).long()
+    if traj.shape != (b, length, 2 * cfg.horizon):
+        raise ValueError(f"traj_tokens: shape {tuple(traj.shape)}, expected {(b, length, 2 * cfg.horizon)}")
+    if traj.min() < 0 or traj[..., 0::2].max() >= cfg.n_accel_bins or traj[..., 1::2].max() >= cfg.n_curv_bins:
+        raise ValueError(f"traj_tokens: values outside [0, {cfg.n_accel_bins}) / [0, {cfg.n_curv_bins})")
+    if "is_init" in batch.keys():
+        is_init = _as_bl(batch.get("is_init"), nd).reshape(b, length).bool()
+    else:
+        is_init = torch.zeros(b, length, dtype=torch.bool, device=traj.device)
+    spec = model.state_spec()
+    state = {}
+    for k, (shape, dt) in spec.items():
+        state[k] = (_as_bl(batch.get(k), nd).to(dt) if k in batch.keys()
+                    else torch.zeros(b, length, *shape, dtype=dt, device=traj.device))
+    mask = (_as_bl(batch.get("loss_mask"), nd).reshape(b, length).bool() if "loss_mask" in batch.keys()
+            else torch.ones(b, length, dtype=torch.bool, device=traj.device)).reshape(-1)
+    denom = mask.sum().clamp_min(1)
+
+    out = model.steps(obs, state, is_init, traj=traj)
+    flat = traj.reshape(b * length, -1)
+    ce_a = F.cross_entropy(out["traj_accel_logits"].transpose(1, 2), flat[:, 0::2], reduction="none").mean(1)
+    ce_k = F.cross_entropy(out["traj_curv_logits"].transpose(1, 2), flat[:, 1::2], reduction="none").mean(1)
+    l_traj = (0.5 * (ce_a + ce_k) * mask).sum() / denom
+    acc = ((out["accel_logits"].reshape(-1, cfg.n_accel_bins).argmax(-1) == flat[:, 0]) & mask).sum() / denom
+    zero = l_traj.new_zeros(())
+    kl = commit = post_rec = zero
+    if model.latent is not None:
+        post = model.latent.posterior_terms(out["memory_tokens"], flat, sample=model.training)
+        kl = (gaussian_kl(post["mu_q"], post["logvar_q"], out["mu_p"], out["logvar_p"]) * mask).sum() / denom
+        if model.latent.vq is not None:
+            commit = ((out["vq_loss_p"] + post["vq_loss_q"]) * mask).sum() / denom
+            if model.training:
+                model.latent.vq.track(out["code_p"][mask])
+        rec = model.latent.rec_head(post["z_q"]).view(b * length, cfg.horizon, -1)
+        rec_a = F.cross_entropy(rec[..., : cfg.n_accel_bins].transpose(1, 2), flat[:, 0::2], reduction="none")
+        rec_k = F.cross_entropy(rec[..., cfg.n_accel_bins:].transpose(1, 2), flat[:, 1::2], reduction="none")
+        post_rec = (0.5 * (rec_a.mean(1) + rec_k.mean(1)) * mask).sum() / denom
+    loss = l_traj + cfg.lambda_kl * kl + cfg.lambda_commit * commit + cfg.lambda_post_rec * post_rec
+    return {"loss": loss, "traj": l_traj, "kl": kl, "commit": commit, "post_rec": post_rec, "accel_acc": acc}
+
+
+def decision_cost_inputs(cfg: CompactVAConfig, batch: int = 1) -> tuple[CompactVA, dict[str, torch.Tensor]]:
+    """A model and one step of random inputs (obs, state, is_init) for timing a decision (benchmarks)."""
+    model = CompactVA(cfg).eval()
+    g = torch.Generator().manual_seed(0)
+    obs = {"ego": torch.randn(batch, 1, cfg.ego_dim, generator=g),
+           "objects": torch.rand(batch, 1, cfg.n_objects, cfg.object_dim, generator=g),
+           "grid": torch.rand(batch, 1, *cfg.grid_shape, generator=g)}
+    state = {k: v.unsqueeze(1) for k, v in model.initial_state(batch).items()}
+    state["mem_step"] += cfg.span  # a full memory
+    return model, {"obs": obs, "state": state, "is_init": torch.zeros(batch, 1, dtype=torch.bool)}

@@ -1,0 +1,162 @@
+"""Planning-aligned latent: posterior q(z | memory, future tokens), prior p(z | memory), VQ codebook.
+
+Both encoders output a diagonal Gaussian (mean, log-variance) *before* quantisation; KL(q || p) is the
+closed-form Gaussian KL between them. The VQ variant then quantises z (posterior: a reparameterised
+sample; prior: its mean, so acting is deterministic given the memory) to the shared codebook with the
+straight-through estimator; the continuous variant uses z directly.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from compact_agent.config import CompactVAConfig
+from compact_agent.frames import mlp
+
+
+class AttentionPool(nn.Module):
+    """n_queries learned queries attend over tokens [N, M, d] -> [N, n_queries, d]."""
+
+    def __init__(self, d: int, n_heads: int, n_queries: int = 1) -> None:
+        super().__init__()
+        self.h = n_heads
+        self.q = nn.Parameter(torch.randn(n_queries, d) * 0.02)
+        self.ln = nn.LayerNorm(d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.out = nn.Linear(d, d)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, M, d] -> [N, n_queries, d]."""
+        n, m, d = x.shape
+        k, v = self.kv(self.ln(x)).view(n, m, 2, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+        q = self.q.view(1, -1, self.h, d // self.h).transpose(1, 2).expand(n, -1, -1, -1)
+        return self.out(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(2))
+
+
+class Prior(nn.Module):
+    """p(z | compressed memory): attention pooling + MLP -> (mu, logvar)."""
+
+    def __init__(self, cfg: CompactVAConfig) -> None:
+        super().__init__()
+        self.pool = AttentionPool(cfg.d_model, cfg.n_heads)
+        self.head = mlp(cfg.d_model, 2 * cfg.d_model, 2 * cfg.d_latent)
+
+    def forward(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """memory [N, M, d] -> mu, logvar [N, d_latent]."""
+        mu, logvar = self.head(self.pool(memory)[:, 0]).chunk(2, dim=-1)
+        return mu, logvar.clamp(-8.0, 8.0)
+
+
+class Posterior(nn.Module):
+    """q(z | memory, future trajectory tokens): token embeddings, MLP aggregation, small transformer."""
+
+    def __init__(self, cfg: CompactVAConfig) -> None:
+        super().__init__()
+        d, n_tok = cfg.d_model, 2 * cfg.horizon
+        self.cfg = cfg
+        de = max(8, d // 4)
+        self.accel = nn.Embedding(cfg.n_accel_bins, de)
+        self.curv = nn.Embedding(cfg.n_curv_bins, de)
+        self.step = nn.Parameter(torch.randn(n_tok, de) * 0.02)
+        seg = n_tok // cfg.n_local
+        self.local = mlp(seg * de, d, d)  # shared over the uniformly divided segments
+        self.glob = mlp(n_tok * de, d, d)
+        self.mem_pool = AttentionPool(d, cfg.n_heads)
+        self.kind = nn.Parameter(torch.randn(3, d) * 0.02)  # global / local / memory token types
+        layer = nn.TransformerEncoderLayer(d, cfg.n_heads, cfg.mlp_ratio * d, dropout=0.0, batch_first=True,
+                                           norm_first=True, activation="gelu")
+        self.encoder = nn.TransformerEncoder(layer, cfg.posterior_layers, enable_nested_tensor=False)
+        self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, 2 * cfg.d_latent))
+
+    def forward(self, memory: torch.Tensor, traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """memory [N, M, d], traj [N, 2H] int64 interleaved [a1, k1, ...] -> mu, logvar [N, d_latent]."""
+        n = traj.shape[0]
+        e = torch.stack([self.accel(traj[:, 0::2]), self.curv(traj[:, 1::2])], dim=2).flatten(1, 2) + self.step
+        local = self.local(e.reshape(n, self.cfg.n_local, -1)) + self.kind[1]
+        glob = self.glob(e.flatten(1))[:, None] + self.kind[0]
+        mem = self.mem_pool(memory) + self.kind[2]
+        h = self.encoder(torch.cat([glob, local, mem], dim=1))
+        mu, logvar = self.head(h[:, 0]).chunk(2, dim=-1)
+        return mu, logvar.clamp(-8.0, 8.0)
+
+
+def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu_q, var_q) || N(mu_p, var_p)) summed over the latent dim: [N, d] -> [N]."""
+    return 0.5 * (logvar_p - logvar_q + (logvar_q.exp() + (mu_q - mu_p) ** 2) / logvar_p.exp() - 1.0).sum(-1)
+
+
+class VectorQuantizer(nn.Module):
+    """Shared K x d codebook, nearest-code lookup, straight-through gradients, EWMA utilisation."""
+
+    def __init__(self, n_codes: int, dim: int, alpha: float = 0.99) -> None:
+        super().__init__()
+        self.codebook = nn.Parameter(torch.randn(n_codes, dim) * (1.0 / dim**0.5))
+        self.alpha = alpha
+        self.register_buffer("usage", torch.full((n_codes,), 1.0 / n_codes))
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """z [N, d] -> (straight-through quantised z [N, d], code index [N], VQ loss per row [N]).
+
+        The loss is mean_d (sg(z) - c)^2 (moves the code) + mean_d (z - sg(c))^2 (commitment, moves the encoder).
+        """
+        idx = torch.cdist(z.detach(), self.codebook.detach()).argmin(dim=-1)
+        c = self.codebook[idx]
+        loss = ((z.detach() - c) ** 2).mean(-1) + ((z - c.detach()) ** 2).mean(-1)
+        return z + (c - z).detach(), idx, loss
+
+    @torch.no_grad()
+    def track(self, idx: torch.Tensor) -> None:
+        """Update the EWMA code frequencies with a batch of code indices."""
+        if idx.numel() == 0:
+            return
+        freq = torch.bincount(idx.flatten(), minlength=self.usage.numel()).to(self.usage.dtype) / idx.numel()
+        self.usage.mul_(self.alpha).add_((1 - self.alpha) * freq)
+
+    def utilisation(self) -> dict[str, float]:
+        """Active codes (EWMA frequency above 1/K), their fraction, and the usage perplexity."""
+        k = self.usage.numel()
+        p = self.usage / self.usage.sum()
+        active = int((self.usage > 1.0 / k).sum())
+        perplexity = float(torch.exp(-(p * p.clamp_min(1e-12).log()).sum()))
+        return {"active_codes": active, "active_fraction": active / k, "perplexity": perplexity}
+
+
+class IntentLatent(nn.Module):
+    """Prior (+ posterior for training) and the VQ or continuous latent -> one intent token."""
+
+    def __init__(self, cfg: CompactVAConfig) -> None:
+        super().__init__()
+        self.kind = cfg.intent
+        self.prior = Prior(cfg)
+        self.posterior = Posterior(cfg)
+        self.vq = VectorQuantizer(cfg.codebook_size, cfg.d_latent, cfg.util_alpha) if self.kind == "vq" else None
+        self.to_token = nn.Linear(cfg.d_latent, cfg.d_model)  # the "re-projection" of z_skill
+        # Auxiliary decoder of the future tokens from the posterior latent (lambda_post_rec, docs/model.md).
+        self.rec_head = mlp(cfg.d_latent, 2 * cfg.d_model,
+                            cfg.horizon * (cfg.n_accel_bins + cfg.n_curv_bins))
+
+    def prior_token(self, memory: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The policy's intent from the prior: token [N, d] plus mu, logvar, code, vq_loss."""
+        mu, logvar = self.prior(memory)
+        out = {"mu_p": mu, "logvar_p": logvar}
+        if self.vq is not None:
+            z, idx, vq_loss = self.vq(mu)
+            out.update(code_p=idx, vq_loss_p=vq_loss)
+        else:
+            z = mu
+        out["z_p"] = z
+        out["token"] = self.to_token(z)
+        return out
+
+    def posterior_terms(self, memory: torch.Tensor, traj: torch.Tensor, sample: bool) -> dict[str, torch.Tensor]:
+        """Training-only terms: posterior mu/logvar, quantised z_q, its code and VQ loss."""
+        mu, logvar = self.posterior(memory, traj)
+        z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if sample else mu
+        out = {"mu_q": mu, "logvar_q": logvar}
+        if self.vq is not None:
+            z, idx, vq_loss = self.vq(z)
+            out.update(code_q=idx, vq_loss_q=vq_loss)
+        out["z_q"] = z
+        return out
