@@ -89,7 +89,9 @@ def _spd_solve(lhs: torch.Tensor, rhs: torch.Tensor, ridge: float) -> torch.Tens
     raise ValueError(f"least-squares system stayed singular up to ridge {r:g}; check the input poses")
 
 
-def smooth_heading(poses: torch.Tensor, dt: float = DEFAULT_DT, cfg: SolverConfig | None = None) -> torch.Tensor:
+def smooth_heading(
+    poses: torch.Tensor, dt: float = DEFAULT_DT, cfg: SolverConfig | None = None
+) -> torch.Tensor:
     """Smoothed, unwrapped heading [B, H+1] from poses [B, H+1, 3] by regularised least squares.
 
     Where the ego moves, the chord direction of each step defines the mid-step heading (robust to the slip
@@ -214,7 +216,11 @@ def poses_to_controls(
     s_ref = s.abs().mean(dim=1).clamp_min(0.1 * dt)[:, None, None]
     # The ridge makes curvature fade to 0 over steps much shorter than `curv_min_step` (standstill jitter).
     eye = torch.eye(h, dtype=torch.float64, device=p.device)
-    lhs = k_mat.transpose(1, 2) @ k_mat + cfg.curv_smooth * s_ref**2 * (d2h.T @ d2h) + cfg.curv_min_step**2 * eye
+    lhs = (
+        k_mat.transpose(1, 2) @ k_mat
+        + cfg.curv_smooth * s_ref**2 * (d2h.T @ d2h)
+        + cfg.curv_min_step**2 * eye
+    )
     rhs = torch.einsum("bti,bt->bi", k_mat, theta[:, 1:] - theta[:, :1])
     curv = _spd_solve(lhs, rhs, cfg.ridge)
     controls = torch.stack([accel, curv], dim=-1)
@@ -329,7 +335,9 @@ class TrajectoryTokenizer:
     def quantize(self, controls: torch.Tensor) -> torch.Tensor:
         """Controls [B, H, 2] -> interleaved tokens [B, 2H] int64 (nearest bin, clamped to the range)."""
         if not isinstance(controls, torch.Tensor) or controls.ndim != 3 or controls.shape[-1] != 2:
-            raise ValueError(f"controls must have shape [B, H, 2], got {getattr(controls, 'shape', controls)}")
+            raise ValueError(
+                f"controls must have shape [B, H, 2], got {getattr(controls, 'shape', controls)}"
+            )
         if not torch.isfinite(controls).all():
             raise ValueError("controls contain NaN or infinite values")
         c = controls.double()
@@ -348,7 +356,12 @@ class TrajectoryTokenizer:
             raise ValueError(f"tokens must be integers, got dtype {tokens.dtype}")
         t = tokens.reshape(tokens.shape[0], -1, 2)
         na, nk = self.vocab_sizes
-        if (t[..., 0] < 0).any() or (t[..., 0] >= na).any() or (t[..., 1] < 0).any() or (t[..., 1] >= nk).any():
+        if (
+            (t[..., 0] < 0).any()
+            or (t[..., 0] >= na).any()
+            or (t[..., 1] < 0).any()
+            or (t[..., 1] >= nk).any()
+        ):
             raise ValueError(f"token out of range: acceleration tokens need [0, {na}), curvature [0, {nk})")
         abins = torch.tensor(self.accel_bins, dtype=torch.float64, device=tokens.device)
         a = abins[t[..., 0]]

@@ -1,0 +1,475 @@
+"""`compact-agent collect`: roll a policy out on a Gymnasium env and write a Minari dataset, crash-safely.
+
+Layout under `--out DIR` (a Minari datasets root: `MINARI_DATASETS_PATH=DIR minari.load_dataset(ID)` works):
+
+    DIR/<dataset-id>/data/...            the Minari dataset (appears only when complete, by one rename)
+    DIR/<dataset-id>/collection.json     how it was collected (env, policy, seeds, info keys, versions)
+    DIR/.staging-<name>/episode_*.npz    finished episodes of an unfinished run (tmp + rename each)
+    DIR/.staging-<name>/run.json         the run's configuration, checked by `--resume`
+
+Episode i is played with seed `seed + i`, so a resumed run replays exactly the missing episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import io
+import json
+import multiprocessing as mp
+import os
+import re
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+# Pose keys the trajectory tokenizer needs at every step (docs/contracts.md).
+POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
+STAGING_PREFIX = ".staging-"
+BUILD_PREFIX = ".build-"
+COLLECTION_FILE = "collection.json"
+FORMAT_VERSION = 1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the `collect` options to `parser`."""
+    parser.add_argument("--env", required=True, help="gymnasium id, e.g. memdrive/OccludedCrossing-v0")
+    parser.add_argument(
+        "--policy",
+        default="expert",
+        help="policy name (expert, rule-history, ...; resolved like `eval`) or module:factory(env)",
+    )
+    parser.add_argument("--episodes", type=int, required=True, help="number of episodes")
+    parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--out", required=True, help="datasets root directory (like MINARI_DATASETS_PATH)")
+    parser.add_argument(
+        "--dataset-id", default=None, help="Minari dataset id (default <scenario>-<policy>-v0)"
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue an interrupted run from its staging dir"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `compact-agent collect`."""
+    t0 = time.perf_counter()
+    path = collect(
+        args.env,
+        args.policy,
+        args.episodes,
+        args.seed,
+        args.out,
+        workers=args.workers,
+        resume=args.resume,
+        dataset_id=args.dataset_id,
+        progress=not args.no_progress,
+    )
+    dt = time.perf_counter() - t0
+    print(
+        f"wrote {args.episodes} episodes to {path} in {dt:.1f} s ({60 * args.episodes / dt:.1f} episodes/min)"
+    )
+    return 0
+
+
+def scenario_name(env_id: str) -> str:
+    """Short lower-case scenario name of a gymnasium id: memdrive/OccludedCrossing-v0 -> occludedcrossing."""
+    name = env_id.split(":")[-1].split("/")[-1]
+    name = re.sub(r"-v\d+$", "", name)
+    return re.sub(r"[^a-z0-9]+", "", name.lower()) or "env"
+
+
+def default_dataset_id(env_id: str, policy: str) -> str:
+    """Default Minari id `<scenario>-<policy>-v0`."""
+    pol = re.sub(r"[^a-z0-9]+", "", policy.split(":")[-1].lower()) or "policy"
+    return f"{scenario_name(env_id)}-{pol}-v0"
+
+
+def _check_dataset_id(dataset_id: str) -> None:
+    if not re.fullmatch(r"([A-Za-z0-9_]+/)?[A-Za-z0-9_.\-]+-v\d+", dataset_id):
+        raise ValueError(
+            f"--dataset-id must look like '[namespace/]name-vN' (letters, digits, _ . -), got {dataset_id!r}"
+        )
+
+
+def make_policy(name: str, env: gym.Env) -> Any:
+    """Policy object with `reset()` and `act(obs)`, by name.
+
+    `module:factory` calls `factory(env)`; other names go to `compact_agent.evaluate.resolve_policy` when that
+    module exists, else to `memdrive.make_policy`.
+    """
+    if ":" in name and not name.startswith(("checkpoint:", "sb3:")):
+        module, _, attr = name.partition(":")
+        factory = getattr(importlib.import_module(module), attr, None)
+        if not callable(factory):
+            raise ValueError(f"policy {name!r}: {module} has no callable {attr!r}")
+        policy = factory(env)
+    elif importlib.util.find_spec("compact_agent.evaluate") is not None:
+        from compact_agent.evaluate import resolve_policy  # another engineer's module; optional at this time
+
+        policy = resolve_policy(name, env)
+    else:
+        import memdrive
+
+        policy = memdrive.make_policy(name, env)
+    if not (hasattr(policy, "act") and hasattr(policy, "reset")):
+        raise ValueError(f"policy {name!r} must have reset() and act(obs), got {type(policy).__name__}")
+    return policy
+
+
+# ---------------------------------------------------------------------------------------------- episodes
+
+
+def _flatten_obs(obs: Any, prefix: str = "obs") -> dict[str, np.ndarray]:
+    if isinstance(obs, dict):
+        out: dict[str, np.ndarray] = {}
+        for k, v in obs.items():
+            out.update(_flatten_obs(v, f"{prefix}.{k}"))
+        return out
+    return {prefix: np.asarray(obs)}
+
+
+def _scalar_info_keys(info: dict) -> list[str]:
+    return sorted(
+        k for k, v in info.items() if np.ndim(v) == 0 and isinstance(np.asarray(v).item(), (bool, int, float))
+    )
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return repr(value)
+
+
+def _scenario_params(env: gym.Env, reset_info: dict) -> dict:
+    """Scenario parameters of the current episode: the env's `scenario_params` if it has them, else reset info."""
+    params = getattr(env.unwrapped, "scenario_params", None)
+    if callable(params):
+        params = params()
+    if isinstance(params, dict):
+        return _jsonable(params)
+    # No dedicated attribute: the non-numeric / non-step part of the reset info describes the scenario.
+    return {k: _jsonable(v) for k, v in reset_info.items() if np.ndim(v) != 0 or isinstance(v, str)}
+
+
+def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) -> dict[str, np.ndarray]:
+    """Play one episode; return flat arrays: obs.* [T+1], action [T], reward/terminated/truncated [T], info.* [T+1]."""
+    obs, info = env.reset(seed=seed)
+    policy.reset()
+    missing = [k for k in POSE_INFO_KEYS if k not in info]
+    if missing:
+        raise ValueError(f"env info lacks the pose keys {missing}; the dataset needs {list(POSE_INFO_KEYS)}")
+    keys = _scalar_info_keys(info)
+    observations = [_flatten_obs(obs)]
+    infos = [{k: info[k] for k in keys}]
+    actions, rewards, terms, truncs = [], [], [], []
+    params = _scenario_params(env, info)
+    strings = {k: v for k, v in info.items() if isinstance(v, str)}
+    for _ in range(max_steps):
+        action = policy.act(obs)
+        obs, reward, terminated, truncated, info = env.step(action)
+        missing = [k for k in keys if k not in info]
+        if missing:
+            raise ValueError(f"info keys {missing} present at reset are missing at step {len(actions) + 1}")
+        actions.append(np.asarray(action))
+        rewards.append(float(reward))
+        terms.append(bool(terminated))
+        truncs.append(bool(truncated))
+        observations.append(_flatten_obs(obs))
+        infos.append({k: info[k] for k in keys})
+        if terminated or truncated:
+            break
+    else:
+        raise ValueError(f"episode with seed {seed} did not end within {max_steps} steps")
+    out: dict[str, np.ndarray] = {}
+    for k in observations[0]:
+        out[k] = np.stack([o[k] for o in observations])
+    out["action"] = np.stack(actions)
+    out["reward"] = np.asarray(rewards, dtype=np.float64)
+    out["terminated"] = np.asarray(terms, dtype=bool)
+    out["truncated"] = np.asarray(truncs, dtype=bool)
+    for k in keys:
+        out[f"info.{k}"] = np.asarray([i[k] for i in infos])
+    meta = {"seed": int(seed), "scenario_params": params, "strings": strings}
+    out["meta"] = np.asarray(json.dumps(meta))
+    return out
+
+
+def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(buf.getvalue())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _episode_path(staging: Path, index: int) -> Path:
+    return staging / f"episode_{index:07d}.npz"
+
+
+# Per-process state of a worker: the env and the policy are built once, not per episode.
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(env_id: str, policy_name: str, staging: str) -> None:
+    env = gym.make(env_id)
+    _WORKER.update(env=env, policy=make_policy(policy_name, env), staging=Path(staging))
+
+
+def _worker_episode(task: tuple[int, int]) -> int:
+    index, seed = task
+    arrays = run_episode(_WORKER["env"], _WORKER["policy"], seed)
+    _save_npz_atomic(_episode_path(_WORKER["staging"], index), arrays)
+    return index
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What defines a collection run; a resumed run must match it."""
+
+    env_id: str
+    policy: str
+    episodes: int
+    seed: int
+    dataset_id: str
+
+    def to_dict(self) -> dict:
+        """JSON-able form."""
+        return dict(self.__dict__, format_version=FORMAT_VERSION)
+
+
+def load_staged_episode(path: Path) -> dict[str, np.ndarray]:
+    """Read one staged episode .npz; ValueError if it is unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(
+            f"staged episode {path} is unreadable ({exc}); delete it and rerun with --resume"
+        ) from exc
+
+
+def _to_buffer(index: int, ep: dict[str, np.ndarray]) -> Any:
+    from minari.data_collector import EpisodeBuffer
+
+    obs: dict[str, Any] = {}
+    for k, v in ep.items():
+        if k.startswith("obs."):
+            node = obs
+            parts = k.split(".")[1:]
+            for p in parts[:-1]:
+                node = node.setdefault(p, {})
+            node[parts[-1]] = v
+    observations = obs if obs else ep["obs"]  # non-Dict observation spaces are stored under "obs"
+    meta = json.loads(str(ep["meta"]))
+    infos = {k[len("info.") :]: v for k, v in ep.items() if k.startswith("info.")}
+    options = {"scenario_params": meta["scenario_params"], "strings": meta["strings"]}
+    return EpisodeBuffer(
+        id=index,
+        seed=meta["seed"],
+        options=_h5_safe(options),
+        observations=observations,
+        actions=ep["action"],
+        rewards=ep["reward"],
+        terminations=ep["terminated"],
+        truncations=ep["truncated"],
+        infos=infos,
+    )
+
+
+def _h5_safe(d: dict) -> dict:
+    """HDF5 attributes cannot hold None or nested lists of mixed types: keep those as JSON strings."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[k] = _h5_safe(v) if v else "{}"
+        elif isinstance(v, (bool, int, float, str)):
+            out[k] = v
+        else:
+            out[k] = json.dumps(v)
+    return out
+
+
+def _build_dataset(cfg: RunConfig, staging: Path, out: Path, info_keys: list[str]) -> Path:
+    import minari
+
+    build_root = out / f"{BUILD_PREFIX}{os.getpid()}"
+    shutil.rmtree(build_root, ignore_errors=True)
+    build_root.mkdir(parents=True)
+    buffers = [_to_buffer(i, load_staged_episode(_episode_path(staging, i))) for i in range(cfg.episodes)]
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(build_root)
+    try:
+        env = gym.make(cfg.env_id)
+        with warnings.catch_warnings():
+            # Minari nags about author e-mail, code permalink and eval env, which a local collection has not.
+            warnings.filterwarnings(
+                "ignore", message=r"`(code_permalink|author|author_email|eval_env)` is set to None"
+            )
+            minari.create_dataset_from_buffers(
+                dataset_id=cfg.dataset_id,
+                author="compact-agent",
+                buffer=buffers,
+                env=env,
+                algorithm_name=f"compact-agent collect --policy {cfg.policy}",
+                description=f"{cfg.episodes} episodes of {cfg.policy} on {cfg.env_id}, seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}",
+                data_format="hdf5",
+                jpeg_encoding=False,
+            )
+        env.close()
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+    built = build_root / cfg.dataset_id
+    collection = cfg.to_dict() | {
+        "info_keys": info_keys,
+        "python": sys.version.split()[0],
+        "versions": _versions(),
+    }
+    (built / COLLECTION_FILE).write_text(json.dumps(collection, indent=2))
+    final = out / cfg.dataset_id
+    final.parent.mkdir(parents=True, exist_ok=True)
+    namespace_meta = built.parent / "namespace_metadata.json"
+    if (
+        "/" in cfg.dataset_id
+        and namespace_meta.exists()
+        and not (final.parent / namespace_meta.name).exists()
+    ):
+        shutil.copy2(namespace_meta, final.parent / namespace_meta.name)
+    os.replace(built, final)  # the dataset becomes visible here, complete
+    shutil.rmtree(build_root, ignore_errors=True)
+    return final
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("gymnasium", "minari", "numpy", "highway-env", "compact-agent"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+def collect(
+    env_id: str,
+    policy: str,
+    episodes: int,
+    seed: int,
+    out: str | os.PathLike,
+    workers: int = 1,
+    resume: bool = False,
+    dataset_id: str | None = None,
+    progress: bool = True,
+) -> Path:
+    """Collect `episodes` episodes of `policy` on `env_id` into a Minari dataset under `out`; return its path."""
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    dataset_id = dataset_id or default_dataset_id(env_id, policy)
+    _check_dataset_id(dataset_id)
+    out = Path(out)
+    final = out / dataset_id
+    if final.exists():
+        raise ValueError(f"dataset {final} already exists; choose another --dataset-id or --out")
+    cfg = RunConfig(env_id, policy, episodes, seed, dataset_id)
+    staging = out / f"{STAGING_PREFIX}{dataset_id.replace('/', '__')}"
+    run_file = staging / "run.json"
+    if staging.exists():
+        if not resume:
+            raise ValueError(f"{staging} holds an interrupted run; pass --resume to continue it or delete it")
+        saved = json.loads(run_file.read_text()) if run_file.exists() else None
+        if saved != cfg.to_dict():
+            raise ValueError(f"--resume: {run_file} records {saved}, this run is {cfg.to_dict()}")
+    else:
+        staging.mkdir(parents=True)
+        run_file.write_text(json.dumps(cfg.to_dict(), indent=2))
+    for stale in out.glob(f"{BUILD_PREFIX}*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    for tmp in staging.glob(".*.tmp"):
+        tmp.unlink()
+    done = {i for i in range(episodes) if _episode_path(staging, i).exists()}
+    todo = [(i, seed + i) for i in range(episodes) if i not in done]
+    _run_tasks(cfg, staging, todo, workers, progress, initial=len(done))
+    first = load_staged_episode(_episode_path(staging, 0))
+    info_keys = sorted(k[len("info.") :] for k in first if k.startswith("info."))
+    path = _build_dataset(cfg, staging, out, info_keys)
+    shutil.rmtree(staging)
+    return path
+
+
+def _run_tasks(
+    cfg: RunConfig, staging: Path, todo: list[tuple[int, int]], workers: int, progress: bool, initial: int
+) -> None:
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=cfg.episodes, initial=initial, disable=not progress, desc=f"collect {cfg.dataset_id}", unit="ep"
+    )
+    try:
+        if not todo:
+            return
+        if workers == 1:
+            _worker_init(cfg.env_id, cfg.policy, str(staging))
+            results: Iterable[int] = map(_worker_episode, todo)
+            for _ in results:
+                bar.update(1)
+            _WORKER["env"].close()
+            _WORKER.clear()
+            return
+        # spawn: the parent may hold torch threads that fork would copy in a broken state.
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(
+            workers, initializer=_worker_init, initargs=(cfg.env_id, cfg.policy, str(staging))
+        ) as pool:
+            for _ in pool.imap_unordered(_worker_episode, todo):
+                bar.update(1)
+    finally:
+        bar.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m compact_agent.collect ...`: the same command without the other subcommands' imports."""
+    parser = argparse.ArgumentParser(prog="compact-agent collect", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"compact-agent collect: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

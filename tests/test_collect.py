@@ -1,0 +1,248 @@
+"""`compact-agent collect`: Minari round trip, atomicity, resume after SIGKILL, bad input.
+
+Uses a small fake env with the memdrive spaces and info keys (docs/contracts.md), registered on import of
+this module so that spawned workers and subprocesses can `gym.make("test_collect:FakeDrive-v0")`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from compact_agent.collect import collect, default_dataset_id, scenario_name
+
+ACCEL_BINS = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
+FAKE_ID = "test_collect:FakeDrive-v0"
+INFO_KEYS = (
+    "time", "ego_speed", "line_offset", "stop_required", "right_of_way", "crashed", "violation", "arrived",
+    "background_crash", "seed", "ego_x", "ego_y", "ego_heading",
+)  # fmt: skip
+
+
+class FakeDrive(gym.Env):
+    """Unicycle ego approaching a stop line then turning; memdrive's spaces and info keys."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, max_steps: int = 60, step_delay: float = 0.0) -> None:
+        self.observation_space = gym.spaces.Dict(
+            {
+                "ego": gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
+                "objects": gym.spaces.Box(-np.inf, np.inf, (8, 7), np.float32),
+                "grid": gym.spaces.Box(0.0, 1.0, (2, 32, 32), np.float32),
+            }
+        )
+        self.action_space = gym.spaces.Discrete(7)
+        self.dt = 0.25
+        self.max_steps = max_steps
+        self.step_delay = step_delay
+        self.scenario_params = {}
+
+    def _obs(self) -> dict:
+        ego = np.array(
+            [self.v, self.a, math.sin(self.h), math.cos(self.h), self.x - self.line, min(self.t / 40.0, 1.0)],
+            dtype=np.float32,
+        )
+        objects = np.zeros((8, 7), np.float32)
+        objects[0] = [1.0, 20.0 - self.t * 0.5, 3.0, 1.0, 0.0, 4.5, 1.8]
+        grid = np.zeros((2, 32, 32), np.float32)
+        grid[1] = 1.0
+        grid[0, (self.t % 32), 16] = 1.0
+        return {"ego": ego, "objects": objects, "grid": grid}
+
+    def _info(self) -> dict:
+        return {
+            "time": self.t * self.dt, "ego_speed": self.v, "line_offset": self.x - self.line,
+            "stop_required": True, "right_of_way": self.t > 12, "crashed": False, "violation": False,
+            "arrived": self.x > self.line + 20.0, "background_crash": False, "seed": self.seed_value,
+            "ego_x": self.x, "ego_y": self.y, "ego_heading": self.h, "scenario": "fake",
+        }  # fmt: skip
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.seed_value = int(seed) if seed is not None else -1
+        self.line = float(self.np_random.uniform(15.0, 30.0))
+        self.curv = float(self.np_random.uniform(-0.05, 0.05))
+        self.scenario_params = {"line": self.line, "curvature": self.curv, "n_cross": 2}
+        self.x, self.y, self.h = 0.0, 0.0, float(self.np_random.uniform(-math.pi, math.pi))
+        self.v = float(self.np_random.uniform(3.0, 8.0))
+        self.a, self.t = 0.0, 0
+        return self._obs(), self._info()
+
+    def step(self, action):
+        if self.step_delay:
+            time.sleep(self.step_delay)
+        self.a = ACCEL_BINS[int(action)]
+        v1 = max(self.v + self.a * self.dt, 0.0)
+        s = 0.5 * self.dt * (self.v + v1)
+        k = self.curv if self.x > self.line else 0.0
+        h1 = self.h + k * s
+        mid = 0.5 * (self.h + h1)
+        self.x += s * math.cos(mid)
+        self.y += s * math.sin(mid)
+        self.h, self.v, self.t = h1, v1, self.t + 1
+        info = self._info()
+        return self._obs(), 1.0 if info["arrived"] else -0.01, info["arrived"], self.t >= self.max_steps, info
+
+
+class FakeExpert:
+    """Stop at the line, go when right of way holds."""
+
+    def __init__(self, env: gym.Env) -> None:
+        self.env = env.unwrapped
+
+    def reset(self) -> None:
+        """Nothing to reset."""
+
+    def act(self, obs: dict) -> int:
+        """Brake before the line until right of way, then accelerate."""
+        e = self.env
+        if e.t <= 12 and e.x < e.line:
+            return 1 if e.line - e.x < 2.0 * e.v else 3
+        return 6 if e.v < 8.0 else 3
+
+
+def fake_expert(env: gym.Env) -> FakeExpert:
+    """Policy factory for `--policy test_collect:fake_expert`."""
+    return FakeExpert(env)
+
+
+if "FakeDrive-v0" not in gym.registry:
+    gym.register("FakeDrive-v0", entry_point="test_collect:FakeDrive")
+    gym.register("FakeDriveSlow-v0", entry_point="test_collect:FakeDrive", kwargs={"step_delay": 0.02})
+
+POLICY = "test_collect:fake_expert"
+
+
+@pytest.fixture(autouse=True)
+def _minari_tmp(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari_home"))
+
+
+def test_names() -> None:
+    assert scenario_name("memdrive/OccludedCrossing-v0") == "occludedcrossing"
+    assert default_dataset_id("memdrive/AllWayStop-v0", "expert") == "allwaystop-expert-v0"
+
+
+def test_dataset_round_trip_through_minari(tmp_path) -> None:
+    import minari
+
+    out = tmp_path / "data"
+    path = collect(FAKE_ID, POLICY, 3, 10, out, dataset_id="fake-expert-v0", progress=False)
+    assert path == out / "fake-expert-v0" and (path / "collection.json").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # staging and build dirs are gone
+    os.environ["MINARI_DATASETS_PATH"] = str(out)
+    ds = minari.load_dataset("fake-expert-v0")
+    assert ds.total_episodes == 3
+    env = gym.make(FAKE_ID)
+    policy = fake_expert(env)
+    for i, ep in enumerate(ds.iterate_episodes()):
+        # Replay the same seed and compare every field.
+        obs, info = env.reset(seed=10 + i)
+        policy.reset()
+        obs_list, acts, rews, terms, truncs, infos = [obs], [], [], [], [], [info]
+        done = False
+        while not done:
+            a = policy.act(obs)
+            obs, r, te, tr, info = env.step(a)
+            obs_list.append(obs), acts.append(a), rews.append(r), terms.append(te), truncs.append(tr)
+            infos.append(info)
+            done = te or tr
+        for key in ("ego", "objects", "grid"):
+            np.testing.assert_array_equal(ep.observations[key], np.stack([o[key] for o in obs_list]))
+            assert ep.observations[key].dtype == np.float32
+        np.testing.assert_array_equal(ep.actions, acts)
+        np.testing.assert_array_equal(ep.rewards, rews)
+        np.testing.assert_array_equal(ep.terminations, terms)
+        np.testing.assert_array_equal(ep.truncations, truncs)
+        for key in INFO_KEYS:
+            np.testing.assert_array_equal(ep.infos[key], [inf[key] for inf in infos], err_msg=key)
+        assert "scenario" not in ep.infos  # strings go to the episode metadata
+    metas = list(ds.storage.get_episode_metadata(range(3)))
+    assert [m["seed"] for m in metas] == [10, 11, 12]
+    env.reset(seed=11)
+    assert metas[1]["options"]["scenario_params"]["line"] == pytest.approx(env.unwrapped.line)
+    assert metas[1]["options"]["strings"]["scenario"] == "fake"
+    coll = json.loads((path / "collection.json").read_text())
+    assert coll["env_id"] == FAKE_ID and coll["episodes"] == 3 and "ego_heading" in coll["info_keys"]
+
+
+def test_two_workers_match_one(tmp_path) -> None:
+    import minari
+
+    a = collect(FAKE_ID, POLICY, 4, 0, tmp_path / "a", workers=1, dataset_id="w-v0", progress=False)
+    b = collect(FAKE_ID, POLICY, 4, 0, tmp_path / "b", workers=2, dataset_id="w-v0", progress=False)
+    da, db = minari.MinariDataset(a / "data"), minari.MinariDataset(b / "data")
+    for ea, eb in zip(da.iterate_episodes(), db.iterate_episodes(), strict=True):
+        np.testing.assert_array_equal(ea.observations["grid"], eb.observations["grid"])
+        np.testing.assert_array_equal(ea.infos["ego_x"], eb.infos["ego_x"])
+
+
+def test_bad_input(tmp_path) -> None:
+    with pytest.raises(ValueError, match="episodes"):
+        collect(FAKE_ID, POLICY, 0, 0, tmp_path)
+    with pytest.raises(ValueError, match="workers"):
+        collect(FAKE_ID, POLICY, 1, 0, tmp_path, workers=0)
+    with pytest.raises(ValueError, match="dataset-id"):
+        collect(FAKE_ID, POLICY, 1, 0, tmp_path, dataset_id="no version")
+    collect(FAKE_ID, POLICY, 1, 0, tmp_path, dataset_id="x-v0", progress=False)
+    with pytest.raises(ValueError, match="already exists"):
+        collect(FAKE_ID, POLICY, 1, 0, tmp_path, dataset_id="x-v0", progress=False)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "compact_agent.collect", "--env", "test_collect:FakeDriveSlow-v0",
+            "--policy", POLICY, "--no-progress", *args]  # fmt: skip
+
+
+def _env() -> dict:
+    return dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])
+    )
+
+
+def test_sigkill_then_resume_gives_complete_dataset(tmp_path) -> None:
+    import minari
+
+    out = tmp_path / "out"
+    args = ["--episodes", "8", "--seed", "3", "--out", str(out), "--dataset-id", "k-v0"]
+    proc = subprocess.Popen(_cli(*args), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    staging = out / ".staging-k-v0"
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(staging.glob("episode_*.npz"))) < 2:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_staged = len(list(staging.glob("episode_*.npz")))
+    assert 2 <= n_staged < 8, "the run must be killed mid-way"
+    assert not (out / "k-v0").exists()  # nothing that loads as a dataset
+    # Without --resume it refuses to clobber the interrupted run.
+    r = subprocess.run(_cli(*args), env=_env(), capture_output=True, text=True)
+    assert r.returncode == 2 and "--resume" in r.stderr
+    r = subprocess.run(_cli(*args, "--resume"), env=_env(), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    ds = minari.MinariDataset(out / "k-v0" / "data")
+    ref = collect(
+        FAKE_ID,
+        POLICY,
+        8,
+        3,  # same dynamics without the delay
+        tmp_path / "ref",
+        dataset_id="k-v0",
+        progress=False,
+    )
+    ref_ds = minari.MinariDataset(ref / "data")
+    assert ds.total_episodes == ref_ds.total_episodes == 8
+    assert ds.total_steps == ref_ds.total_steps
+    for e1, e2 in zip(ds.iterate_episodes(), ref_ds.iterate_episodes(), strict=True):
+        np.testing.assert_array_equal(e1.observations["ego"], e2.observations["ego"])
