@@ -1,0 +1,432 @@
+"""Closed-loop evaluation of any policy on any memdrive env: `compact-agent eval`.
+
+Episode i runs with seed `seed + i`, so two evaluations with the same `--seed` see the same scenarios and
+can be compared pair by pair. The results JSON follows DESIGN.md section 4; `--trace` writes every step's
+info dict as a JSON line so that anyone can recompute the metrics with `memdrive.metrics`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import pickle
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from memdrive.metrics import (
+    ALL_METRICS,
+    DEFAULT_CONFIG,
+    MEAN_METRICS,
+    METRICS,
+    MetricsConfig,
+    aggregate,
+    episode_record,
+    paired_difference,
+)
+
+
+class Policy(Protocol):
+    """What evaluation needs of a policy: reset at episode start, then one action per observation."""
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: Any) -> Any: ...
+
+
+# A policy name (`expert`, `checkpoint:PATH`, `sb3:PATH`, ...) or a picklable factory env -> Policy.
+PolicySpec = str | Callable[[gym.Env], Policy]
+
+EXPERT = "expert"
+
+
+def resolve_policy(name: PolicySpec, env: gym.Env) -> Policy:
+    """Build a reset()/act(obs) policy for `env` from its name, `checkpoint:PATH`, `sb3:PATH` or a factory."""
+    if callable(name):
+        return name(env)
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"policy {name!r}: expected a policy name, 'checkpoint:PATH' or 'sb3:PATH'")
+    for prefix in ("checkpoint:", "sb3:"):
+        if name.startswith(prefix):
+            path = Path(name[len(prefix) :])
+            if not str(path) or str(path) == ".":
+                raise ValueError(f"policy {name!r}: expected a path after {prefix!r}")
+            if not path.exists():
+                raise FileNotFoundError(f"policy {name!r}: {path} does not exist")
+            if prefix == "checkpoint:":
+                # Imported here so that evaluating rule policies never pays for importing torch.
+                from compact_agent.policy import load_stepper
+
+                return load_stepper(path, env)
+            from compact_agent.sb3 import load_sb3_policy
+
+            return load_sb3_policy(path, env)
+    import memdrive
+
+    make_policy = getattr(memdrive, "make_policy", None)
+    if make_policy is None:
+        raise ValueError(
+            f"policy {name!r}: memdrive.make_policy is not available; expected 'checkpoint:PATH' or 'sb3:PATH'"
+        )
+    return make_policy(name, env)
+
+
+def _policy_label(spec: PolicySpec) -> str:
+    if isinstance(spec, str):
+        return spec
+    return f"{getattr(spec, '__module__', '?')}:{getattr(spec, '__qualname__', repr(spec))}"
+
+
+def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, render_mode: str | None = None) -> gym.Env:
+    """`gym.make` with the memdrive ids registered; an unknown id raises ValueError listing the known ones."""
+    import memdrive  # noqa: F401  (registers the memdrive ids)
+
+    kwargs = dict(env_kwargs or {})
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as exc:
+        known = sorted(k for k in gym.registry if k.startswith("memdrive/"))
+        raise ValueError(f"unknown env id {env_id!r} ({exc}); expected one of {known}") from None
+
+
+def to_env_action(action: Any, space: gym.Space) -> Any:
+    """Convert a policy's output (int, numpy or torch scalar/array) to what `space` accepts."""
+    arr = np.asarray(action)
+    if isinstance(space, gym.spaces.Discrete):
+        if arr.size != 1:
+            raise ValueError(f"action {action!r}: expected one integer for {space}")
+        return int(arr.reshape(-1)[0])
+    if isinstance(space, gym.spaces.Box):
+        return arr.astype(space.dtype).reshape(space.shape)
+    raise ValueError(f"action space {space}: expected Discrete or Box")
+
+
+def jsonable(value: Any, key: str = "info") -> Any:
+    """Plain-JSON copy of an info value (numpy scalars and arrays become Python numbers and lists)."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (int, float)):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v, f"{key}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v, key) for v in value]
+    raise ValueError(f"{key}={value!r}: expected JSON-representable info values, got {type(value).__name__}")
+
+
+def run_episode(env: gym.Env, policy: Policy, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Run one episode from `env.reset(seed=seed)`; return the per-step infos and its outcome."""
+    obs, _ = env.reset(seed=seed)
+    # Seeding the action space makes `action_space.sample()` policies reproducible per episode.
+    env.action_space.seed(seed)
+    policy.reset()
+    infos: list[dict[str, Any]] = []
+    total = 0.0
+    while True:
+        action = to_env_action(policy.act(obs), env.action_space)
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += float(reward)
+        infos.append({k: jsonable(v, k) for k, v in info.items()})
+        if terminated or truncated:
+            return infos, {"return": total, "terminated": bool(terminated), "truncated": bool(truncated)}
+
+
+class _Runner:
+    """One env and the policies evaluated on it (one per worker process)."""
+
+    def __init__(
+        self,
+        env_id: str,
+        env_kwargs: Mapping[str, Any] | None,
+        specs: Mapping[str, PolicySpec],
+        config: MetricsConfig,
+        keep_infos: bool,
+    ) -> None:
+        self.env = make_env(env_id, env_kwargs)
+        self.policies = {role: resolve_policy(spec, self.env) for role, spec in specs.items()}
+        self.config = config
+        self.keep_infos = keep_infos
+
+    def run(self, task: tuple[str, int, int]) -> tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]:
+        role, index, seed = task
+        infos, outcome = run_episode(self.env, self.policies[role], seed)
+        record = {"episode": index, **episode_record(infos, self.config), **outcome}
+        if record["seed"] != seed:
+            raise ValueError(f"env reported info['seed']={record['seed']} after reset(seed={seed})")
+        return role, index, record, infos if (self.keep_infos and role == "policy") else None
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_WORKER: _Runner | None = None
+
+
+def _init_worker(*args: Any) -> None:
+    global _WORKER
+    _WORKER = _Runner(*args)
+
+
+def _run_task(task: tuple[str, int, int]) -> tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]:
+    assert _WORKER is not None, "worker used before _init_worker"
+    return _WORKER.run(task)
+
+
+def _write_atomic(path: Path, write: Callable[[Any], None]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_json(path: str | os.PathLike, data: Any) -> None:
+    """Write `data` as JSON atomically (temporary file in the same folder, then os.replace)."""
+    _write_atomic(Path(path), lambda f: json.dump(data, f, indent=1, allow_nan=False))
+
+
+def evaluate(
+    env_id: str,
+    policy_name: PolicySpec,
+    episodes: int,
+    seed: int,
+    workers: int = 1,
+    trace_path: str | os.PathLike | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    json_path: str | os.PathLike | None = None,
+    expert: PolicySpec | None = EXPERT,
+    config: MetricsConfig = DEFAULT_CONFIG,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a policy for `episodes` episodes (episode i uses seed `seed + i`); return the results dict.
+
+    The expert is also run on the same seeds (unless it is the policy itself, or `expert` is None) so that
+    the stop duration error can be paired by seed.
+    """
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes={episodes!r}: expected an int >= 1")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers={workers!r}: expected an int >= 1")
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed={seed!r}: expected an int >= 0")
+    specs: dict[str, PolicySpec] = {"policy": policy_name}
+    expert_is_policy = expert is not None and policy_name == expert
+    if expert is not None and not expert_is_policy:
+        specs["expert"] = expert
+    keep_infos = trace_path is not None
+    tasks = [(role, i, seed + i) for role in specs for i in range(episodes)]
+    start = time.perf_counter()
+    # Built in this process first, so that a bad env id or policy name fails here with its own message.
+    runner = _Runner(env_id, env_kwargs, specs, config, keep_infos)
+    results: list[tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]] = []
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(tasks), desc=f"eval {_policy_label(policy_name)}", disable=not progress, file=sys.stderr)
+    try:
+        if workers == 1:
+            for task in tasks:
+                results.append(runner.run(task))
+                bar.update(1)
+        else:
+            runner.close()
+            for role, spec in specs.items():
+                try:
+                    pickle.dumps(spec)
+                except (pickle.PicklingError, AttributeError, TypeError) as exc:
+                    raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
+            ctx = mp.get_context("spawn")
+            initargs = (env_id, dict(env_kwargs or {}), specs, config, keep_infos)
+            with ctx.Pool(workers, initializer=_init_worker, initargs=initargs) as pool:
+                for res in pool.imap_unordered(_run_task, tasks):
+                    results.append(res)
+                    bar.update(1)
+    finally:
+        bar.close()
+        runner.close()
+    results.sort(key=lambda r: (r[0] != "policy", r[1]))
+    records = [r[2] for r in results if r[0] == "policy"]
+    expert_records = records if expert_is_policy else [r[2] for r in results if r[0] == "expert"] or None
+    agg = aggregate(records, expert_records, config)
+    out: dict[str, Any] = {
+        "env": env_id,
+        "policy": _policy_label(policy_name),
+        "episodes": episodes,
+        "seed": seed,
+        "env_kwargs": dict(env_kwargs or {}),
+        "expert": None if expert is None else _policy_label(expert),
+        "metrics_config": config.to_dict(),
+        **agg,
+        "records": records,
+        "expert_records": None if expert_is_policy or expert_records is None else expert_records,
+        "elapsed_s": time.perf_counter() - start,
+    }
+    if trace_path is not None:
+
+        def write_trace(f: Any) -> None:
+            for _, index, _, infos in results:
+                for step, info in enumerate(infos or []):
+                    f.write(json.dumps({"episode": index, "step": step, **info}, allow_nan=False) + "\n")
+
+        _write_atomic(Path(trace_path), write_trace)
+    if json_path is not None:
+        write_json(json_path, out)
+    return out
+
+
+def read_trace(path: str | os.PathLike) -> dict[int, list[dict[str, Any]]]:
+    """Read a `--trace` file back into per-episode info lists (for recomputing metrics)."""
+    episodes: dict[int, list[dict[str, Any]]] = {}
+    with open(path) as f:
+        for line_no, line in enumerate(f, 1):
+            row = json.loads(line)
+            if "episode" not in row:
+                raise ValueError(f"{path}:{line_no}: expected an 'episode' key in every trace line")
+            episodes.setdefault(int(row.pop("episode")), []).append(row)
+    return episodes
+
+
+def _fmt(value: float | None, metric: str) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:.2f}" if metric in MEAN_METRICS else f"{100 * value:.1f}%"
+
+
+def format_table(results: Mapping[str, Any], metrics: Sequence[str] = ALL_METRICS) -> str:
+    """A plain-text table of one results dict: metric, value, 95% CI, counts."""
+    lines = [
+        f"{results['env']}  policy={results['policy']}  episodes={results['episodes']}  seed={results['seed']}",
+        f"{'metric':<24}{'value':>9}  {'95% CI':<17}{'counts':>10}",
+    ]
+    for m in metrics:
+        ci = results["ci95"].get(m)
+        ci_s = "-" if ci is None else f"[{_fmt(ci[0], m)}, {_fmt(ci[1], m)}]"
+        num, den = results["counts"][m]
+        lines.append(f"{m:<24}{_fmt(results['metrics'][m], m):>9}  {ci_s:<17}{f'{num}/{den}':>10}")
+    return "\n".join(lines)
+
+
+def compare(results_a: Mapping[str, Any], results_b: Mapping[str, Any]) -> dict[str, Any]:
+    """Paired comparison (a - b, by seed) of two results dicts of the same env, with bootstrap intervals."""
+    if results_a["env"] != results_b["env"]:
+        raise ValueError(f"compare: env {results_a['env']!r} != {results_b['env']!r}; expected the same env")
+    if results_a.get("env_kwargs", {}) != results_b.get("env_kwargs", {}):
+        raise ValueError("compare: the two results were run with different env_kwargs")
+    rows = {}
+    for m in ALL_METRICS:
+        if m == "stop_dur_err_s":
+            # Each side's error against the expert's episode of the same seed, then paired.
+            rows[m] = _paired_dur_err(results_a, results_b)
+        else:
+            rows[m] = paired_difference(results_a["records"], results_b["records"], m)
+    return {"env": results_a["env"], "a": results_a["policy"], "b": results_b["policy"], "rows": rows}
+
+
+def _expert_of(results: Mapping[str, Any]) -> list[dict[str, Any]] | None:
+    if results.get("expert_records"):
+        return results["expert_records"]
+    return results["records"] if results["policy"] == EXPERT else None
+
+
+def _paired_dur_err(results_a: Mapping[str, Any], results_b: Mapping[str, Any]) -> dict[str, Any]:
+    from memdrive.metrics import bootstrap_interval, episode_values
+
+    ea, eb = _expert_of(results_a), _expert_of(results_b)
+    va = episode_values(results_a["records"], "stop_dur_err_s", ea)
+    vb = episode_values(results_b["records"], "stop_dur_err_s", eb)
+    seeds = sorted(set(va) & set(vb))
+    diffs = [va[s] - vb[s] for s in seeds]
+    ci = bootstrap_interval(diffs)
+    return {
+        "metric": "stop_dur_err_s",
+        "n_pairs": len(seeds),
+        "a": float(np.mean([va[s] for s in seeds])) if seeds else None,
+        "b": float(np.mean([vb[s] for s in seeds])) if seeds else None,
+        "diff": float(np.mean(diffs)) if seeds else None,
+        "ci95": None if ci is None else list(ci),
+    }
+
+
+def format_compare(comparison: Mapping[str, Any]) -> str:
+    """A plain-text table of `compare`'s output."""
+    lines = [
+        f"{comparison['env']}  a={comparison['a']}  b={comparison['b']}  (a - b, paired by seed)",
+        f"{'metric':<24}{'a':>9}{'b':>9}{'a - b':>9}  {'95% CI':<19}{'pairs':>6}",
+    ]
+    for m, row in comparison["rows"].items():
+        ci = row["ci95"]
+        ci_s = "-" if ci is None else f"[{_fmt(ci[0], m)}, {_fmt(ci[1], m)}]"
+        lines.append(
+            f"{m:<24}{_fmt(row['a'], m):>9}{_fmt(row['b'], m):>9}{_fmt(row['diff'], m):>9}  {ci_s:<19}{row['n_pairs']:>6}"
+        )
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `compact-agent eval`."""
+    parser.add_argument("--env", required=True, help="env id, e.g. memdrive/AllWayStop-v0")
+    parser.add_argument(
+        "--policy", required=True, help="expert | rule-history | rule-memoryless | random | checkpoint:PATH | sb3:PATH"
+    )
+    parser.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
+    parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i (default 0)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--json", metavar="PATH", help="write the results JSON here")
+    parser.add_argument("--trace", metavar="PATH", help="write every step's info dict as JSON lines here")
+    parser.add_argument(
+        "--expert",
+        default=EXPERT,
+        help="reference policy run on the same seeds for the stop duration error; 'none' to skip (default expert)",
+    )
+    parser.add_argument("--env-kwargs", metavar="JSON", default="{}", help="env options as a JSON object")
+    parser.add_argument("--against", metavar="RESULTS", help="also print a paired comparison with this results JSON")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `compact-agent eval`."""
+    try:
+        env_kwargs = json.loads(args.env_kwargs)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--env-kwargs {args.env_kwargs!r}: expected a JSON object ({exc})") from None
+    if not isinstance(env_kwargs, dict):
+        raise ValueError(f"--env-kwargs {args.env_kwargs!r}: expected a JSON object")
+    against = None
+    if args.against:
+        with open(args.against) as f:  # FileNotFoundError is reported by the CLI
+            against = json.load(f)
+    results = evaluate(
+        args.env,
+        args.policy,
+        episodes=args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+        trace_path=args.trace,
+        env_kwargs=env_kwargs,
+        json_path=args.json,
+        expert=None if args.expert.lower() == "none" else args.expert,
+        progress=not args.no_progress,
+    )
+    print(format_table(results))
+    print(f"({results['elapsed_s']:.1f} s; the {len(METRICS)} DESIGN metrics, then extras)")
+    if against is not None:
+        print()
+        print(format_compare(compare(results, against)))
+    return 0
