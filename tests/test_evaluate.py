@@ -300,3 +300,24 @@ def test_render_gif(tmp_path: Path) -> None:
     assert not list((tmp_path / "sub").glob(".*"))
     with pytest.raises(ValueError, match=".gif"):
         rd.write_gif(tmp_path / "ep.png", frames, fps)
+
+
+def test_env_kwargs_reach_the_env_and_time_limit_is_timeout() -> None:
+    res = ev.evaluate(
+        FAKE_ID, fake_expert, episodes=3, seed=0, env_kwargs={"max_steps": 5}, expert=None, progress=False
+    )
+    assert res["env_kwargs"] == {"max_steps": 5}
+    assert res["metrics"]["timeout_rate"] == 1.0 and res["metrics"]["success_rate"] == 0.0
+    assert all(r["truncated"] and r["steps"] == 5 for r in res["records"])
+
+
+def test_cli_render_writes_gif(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    parser = argparse.ArgumentParser()
+    rd.add_arguments(parser)
+    args = parser.parse_args(["--env", FAKE_ID, "--policy", "x", "--seed", "4", "--out", str(tmp_path / "a.gif")])
+    args.policy = fake_roller
+    assert rd.run(args) == 0
+    assert (tmp_path / "a.gif").stat().st_size > 0 and "wrote" in capsys.readouterr().out
+    args.out = str(tmp_path / "a.mp4")
+    with pytest.raises(ValueError, match=".gif"):
+        rd.run(args)
