@@ -32,6 +32,7 @@ from memdrive.metrics import (
     episode_record,
     paired_difference,
 )
+from tqdm import tqdm
 
 
 class Policy(Protocol):
@@ -173,16 +174,18 @@ class _Runner:
         self.env.close()
 
 
+# One runner per worker process, built by its first task. Built lazily rather than in a Pool initializer:
+# an initializer that raises makes the Pool respawn workers forever instead of reporting the error.
 _WORKER: _Runner | None = None
 
 
-def _init_worker(*args: Any) -> None:
+def _run_task(
+    job: tuple[tuple[Any, ...], tuple[str, int, int]],
+) -> tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]:
     global _WORKER
-    _WORKER = _Runner(*args)
-
-
-def _run_task(task: tuple[str, int, int]) -> tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]:
-    assert _WORKER is not None, "worker used before _init_worker"
+    init_args, task = job
+    if _WORKER is None:
+        _WORKER = _Runner(*init_args)
     return _WORKER.run(task)
 
 
@@ -237,8 +240,6 @@ def evaluate(
     # Built in this process first, so that a bad env id or policy name fails here with its own message.
     runner = _Runner(env_id, env_kwargs, specs, config, keep_infos)
     results: list[tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]] = []
-    from tqdm import tqdm
-
     bar = tqdm(total=len(tasks), desc=f"eval {_policy_label(policy_name)}", disable=not progress, file=sys.stderr)
     try:
         if workers == 1:
@@ -246,16 +247,15 @@ def evaluate(
                 results.append(runner.run(task))
                 bar.update(1)
         else:
-            runner.close()
             for role, spec in specs.items():
                 try:
                     pickle.dumps(spec)
                 except (pickle.PicklingError, AttributeError, TypeError) as exc:
                     raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
             ctx = mp.get_context("spawn")
-            initargs = (env_id, dict(env_kwargs or {}), specs, config, keep_infos)
-            with ctx.Pool(workers, initializer=_init_worker, initargs=initargs) as pool:
-                for res in pool.imap_unordered(_run_task, tasks):
+            init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos)
+            with ctx.Pool(workers) as pool:
+                for res in pool.imap_unordered(_run_task, [(init_args, task) for task in tasks]):
                     results.append(res)
                     bar.update(1)
     finally:
