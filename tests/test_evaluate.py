@@ -321,3 +321,16 @@ def test_cli_render_writes_gif(tmp_path: Path, capsys: pytest.CaptureFixture[str
     args.out = str(tmp_path / "a.mp4")
     with pytest.raises(ValueError, match=".gif"):
         rd.run(args)
+
+
+def fails_in_workers(env: gym.Env) -> FakeRoller:
+    import multiprocessing
+
+    if multiprocessing.current_process().name != "MainProcess":
+        raise RuntimeError("policy construction failed in a worker")
+    return FakeRoller(env)
+
+
+def test_worker_errors_propagate_instead_of_hanging() -> None:
+    with pytest.raises(RuntimeError, match="failed in a worker"):
+        ev.evaluate(FAKE_ID, fails_in_workers, episodes=2, seed=0, workers=2, expert=None, progress=False)
