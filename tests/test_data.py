@@ -1,0 +1,147 @@
+"""Loading Minari datasets into torchrl: equality with the raw episodes, windows, slices, token cache."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from compact_agent.collect import collect
+from compact_agent.data import SequenceData, compute_tokens, future_pose_windows
+from compact_agent.trajectory import TrajectoryTokenizer, ade_fde
+
+FAKE_ID = "test_collect:FakeDrive-v0"
+POLICY = "test_collect:fake_expert"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("datasets")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    path = collect(FAKE_ID, POLICY, 4, 100, root, dataset_id="fake-data-v0", progress=False)
+    yield path
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old
+
+
+@pytest.fixture(scope="module")
+def episodes(dataset):
+    import minari
+
+    return list(minari.load_dataset("fake-data-v0").iterate_episodes())
+
+
+def test_rows_equal_raw_episodes(dataset, episodes) -> None:
+    data = SequenceData(dataset, history=5)
+    assert len(data) == sum(len(e.rewards) for e in episodes)
+    rows = data.buffer.storage[:]
+    offset = 0
+    for i, ep in enumerate(episodes):
+        t = len(ep.rewards)
+        sl = slice(offset, offset + t)
+        for k in ("ego", "objects", "grid"):
+            np.testing.assert_array_equal(rows[k][sl].numpy(), ep.observations[k][:t])
+        np.testing.assert_array_equal(rows["action"][sl].numpy(), ep.actions)
+        np.testing.assert_array_equal(rows["reward"][sl].numpy(), np.asarray(ep.rewards, np.float32))
+        np.testing.assert_array_equal(rows["terminated"][sl].numpy(), ep.terminations)
+        np.testing.assert_array_equal(rows["info", "ego_x"][sl].numpy(), ep.infos["ego_x"][:t])
+        assert (
+            (rows["episode"][sl] == i).all() and rows["is_init"][offset] and not rows["is_init"][sl][1:].any()
+        )
+        offset += t
+
+
+def test_windows_match_raw_episodes_with_masks(dataset, episodes) -> None:
+    hist = 6
+    data = SequenceData(dataset, history=hist)
+    starts = np.cumsum([0] + [len(e.rewards) for e in episodes])
+    # Rows at an episode start, inside, at the end, and the very first row of the dataset.
+    picks = [(1, 0), (1, 3), (2, len(episodes[2].rewards) - 1), (0, 0), (3, 10)]
+    index = torch.tensor([starts[e] + t for e, t in picks])
+    w = data.windows(index)
+    assert w["grid"].shape == (len(picks), hist, 2, 32, 32) and w["history_mask"].shape == (len(picks), hist)
+    for b, (e, t) in enumerate(picks):
+        ep = episodes[e]
+        assert w["action"][b] == ep.actions[t] and w["step"][b] == t and w["episode"][b] == e
+        for j in range(hist):
+            src = t - (hist - 1) + j
+            valid = src >= 0
+            assert bool(w["history_mask"][b, j]) == valid
+            for k in ("ego", "objects", "grid"):
+                expected = ep.observations[k][src] if valid else np.zeros_like(ep.observations[k][0])
+                np.testing.assert_array_equal(w[k][b, j].numpy(), expected)
+        # Future: poses t..t+H from the infos, mask where the episode still runs.
+        h = data.tokenizer.horizon
+        n_valid = min(h, len(ep.rewards) - t)
+        assert w["future_mask"][b].tolist() == [True] * n_valid + [False] * (h - n_valid)
+        np.testing.assert_allclose(
+            w["future_pose"][b, : n_valid + 1, 0].numpy(), ep.infos["ego_x"][t : t + n_valid + 1], rtol=1e-5
+        )
+        assert w["future_tokens"][b].shape == (2 * h,)
+
+
+def test_first_accel_token_is_the_action_and_round_trip(dataset) -> None:
+    data = SequenceData(dataset, history=2)
+    rows = data.buffer.storage[:]
+    full = rows["future_mask"].all(dim=1)
+    moving = rows["pose"][:, 3] > 0.5  # the fake env clips speed at 0: braking at standstill is not seen
+    agree = (rows["future_tokens"][:, 0] == rows["action"])[full & moving].float().mean()
+    assert agree > 0.9
+    tok = data.tokenizer
+    poses = rows["future_pose"][full].double()
+    decoded = tok.decode(rows["future_tokens"][full], poses[:, 0], rows["pose"][full, 3].double())
+    ade, fde = ade_fde(decoded.double(), poses)
+    assert ade < 0.5 and fde < 1.0
+
+
+def test_token_cache_reused_and_invalidated(dataset) -> None:
+    first = compute_tokens(dataset)
+    mtime = (dataset / "tokens.npz").stat().st_mtime_ns
+    again = compute_tokens(dataset)
+    assert (dataset / "tokens.npz").stat().st_mtime_ns == mtime
+    np.testing.assert_array_equal(first.future_tokens, again.future_tokens)
+    assert again.tokenizer.to_dict() == first.tokenizer.to_dict()
+    other = compute_tokens(dataset, TrajectoryTokenizer(n_curv_bins=8, curv_range=(-0.07, 0.07)))
+    assert (dataset / "tokens.npz").stat().st_mtime_ns != mtime
+    assert other.future_tokens[:, 1::2].max() < 8
+
+
+def test_slices_stay_in_episode(dataset) -> None:
+    data = SequenceData(dataset, history=1, tokens=False)
+    g = torch.Generator().manual_seed(0)
+    s = data.sample_slices(16, 12, generator=g)
+    assert s.shape == (16, 12)
+    for b in range(16):
+        m = s["mask"][b]
+        ep = s["episode"][b]
+        assert (ep[m] == ep[0]).all() and m[0]
+        steps = s["step"][b][m]
+        assert (steps.diff() == 1).all()
+        assert s["is_init"][b, 0] and not s["is_init"][b, 1:].any()
+    rb = data.slice_buffer(slice_len=8, batch_size=32)
+    flat = rb.sample()
+    assert flat["episode"].shape[0] <= 32 and "ego" in flat.keys()
+
+
+def test_future_pose_windows_padding() -> None:
+    poses = np.array([[0, 0, 0, 1], [1, 0, 0, 1], [2, 0, 0, 1]], dtype=np.float64)
+    w, m = future_pose_windows(poses, 3)
+    assert w.shape == (2, 4, 3) and m.tolist() == [[True, True, False], [True, False, False]]
+    np.testing.assert_allclose(w[1, :, 0], [1, 2, 3, 4])  # constant-velocity extrapolation
+
+
+def test_bad_input(dataset, tmp_path) -> None:
+    with pytest.raises(ValueError, match="history"):
+        SequenceData(dataset, history=0)
+    with pytest.raises(ValueError, match="not a Minari dataset"):
+        SequenceData(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        SequenceData(tmp_path / "nope")
+    data = SequenceData(dataset, history=2, tokens=False)
+    with pytest.raises(ValueError, match="index"):
+        data.windows(torch.tensor([len(data)]))
