@@ -43,29 +43,36 @@ def test_round_trip_restores_weights_optimizer_rng(tmp_path: Path) -> None:
     gen.random(3)
     state = RunState(bc_step=7)
     path = save_checkpoint(tmp_path, "bc-0000007", actor, {"counters": state.to_dict(), "phase": "bc"},
-                           modules={"critic": critic}, optimizers={"main": opt}, np_rng=gen,
-                           save_actor=_save_plain)
+                           optimizers={"main": opt}, np_rng=gen, save_actor=_save_plain)
     expect = (torch.rand(3), np.random.rand(2), random.random(), gen.random(2))
-    assert {p.name for p in path.iterdir()} == {"model.safetensors", "config.json", "critic.safetensors",
-                                               "optimizer.pt", "metadata.json"}
+    # exactly the files compact_agent.policy.load accepts
+    assert {p.name for p in path.iterdir()} == {"model.safetensors", "config.json", "optimizer.safetensors",
+                                               "metadata.json"}
     actor2, critic2, opt2 = _setup()
     with torch.no_grad():
         for p in list(actor2.parameters()) + list(critic2.parameters()):
             p.add_(1.0)
     gen2 = np.random.default_rng(99)
     load_actor_weights(actor2, path)
-    meta = load_training_state(path, modules={"critic": critic2}, optimizers={"main": opt2}, np_rng=gen2)
-    for a, b in zip(list(actor.parameters()) + list(critic.parameters()),
-                    list(actor2.parameters()) + list(critic2.parameters()), strict=True):
+    meta = load_training_state(path, optimizers={"main": opt2}, np_rng=gen2)
+    for a, b in zip(actor.parameters(), actor2.parameters(), strict=True):
         assert torch.equal(a, b)
-    assert torch.equal(opt.state_dict()["state"][0]["exp_avg"], opt2.state_dict()["state"][0]["exp_avg"])
+    s1, s2 = opt.state_dict(), opt2.state_dict()
+    assert s1["param_groups"] == s2["param_groups"]
+    for pid in s1["state"]:
+        for key, value in s1["state"][pid].items():
+            assert torch.equal(value, s2["state"][pid][key])
+    # the restored optimizer takes the same next step as the original
+    for o, a in ((opt, actor), (opt2, actor2)):
+        o.zero_grad()
+        a(torch.ones(1, 3)).sum().backward()
+        o.step()
+    assert torch.equal(actor.weight, actor2.weight)
     got = (torch.rand(3), np.random.rand(2), random.random(), gen2.random(2))
     assert torch.equal(expect[0], got[0]) and np.array_equal(expect[1], got[1])
     assert expect[2] == got[2] and np.array_equal(expect[3], got[3])
     assert RunState.from_dict(meta["counters"])["bc_step"] == 7
     assert "git_commit" in meta and "rng" in meta
-    # optimizer.pt holds plain tensors and containers only: the weights-only loader accepts it.
-    torch.load(path / "optimizer.pt", weights_only=True)
 
 
 def test_latest_pointer_and_pruning(tmp_path: Path) -> None:
@@ -95,8 +102,6 @@ def test_bad_tag_and_missing_files(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="metadata.json"):
         read_metadata(tmp_path)
     path = save_checkpoint(tmp_path, "a", actor, {}, save_actor=_save_plain)
-    with pytest.raises(FileNotFoundError, match="critic"):
-        load_training_state(path, modules={"critic": actor})
     with pytest.raises(ValueError, match="optimizer"):
         load_training_state(path, optimizers={"main": torch.optim.SGD(actor.parameters(), lr=0.1)})
 

@@ -3,10 +3,11 @@
 Layout of `<out>/checkpoints/<phase>-<counter>/`:
 
 - `config.json` + `model.safetensors`: the actor, as `compact_agent.save` writes it (what
-  `compact-agent eval --policy checkpoint:DIR` and `compact_agent.load` read);
-- `<name>.safetensors`: any other module of the run (the PPO critic, the frozen BC reference);
-- `optimizer.pt`: optimizer state dicts and the torch RNG state, plain tensors and containers only, loaded
-  with `torch.load(weights_only=True)`;
+  `compact-agent eval --policy checkpoint:DIR` and `compact_agent.load` read; the PPO critic shares the
+  actor's network, and the frozen BC reference is the run's `bc` checkpoint, so nothing else holds weights);
+- `optimizer.safetensors`: every optimizer's tensors and the torch RNG state; the non-tensor part of the
+  state dicts (param groups, hyper-parameters) is JSON in the safetensors header. Plain tensors only, so
+  nothing is unpickled (`compact_agent.policy.load` accepts exactly these file names);
 - `metadata.json`: recipe, data, git commit, metrics at save, step counters, numpy and Python RNG states.
 
 `<out>/latest` is a relative symlink to the newest complete checkpoint, replaced atomically.
@@ -27,12 +28,13 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 METADATA = "metadata.json"
-OPTIMIZER = "optimizer.pt"
+OPTIMIZER = "optimizer.safetensors"
 _PERIODIC = re.compile(r"[a-z]+[0-9]*-[0-9]+")
 
 
@@ -83,13 +85,15 @@ def save_checkpoint(
     actor: torch.nn.Module,
     metadata: Mapping[str, Any],
     *,
-    modules: Mapping[str, torch.nn.Module] | None = None,
     optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
     np_rng: np.random.Generator | None = None,
     keep: int = 3,
     save_actor: Callable[[torch.nn.Module, Path], None] = _default_save_actor,
 ) -> Path:
-    """Write `<out>/checkpoints/<tag>` atomically, point `<out>/latest` at it, keep the newest `keep`."""
+    """Write `<out>/checkpoints/<tag>` atomically, point `<out>/latest` at it, keep the newest `keep`.
+
+    Periodic tags (`<phase>-<counter>`) rotate, named ones (`bc`, `final`) are kept.
+    """
     if not tag or "/" in tag or tag.startswith("."):
         raise ValueError(f"checkpoint tag {tag!r}: expected a plain directory name")
     root = Path(out) / CHECKPOINTS
@@ -100,12 +104,10 @@ def save_checkpoint(
         shutil.rmtree(tmp)
     tmp.mkdir()
     save_actor(actor, tmp)
-    for name, module in (modules or {}).items():
-        save_file({k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()},
-                  str(tmp / f"{name}.safetensors"))
     js_rng, tensor_rng = rng_state(np_rng)
-    torch.save({"optimizers": {k: o.state_dict() for k, o in (optimizers or {}).items()}, "rng": tensor_rng},
-               tmp / OPTIMIZER)
+    tensors, layout = _flatten_optimizers(optimizers or {})
+    tensors.update({f"rng.{k}": v for k, v in tensor_rng.items()})
+    save_file(tensors, str(tmp / OPTIMIZER), metadata={"layout": json.dumps(layout)})
     meta = dict(metadata)
     meta.setdefault("git_commit", git_commit())
     meta["saved_at"] = time.time()
@@ -184,32 +186,61 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return json.loads(f.read_text())
 
 
+def _flatten_optimizers(optimizers: Mapping[str, torch.optim.Optimizer]) -> tuple[dict[str, torch.Tensor], dict]:
+    tensors: dict[str, torch.Tensor] = {}
+    layout: dict[str, Any] = {}
+    for name, opt in optimizers.items():
+        sd = opt.state_dict()
+        plain: dict[str, dict[str, Any]] = {}
+        for pid, entries in sd["state"].items():
+            plain[str(pid)] = {}
+            for key, value in entries.items():
+                if isinstance(value, torch.Tensor):
+                    tensors[f"opt.{name}.{pid}.{key}"] = value.detach().cpu().contiguous().clone()
+                    plain[str(pid)][key] = "__tensor__"
+                else:
+                    plain[str(pid)][key] = value
+        layout[name] = {"state": plain, "param_groups": sd["param_groups"]}
+    return tensors, layout
+
+
+def _unflatten_optimizer(name: str, layout: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> dict:
+    state = {}
+    for pid, entries in layout["state"].items():
+        state[int(pid)] = {k: tensors[f"opt.{name}.{pid}.{k}"] if v == "__tensor__" else v
+                           for k, v in entries.items()}
+    # JSON turned tuples (betas) into lists; torch keeps them as tuples.
+    groups = [{k: tuple(v) if isinstance(v, list) and k != "params" else v for k, v in g.items()}
+              for g in layout["param_groups"]]
+    return {"state": state, "param_groups": groups}
+
+
 def load_training_state(
     path: str | Path,
     *,
-    modules: Mapping[str, torch.nn.Module] | None = None,
     optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
     np_rng: np.random.Generator | None = None,
     restore_rng: bool = True,
 ) -> dict[str, Any]:
-    """Load extra modules, optimizer and RNG state from a checkpoint into live objects; return its metadata.
+    """Load optimizer and RNG state from a checkpoint into live objects; return its metadata.
 
-    The actor itself is loaded with `compact_agent.load(path)` (or loaded into an existing actor by the caller).
+    The actor itself is loaded with `compact_agent.load(path)` or `load_actor_weights(actor, path)`.
     """
     path = Path(path)
     meta = read_metadata(path)
-    for name, module in (modules or {}).items():
-        f = path / f"{name}.safetensors"
-        if not f.is_file():
-            raise FileNotFoundError(f"{f} does not exist: checkpoint {path} has no module {name!r}")
-        module.load_state_dict(load_file(str(f)))
-    blob = torch.load(path / OPTIMIZER, weights_only=True)
+    f = path / OPTIMIZER
+    if not f.is_file():
+        raise FileNotFoundError(f"{f} does not exist: {path} is not a training checkpoint")
+    with safe_open(str(f), framework="pt") as fh:
+        layout = json.loads((fh.metadata() or {}).get("layout", "{}"))
+    tensors = load_file(str(f))
     for name, opt in (optimizers or {}).items():
-        if name not in blob["optimizers"]:
-            raise ValueError(f"checkpoint {path} has no optimizer {name!r}; it has {sorted(blob['optimizers'])}")
-        opt.load_state_dict(blob["optimizers"][name])
+        if name not in layout:
+            raise ValueError(f"checkpoint {path} has no optimizer {name!r}; it has {sorted(layout)}")
+        opt.load_state_dict(_unflatten_optimizer(name, layout[name], tensors))
     if restore_rng:
-        set_rng_state(meta["rng"], blob["rng"], np_rng)
+        set_rng_state(meta["rng"], {k[len("rng."):]: v for k, v in tensors.items() if k.startswith("rng.")},
+                      np_rng)
     return meta
 
 

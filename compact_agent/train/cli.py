@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import random
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -92,32 +93,30 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 
 def dataset_path(recipe: Any, out: Path, env_id: str) -> Path:
-    """Where the dataset of `env_id` lives: `dataset.path` (one env) or `<path or out/data>/<short name>`."""
-    short = env_id.split("/")[-1]
-    if recipe.dataset.path is None:
-        return out / "data" / short
-    base = Path(recipe.dataset.path)
-    return base if len(recipe.env) == 1 else base / short
+    """Where the dataset of `env_id` lives: `<dataset.root or out/data>/<scenario>-<policy>-v0`."""
+    from compact_agent.collect import default_dataset_id
+
+    root = Path(recipe.dataset.root) if recipe.dataset.root is not None else out / "data"
+    return root / default_dataset_id(env_id, recipe.dataset.policy)
 
 
 def ensure_datasets(run: Run) -> dict[str, str]:
     """Collect each env's expert dataset unless it already exists (resuming an interrupted collection)."""
-    from compact_agent.collect import collect
+    from compact_agent.collect import STAGING_PREFIX, collect
 
     d = run.recipe.dataset
     paths = {}
-    for i, env_id in enumerate(run.recipe.env):
+    for env_id in run.recipe.env:
         path = dataset_path(run.recipe, run.out, env_id)
-        if not _dataset_complete(path):
-            # Each env gets its own block of seeds so that two scenarios never share a seed stream.
-            collect(env_id, d.policy, d.episodes, d.seed + i * 1_000_000, str(path), workers=d.workers,
-                    resume=path.exists())
+        if not path.exists():
+            staging = path.parent / f"{STAGING_PREFIX}{path.name}"
+            t0 = time.perf_counter()
+            collect(env_id, d.policy, d.episodes, d.seed, path.parent, workers=d.workers,
+                    resume=staging.exists(), dataset_id=path.name, progress=run.progress)
+            run.logger.log("collect", 0, {"env": env_id, "episodes": d.episodes,
+                                          "wall_s": time.perf_counter() - t0})
         paths[env_id] = str(path)
     return paths
-
-
-def _dataset_complete(path: Path) -> bool:
-    return path.is_dir() and any(path.iterdir())
 
 
 def build_actor(recipe: Any) -> Any:

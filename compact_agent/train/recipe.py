@@ -25,7 +25,9 @@ DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
 class DatasetSpec:
     """Where the expert dataset lives, and how to collect it when it is missing."""
 
-    path: str | None = None  # None: `<out>/data/<env short name>`; relative paths are relative to the cwd
+    # A Minari datasets root holding `<scenario>-<policy>-v0` per env (collected there when missing);
+    # None: `<out>/data`. Share one root between runs to train several variants on the same data.
+    root: str | None = None
     policy: str = "expert"
     episodes: int = 50
     seed: int = 0
