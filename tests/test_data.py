@@ -145,3 +145,68 @@ def test_bad_input(dataset, tmp_path) -> None:
     data = SequenceData(dataset, history=2, tokens=False)
     with pytest.raises(ValueError, match="index"):
         data.windows(torch.tensor([len(data)]))
+
+
+def _copy(dataset, tmp_path):
+    import shutil
+
+    dst = tmp_path / "copy"
+    shutil.copytree(dataset, dst)
+    return dst
+
+
+def test_data_check_ok(dataset, capsys) -> None:
+    from compact_agent.data_cli import check_dataset, main
+
+    summary = check_dataset(str(dataset))
+    assert summary["episodes"] == 4 and summary["observation_keys"]["grid"] == [[2, 32, 32], "float32"]
+    assert main(["check", str(dataset)]) == 0
+    assert "OK" in capsys.readouterr().out
+
+
+def test_data_check_truncated_file(dataset, tmp_path, capsys) -> None:
+    from compact_agent.data_cli import main
+
+    ds = _copy(dataset, tmp_path)
+    f = ds / "data" / "main_data.hdf5"
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    assert main(["check", str(ds)]) == 2
+    assert "error" in capsys.readouterr().err
+    from compact_agent.data_cli import check_dataset
+
+    with pytest.raises(ValueError, match="copy"):
+        check_dataset(str(ds))
+
+
+def test_data_check_nan_and_missing_episode(dataset, tmp_path) -> None:
+    import h5py
+
+    from compact_agent.data_cli import check_dataset
+
+    ds = _copy(dataset, tmp_path)
+    with h5py.File(ds / "data" / "main_data.hdf5", "a") as f:
+        f["episode_1/observations/ego"][3, 0] = np.nan
+    with pytest.raises(ValueError, match="episode 1 obs ego: 1 NaN"):
+        check_dataset(str(ds))
+    with h5py.File(ds / "data" / "main_data.hdf5", "a") as f:
+        f["episode_1/observations/ego"][3, 0] = 0.0
+        del f["episode_3"]
+    with pytest.raises(ValueError, match="invalid|cannot open"):
+        check_dataset(str(ds))
+
+
+def test_data_check_cut_episode(dataset, tmp_path) -> None:
+    import h5py
+
+    from compact_agent.data_cli import check_dataset
+
+    ds = _copy(dataset, tmp_path)
+    with h5py.File(ds / "data" / "main_data.hdf5", "a") as f:
+        g = f["episode_2"]
+        for name in ("terminations", "truncations"):
+            v = g[name][()]
+            v[-1] = False
+            del g[name]
+            g[name] = v
+    with pytest.raises(ValueError, match="exactly one terminal"):
+        check_dataset(str(ds))
