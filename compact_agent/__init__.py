@@ -2,4 +2,32 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 __version__ = "0.1.0"
+
+# Public API, imported lazily so `import compact_agent` (and the CLI's --help) does not pay for torch.
+_EXPORTS = {
+    "CompactVAConfig": "compact_agent.config",
+    "VARIANTS": "compact_agent.config",
+    "CompactVA": "compact_agent.backbone",
+    "compute_bc_loss": "compact_agent.backbone",
+    "make_actor": "compact_agent.policy",
+    "make_critic": "compact_agent.policy",
+    "make_env_transforms": "compact_agent.policy",
+    "wrap_env": "compact_agent.policy",
+    "save": "compact_agent.policy",
+    "load": "compact_agent.policy",
+    "load_stepper": "compact_agent.policy",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    """Resolve the public names on first use."""
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'compact_agent' has no attribute {name!r}")
