@@ -107,6 +107,43 @@ def test_departure_before_right_of_way_fails_go() -> None:
     assert not r["go_success"]
 
 
+def _with_row(infos: list[dict], row: list[bool]) -> list[dict]:
+    for info, flag in zip(infos, row, strict=False):
+        info["right_of_way"] = flag
+    return infos
+
+
+def test_briefly_withdrawn_right_of_way_is_not_charged() -> None:
+    # Stopped from sample 8 to 23; right of way for one sample at 8, withdrawn, then again from 22.
+    n_stop = 16
+    infos = make_trace(APPROACH + [0.0] * n_stop + DEPART)
+    row = [False] * 8 + [True] + [False] * 13 + [True] * 100
+    r = episode_record(_with_row(infos, row))
+    assert r["right_of_way_first_s"] == pytest.approx(9 * DT)
+    assert r["right_of_way_time_s"] == pytest.approx(23 * DT)
+    assert r["departure_delay_s"] == pytest.approx(1 * DT)
+    assert r["go_success"]
+
+
+def test_long_right_of_way_missed_fails_go() -> None:
+    # Right of way for 2.5 s (> t_tol) right after the stop, not taken; withdrawn; the ego goes on a later one.
+    infos = make_trace(APPROACH + [0.0] * 24 + DEPART)
+    row = [False] * 8 + [True] * 10 + [False] * 12 + [True] * 100
+    r = episode_record(_with_row(infos, row))
+    assert r["right_of_way_time_s"] == pytest.approx(9 * DT)
+    assert r["departure_delay_s"] == pytest.approx(23 * DT)
+    assert not r["go_success"]
+
+
+def test_short_right_of_way_taken_counts() -> None:
+    # The ego departs inside a short window: that window is the reference.
+    infos = make_trace(APPROACH + [0.0] * 4 + DEPART)
+    row = [False] * 9 + [True] * 4 + [False] * 100
+    r = episode_record(_with_row(infos, row))
+    assert r["right_of_way_time_s"] == pytest.approx(10 * DT)
+    assert r["go_success"]
+
+
 def test_stop_outside_zone() -> None:
     r = episode_record(stop_trace(stop_at=-6.0))
     assert not r["stopped_in_zone"]

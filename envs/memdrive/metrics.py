@@ -159,20 +159,28 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
     stop_duration = float(dt[stop_mask].sum())
 
     # Departure: the last sample before crossing at which the ego was still stopped; after it the ego does
-    # not stop again before crossing. Right of way must first hold at or after the first in-zone stop.
+    # not stop again before crossing.
+    right_of_way_first = None
     right_of_way_time = None
     departure_time = None
     departure_delay = None
     if stopped_in_zone:
         k_stop = int(np.argmax(stop_mask))
-        rows = np.nonzero(row[k_stop:])[0]
-        if rows.size:
-            right_of_way_time = float(t[k_stop + rows[0]])
-        if crossed:
-            stopped_before = np.nonzero(before & (v < config.v_stop))[0]
-            departure_time = float(t[stopped_before[-1]])
-            if right_of_way_time is not None:
-                departure_delay = departure_time - right_of_way_time
+        k_dep = int(np.nonzero(before & (v < config.v_stop))[0][-1]) if crossed else None
+        if k_dep is not None:
+            departure_time = float(t[k_dep])
+        for s, e in _runs(row, k_stop):
+            if right_of_way_first is None:
+                right_of_way_first = float(t[s])
+            # A right of way withdrawn within t_tol, that the ego did not take, is not charged: a policy within
+            # the tolerance may miss it (e.g. a tied vehicle stopping a moment later takes the turn).
+            withdrawn_early = e + 1 < n and t[e + 1] - t[s] < config.t_tol
+            if withdrawn_early and (k_dep is None or e < k_dep):
+                continue
+            right_of_way_time = float(t[s])
+            break
+        if departure_time is not None and right_of_way_time is not None:
+            departure_delay = departure_time - right_of_way_time
 
     any_crash = bool(crashed.any())
     any_violation = bool(violation.any())
@@ -203,6 +211,7 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
         "stop_time_s": stop_time,
         "stop_position_m": stop_position,
         "stop_duration_s": stop_duration,
+        "right_of_way_first_s": _opt(right_of_way_first),
         "right_of_way_time_s": _opt(right_of_way_time),
         "departure_time_s": _opt(departure_time),
         "departure_delay_s": _opt(departure_delay),
@@ -214,6 +223,22 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
         "success": bool(any_arrived and not any_crash and not any_violation),
         "timeout": bool(not any_arrived and not any_crash),
     }
+
+
+def _runs(flags: np.ndarray, start: int) -> list[tuple[int, int]]:
+    """(first, last) indices of the runs of True in flags[start:], as indices into flags."""
+    out = []
+    k, n = start, len(flags)
+    while k < n:
+        if flags[k]:
+            e = k
+            while e + 1 < n and flags[e + 1]:
+                e += 1
+            out.append((k, e))
+            k = e + 1
+        else:
+            k += 1
+    return out
 
 
 def _by_seed(records: Sequence[Mapping[str, Any]], what: str) -> dict[int, Mapping[str, Any]]:
