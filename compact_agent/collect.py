@@ -232,8 +232,18 @@ def _episode_path(staging: Path, index: int) -> Path:
 _WORKER: dict[str, Any] = {}
 
 
+def make_env(env_id: str) -> gym.Env:
+    """`gym.make(env_id)`, importing `memdrive` first for its ids (gymnasium 1.x has no registration plugins)."""
+    if env_id.startswith("memdrive/"):
+        import memdrive  # noqa: F401  (registers the memdrive ids)
+    try:
+        return gym.make(env_id)
+    except gym.error.Error as exc:  # unknown id / namespace / version: a usage error, one line
+        raise ValueError(f"env {env_id!r}: {exc}") from exc
+
+
 def _worker_init(env_id: str, policy_name: str, staging: str) -> None:
-    env = gym.make(env_id)
+    env = make_env(env_id)
     _WORKER.update(env=env, policy=make_policy(policy_name, env), staging=Path(staging))
 
 
@@ -324,7 +334,7 @@ def _build_dataset(cfg: RunConfig, staging: Path, out: Path, info_keys: list[str
     old = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(build_root)
     try:
-        env = gym.make(cfg.env_id)
+        env = make_env(cfg.env_id)
         with warnings.catch_warnings():
             # Minari nags about author e-mail, code permalink and eval env, which a local collection has not.
             warnings.filterwarnings(
@@ -404,6 +414,10 @@ def collect(
     if final.exists():
         raise ValueError(f"dataset {final} already exists; choose another --dataset-id or --out")
     cfg = RunConfig(env_id, policy, episodes, seed, dataset_id)
+    # Fail on a bad env id or policy name before anything is written.
+    probe = make_env(env_id)
+    make_policy(policy, probe)
+    probe.close()
     staging = out / f"{STAGING_PREFIX}{dataset_id.replace('/', '__')}"
     run_file = staging / "run.json"
     if staging.exists():

@@ -246,3 +246,11 @@ def test_sigkill_then_resume_gives_complete_dataset(tmp_path) -> None:
     assert ds.total_steps == ref_ds.total_steps
     for e1, e2 in zip(ds.iterate_episodes(), ref_ds.iterate_episodes(), strict=True):
         np.testing.assert_array_equal(e1.observations["ego"], e2.observations["ego"])
+
+
+def test_bad_env_or_policy_writes_nothing(tmp_path) -> None:
+    with pytest.raises(ValueError, match="NoSuchEnv"):
+        collect("NoSuchEnv-v0", POLICY, 1, 0, tmp_path / "a")
+    with pytest.raises(ValueError, match="callable"):
+        collect(FAKE_ID, "test_collect:nothing_here", 1, 0, tmp_path / "b")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
