@@ -1,0 +1,459 @@
+"""Shared base of the memdrive scenarios: config validation, fast stepping, events, observation, reward."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from memdrive import perception as P
+from memdrive.vehicles import (
+    B_MAX,
+    BOX,
+    LANE_WIDTH,
+    V_MAX,
+    RoadMap,
+    Route,
+    Vehicle,
+    idm_accel,
+    stop_accel,
+)
+
+ACCEL_BINS: tuple[float, ...] = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
+INFO_KEYS = ("time", "ego_speed", "line_offset", "stop_required", "right_of_way", "crashed", "violation",
+             "arrived", "background_crash", "seed", "ego_x", "ego_y", "ego_heading", "scenario")
+
+V_STOP = 0.5  # registration speed of a full stop (DESIGN sec 5)
+STOP_ZONE = (-3.0, 0.5)  # front bumper relative to the line (DESIGN sec 5)
+ROAD_HALF = LANE_WIDTH  # roads occupy |x| <= 4 and |y| <= 4
+
+# Reward terms (documented in docs/scenarios.md).
+R_ARRIVE = 1.0
+R_COLLISION = -1.0
+R_VIOLATION = -0.5
+R_ROLL_THROUGH = -0.3
+R_TIME = -0.01
+
+# Common config: key -> (type, low, high, default). Scenario classes add their own keys.
+COMMON_SPEC: dict[str, tuple[type, float, float, Any]] = {
+    "simulation_frequency": (int, 1, 120, 12),
+    "policy_frequency": (int, 1, 60, 4),
+    "time_limit": (float, 1.0, 600.0, 40.0),
+    "sensor_range": (float, 10.0, 300.0, 100.0),
+    "render_size": (int, 64, 2048, 256),
+}
+ACTION_TYPES = ("discrete", "continuous")
+
+
+def _check_number(key: str, value: Any, typ: type, lo: float, hi: float) -> Any:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"config {key}={value!r}: expected a {typ.__name__} in [{lo}, {hi}]")
+    if typ is int and float(value) != int(value):
+        raise ValueError(f"config {key}={value!r}: expected an integer in [{lo}, {hi}]")
+    if not (lo <= float(value) <= hi):
+        raise ValueError(f"config {key}={value!r} out of range: expected {typ.__name__} in [{lo}, {hi}]")
+    return typ(value)
+
+
+def rect_on_road(rect: tuple[float, float, float, float]) -> bool:
+    """Does an axis-aligned rectangle (x0, y0, x1, y1) overlap either road strip (|x|<=4 or |y|<=4)?"""
+    x0, y0, x1, y1 = rect
+    return (x0 < ROAD_HALF and x1 > -ROAD_HALF) or (y0 < ROAD_HALF and y1 > -ROAD_HALF)
+
+
+class MemDriveEnv(gym.Env):
+    """Base class: a 4-way intersection on highway-env lanes with fast route-following vehicles."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    SCENARIO = "base"
+    SPEC: dict[str, tuple[type, float, float, Any]] = {}
+    stop_required = True
+
+    def __init__(self, render_mode: str | None = None, action_type: str = "discrete", **config: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"config action_type={action_type!r}: expected one of {ACTION_TYPES}")
+        self.render_mode = render_mode
+        self.action_type = action_type
+        self.config = self._validate(dict(config))
+        sim, pol = self.config["simulation_frequency"], self.config["policy_frequency"]
+        if sim % pol != 0:
+            raise ValueError(f"config simulation_frequency={sim} must be a multiple of policy_frequency={pol}")
+        self.frames = sim // pol
+        self.dt = 1.0 / sim
+        self.map = RoadMap.shared()
+        if action_type == "discrete":
+            self.action_space: spaces.Space = spaces.Discrete(len(ACCEL_BINS))
+        else:
+            self.action_space = spaces.Box(-6.0, 3.0, (1,), dtype=np.float32)
+        big = 1000.0
+        r = self.config["sensor_range"] + 20.0
+        self.observation_space = spaces.Dict({
+            "ego": spaces.Box(np.array([0, -10, -1, -1, -big, 0], np.float32),
+                              np.array([V_MAX, 10, 1, 1, big, 1], np.float32), dtype=np.float32),
+            "objects": spaces.Box(np.tile(np.array([0, -r, -r, -1, -1, 0, 0], np.float32), (P.N_OBJ, 1)),
+                                  np.tile(np.array([1, r, r, 1, 1, 30, 6], np.float32), (P.N_OBJ, 1)),
+                                  dtype=np.float32),
+            "grid": spaces.Box(0.0, 1.0, (2, P.GRID, P.GRID), dtype=np.float32),
+        })
+        self.vehicles: list[Vehicle] = []
+        self.occluder_rects = np.zeros((0, 4))
+        self._static_segs = np.zeros((0, 2, 2))
+        self.episode_seed = 0
+        self._episode_ready = False
+
+    # ---------------------------------------------------------------- config
+    def _validate(self, config: dict[str, Any]) -> dict[str, Any]:
+        spec = {**COMMON_SPEC, **self.SPEC}
+        unknown = sorted(set(config) - set(spec) - set(self._extra_keys()))
+        if unknown:
+            raise ValueError(f"unknown config key {unknown[0]!r} for {self.SCENARIO}; allowed keys: "
+                             f"{sorted(set(spec) | set(self._extra_keys()) | {'action_type', 'render_mode'})}")
+        out: dict[str, Any] = {}
+        for key, (typ, lo, hi, default) in spec.items():
+            out[key] = _check_number(key, config[key], typ, lo, hi) if key in config else default
+        for key in self._extra_keys():
+            out[key] = self._validate_extra(key, config.get(key))
+        self._validate_pairs(out)
+        return out
+
+    def _extra_keys(self) -> tuple[str, ...]:
+        return ()
+
+    def _validate_extra(self, key: str, value: Any) -> Any:
+        return value
+
+    def _validate_pairs(self, config: dict[str, Any]) -> None:
+        for key in config:
+            if key.endswith("_min"):
+                base = key[:-4]
+                if base + "_max" in config and config[key] > config[base + "_max"]:
+                    raise ValueError(f"config {key}={config[key]} must be <= {base}_max={config[base + '_max']}")
+
+    # ---------------------------------------------------------------- scenario hooks
+    def _sample(self, rng: np.random.Generator) -> None:
+        """Create self.vehicles (ego first), self.ego_route, self.s_target, occluders."""
+        raise NotImplementedError
+
+    def _npc_walls(self, i: int) -> list[float]:
+        """Scenario stop targets (front-bumper arc lengths) for NPC i this frame."""
+        return []
+
+    def _post_physics(self) -> None:
+        """Scenario bookkeeping after each physics frame (stop registration, timers)."""
+
+    def _compute_right_of_way(self) -> bool:
+        raise NotImplementedError
+
+    def _entry_violation(self) -> bool:
+        """Called when the ego's front crosses its line: did it enter out of turn / fail to yield?"""
+        raise NotImplementedError
+
+    # ---------------------------------------------------------------- gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode; the scenario is drawn from `seed` (or from the env's generator)."""
+        super().reset(seed=seed)
+        if seed is not None:
+            self.episode_seed = int(seed)
+        else:
+            self.episode_seed = int(self.np_random.integers(0, 2**31 - 1))
+        rng = np.random.default_rng(self.episode_seed)
+        self.t = 0.0
+        self.steps = 0
+        self.crashed = False
+        self.violation = False
+        self.arrived = False
+        self.background_crash = False
+        self.roll_through = False
+        self.ego_t_stop: float | None = None
+        self.ego_entered = False
+        self.vehicles = []
+        self.occluder_rects = np.zeros((0, 4))
+        self._sample(rng)
+        self._static_segs = P.diagonals(P.axis_rect_corners(self.occluder_rects)) if len(
+            self.occluder_rects) else np.zeros((0, 2, 2))
+        self._update_poses()
+        self.right_of_way = self._compute_right_of_way()
+        self._episode_ready = True
+        self._last_visible = np.zeros(len(self.vehicles), dtype=bool)
+        return self._observe(), self._info()
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Apply one longitudinal decision for `frames` physics frames."""
+        if not self._episode_ready:
+            raise RuntimeError("call reset() before step()")
+        acc = self._action_accel(action)
+        reward = R_TIME
+        was_violation, was_roll = self.violation, self.roll_through
+        for _ in range(self.frames):
+            self._physics(acc)
+            if self.crashed or self.arrived:
+                break
+        self.steps += 1
+        self.right_of_way = self._compute_right_of_way()
+        if self.violation and not was_violation:
+            reward += R_VIOLATION
+        if self.roll_through and not was_roll:
+            reward += R_ROLL_THROUGH
+        if self.crashed:
+            reward += R_COLLISION
+        if self.arrived:
+            reward += R_ARRIVE
+        terminated = self.crashed or self.arrived
+        truncated = (not terminated) and self.t >= self.config["time_limit"] - 1e-9
+        if terminated or truncated:
+            self._episode_ready = False
+        return self._observe(), float(reward), bool(terminated), bool(truncated), self._info()
+
+    def _action_accel(self, action: Any) -> float:
+        if self.action_type == "discrete":
+            a = int(np.asarray(action).reshape(-1)[0]) if np.ndim(action) else int(action)
+            if not 0 <= a < len(ACCEL_BINS):
+                raise ValueError(f"action {action!r}: expected an integer in [0, {len(ACCEL_BINS) - 1}]")
+            return ACCEL_BINS[a]
+        a = float(np.asarray(action, dtype=float).reshape(-1)[0])
+        if not np.isfinite(a):
+            raise ValueError(f"action {action!r}: expected a finite acceleration in [-6, 3]")
+        return float(np.clip(a, -6.0, 3.0))
+
+    # ---------------------------------------------------------------- dynamics
+    @property
+    def ego(self) -> Vehicle:
+        """The ego vehicle (always index 0)."""
+        return self.vehicles[0]
+
+    def ego_line_offset(self) -> float:
+        """Front bumper minus the stop/hold line along the ego route (negative before it)."""
+        return self.ego.front - self.s_target
+
+    def _route(self, v: Vehicle) -> Route:
+        return self.map.routes[v.route]
+
+    def _update_poses(self) -> None:
+        n = len(self.vehicles)
+        self.xy = np.zeros((n, 2))
+        self.heading = np.zeros(n)
+        for k, v in enumerate(self.vehicles):
+            r = self.map.routes[v.route]
+            i = int(min(max(v.s / 0.25, 0), len(r.points) - 1))
+            self.xy[k] = r.points[i]
+            self.heading[k] = r.headings[i]
+        self.length = np.array([v.length for v in self.vehicles])
+        self.width = np.array([v.width for v in self.vehicles])
+        self.active = np.array([v.active for v in self.vehicles])
+
+    def leader_gap(self, i: int) -> tuple[float, float]:
+        """Gap (m) and speed of the nearest vehicle ahead of i on a shared lane (entry or exit), or inf."""
+        vi = self.vehicles[i]
+        ri = self.map.routes[vi.route]
+        best, vl = float("inf"), 0.0
+        for j, vj in enumerate(self.vehicles):
+            if j == i or not vj.active:
+                continue
+            rj = self.map.routes[vj.route]
+            gap = float("inf")
+            if (rj.approach == ri.approach and ri.turn != "custom" and rj.turn != "custom"
+                    and vi.s <= ri.s_line + 2.0 and vj.s > vi.s and vj.rear <= rj.s_line + 6):
+                gap = vj.rear - vi.front
+            elif rj.exit_dir == ri.exit_dir:
+                ei, ej = vi.s - ri.s_box_exit, vj.s - rj.s_box_exit
+                if ej > ei and ei > -8.0 and ej > -2.0:
+                    gap = ej - vj.length / 2 - (ei + vi.length / 2)
+            if gap < best:
+                best, vl = gap, vj.v
+        return best, vl
+
+    def occupies(self, j: int, s_in: float, s_out: float, margin: float = 1.2) -> bool:
+        """Is vehicle j inside the arc-length interval [s_in, s_out] of its own route (with margin)?"""
+        vj = self.vehicles[j]
+        return vj.active and vj.front > s_in - margin and vj.rear < s_out + margin
+
+    def _occupancy_walls(self, i: int) -> list[float]:
+        # NPCs never drive into a conflict zone another vehicle is in or about to enter at speed.
+        vi = self.vehicles[i]
+        walls = []
+        for j, vj in enumerate(self.vehicles):
+            if j == i or not vj.active:
+                continue
+            c = self._conflict(i, j)
+            if c is None:
+                continue
+            in_i, out_i, in_j, out_j = c
+            if vi.front >= in_i - 0.3:
+                continue
+            if self.occupies(j, in_j, out_j) or (vj.front > in_j - 3.0 and vj.v > 1.0 and vj.rear < out_j):
+                walls.append(in_i - 0.8)
+        return walls
+
+    def _conflict(self, i: int, j: int) -> tuple[float, float, float, float] | None:
+        return self.map.conflict(self.vehicles[i].route, self.vehicles[j].route)
+
+    def _physics(self, ego_acc: float) -> None:
+        dt = self.dt
+        accs = [ego_acc]
+        for i in range(1, len(self.vehicles)):
+            v = self.vehicles[i]
+            if not v.active:
+                accs.append(0.0)
+                continue
+            gap, vl = self.leader_gap(i)
+            a = idm_accel(v.v, v.v_desired, gap, vl)
+            for w in self._npc_walls(i) + self._occupancy_walls(i):
+                a = min(a, stop_accel(v.v, w - v.front))
+            accs.append(max(a, -B_MAX * 1.5))
+        ego_front_before = self.ego.front
+        for v, a in zip(self.vehicles, accs, strict=True):
+            if not v.active:
+                continue
+            nv = min(max(v.v + a * dt, 0.0), V_MAX)
+            v.a = (nv - v.v) / dt
+            v.s += 0.5 * (v.v + nv) * dt
+            v.v = nv
+        for v in self.vehicles[1:]:
+            if v.active and v.rear > self.map.routes[v.route].length - 2.0:
+                v.active = False
+        self.t += dt
+        self._update_poses()
+        self._collisions()
+        # Ego events: stop registration, crossing the line, arrival.
+        off = self.ego.front - self.s_target
+        if (self.stop_required and self.ego_t_stop is None and self.ego.v < V_STOP
+                and STOP_ZONE[0] <= off <= STOP_ZONE[1]):
+            self.ego_t_stop = self.t
+        if not self.ego_entered and ego_front_before < self.s_target <= self.ego.front:
+            self.ego_entered = True
+            if self.stop_required and self.ego_t_stop is None:
+                self.roll_through = True
+            if self._entry_violation():
+                self.violation = True
+        if self.ego.front >= self.s_arrive:
+            self.arrived = True
+        self._post_physics()
+
+    def _collisions(self) -> None:
+        act = np.nonzero(self.active)[0]
+        if len(act) < 2:
+            return
+        xy, h = self.xy[act], self.heading[act]
+        L, W = self.length[act], self.width[act]
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+        reach = (L[:, None] + L[None]) / 2
+        cand = np.argwhere(np.triu(d < reach, 1))
+        if len(cand) == 0:
+            return
+        offs = np.array([-1.0, 0.0, 1.0])
+        dirs = np.stack([np.cos(h), np.sin(h)], 1)
+        circ = xy[:, None] + dirs[:, None] * ((L - W) / 2)[:, None, None] * offs[None, :, None]  # (n, 3, 2)
+        for a, b in cand:
+            dd = np.linalg.norm(circ[a][:, None] - circ[b][None], axis=2)
+            if (dd < (W[a] + W[b]) / 2).any():
+                ia, ib = act[a], act[b]
+                if ia == 0 or ib == 0:
+                    self.crashed = True
+                else:
+                    self.background_crash = True
+
+    # ---------------------------------------------------------------- observation
+    def _occluder_segments(self) -> tuple[np.ndarray, np.ndarray]:
+        segs = [self._static_segs]
+        owner = [np.full(len(self._static_segs), -1)]
+        dyn = [k for k, v in enumerate(self.vehicles) if k > 0 and v.active and v.occludes]
+        if dyn:
+            c = P.rect_corners(self.xy[dyn], self.heading[dyn], self.length[dyn], self.width[dyn])
+            segs.append(P.diagonals(c))
+            owner.append(np.tile(np.array(dyn), 2))
+        return np.concatenate(segs), np.concatenate(owner)
+
+    def sensor_point(self) -> np.ndarray:
+        """The ego's sensor: the centre of its front bumper."""
+        h = self.heading[0]
+        return self.xy[0] + np.array([np.cos(h), np.sin(h)]) * self.ego.length / 2
+
+    def visible_mask(self) -> np.ndarray:
+        """(n,) bool over self.vehicles: which NPCs the ego sees now (the ego itself is False)."""
+        segs, owner = self._occluder_segments()
+        idx = np.nonzero(self.active)[0]
+        idx = idx[idx > 0]
+        vis = np.zeros(len(self.vehicles), dtype=bool)
+        if len(idx):
+            corners = P.rect_corners(self.xy[idx], self.heading[idx], self.length[idx], self.width[idx])
+            vis[idx] = P.vehicle_visibility(self.sensor_point(), corners, self.xy[idx], idx, segs, owner,
+                                            self.config["sensor_range"])
+        return vis
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        vis = self.visible_mask()
+        self._last_visible = vis
+        idx = np.nonzero(vis)[0]
+        ego = self.ego
+        ex, eh = self.xy[0], float(self.heading[0])
+        segs, _ = self._occluder_segments()
+        grid = P.build_grid(ex, eh, self.sensor_point(), self.xy[idx], self.heading[idx], self.length[idx],
+                            self.width[idx], segs, self.config["sensor_range"])
+        objects = P.build_objects(ex, eh, self.xy[idx], self.heading[idx], self.length[idx], self.width[idx])
+        progress = float(np.clip(ego.front / self.s_arrive, 0.0, 1.0))
+        ego_obs = np.array([ego.v, np.clip(ego.a, -10, 10), np.sin(eh), np.cos(eh),
+                            np.clip(self.ego_line_offset(), -999, 999), progress], dtype=np.float32)
+        return {"ego": ego_obs, "objects": objects, "grid": grid}
+
+    def _info(self) -> dict[str, Any]:
+        return {
+            "time": float(round(self.t, 6)),
+            "ego_speed": float(self.ego.v),
+            "line_offset": float(self.ego_line_offset()),
+            "stop_required": bool(self.stop_required),
+            "right_of_way": bool(self.right_of_way),
+            "crashed": bool(self.crashed),
+            "violation": bool(self.violation),
+            "arrived": bool(self.arrived),
+            "background_crash": bool(self.background_crash),
+            "seed": int(self.episode_seed),
+            "ego_x": float(self.xy[0, 0]),
+            "ego_y": float(self.xy[0, 1]),
+            "ego_heading": float(self.heading[0]),
+            "scenario": self.SCENARIO,
+        }
+
+    # ---------------------------------------------------------------- helpers for scenarios
+    def _spawn_ego(self, route: int, dist_to_line: float, speed: float, s_target: float | None = None) -> None:
+        r = self.map.routes[route]
+        self.ego_route = r
+        self.s_target = r.s_line if s_target is None else s_target
+        self.s_arrive = r.s_box_exit + 12.0
+        ego = Vehicle(route=route, s=self.s_target - dist_to_line - 2.25, v=speed, v_desired=speed, kind="ego")
+        self.vehicles.insert(0, ego)
+
+    def time_to_zone(self, j: int, s_in: float) -> float:
+        """Seconds until vehicle j's front reaches s_in at its current speed (0 if already there)."""
+        vj = self.vehicles[j]
+        d = s_in - vj.front
+        if d <= 0:
+            return 0.0
+        return d / max(vj.v, 0.1)
+
+    def in_box(self, j: int) -> bool:
+        """Is any part of vehicle j between its route's box entry and box exit?"""
+        vj = self.vehicles[j]
+        r = self.map.routes[vj.route]
+        return vj.active and vj.front > r.s_line and vj.rear < r.s_box_exit
+
+    # ---------------------------------------------------------------- rendering
+    def render(self) -> np.ndarray | None:
+        """RGB top view (rgb_array): occluders, shaded hidden area, visible vs hidden vehicles."""
+        if self.render_mode is None:
+            return None
+        from memdrive.render import draw
+
+        return draw(self)
+
+    def close(self) -> None:
+        """Nothing to release (rendering is pure numpy)."""
+
+
+def within_box(xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """Boolean mask of points inside the intersection square."""
+    return (np.abs(xy[..., 0]) < BOX + margin) & (np.abs(xy[..., 1]) < BOX + margin)
