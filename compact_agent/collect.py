@@ -243,12 +243,17 @@ def make_env(env_id: str) -> gym.Env:
 
 
 def _worker_init(env_id: str, policy_name: str, staging: str) -> None:
-    env = make_env(env_id)
-    _WORKER.update(env=env, policy=make_policy(policy_name, env), staging=Path(staging))
+    # Only remember the job: a Pool initializer that raises is respawned forever, so the env and the
+    # policy are built on the first task, where an error propagates to the parent.
+    _WORKER.clear()
+    _WORKER.update(env_id=env_id, policy_name=policy_name, staging=Path(staging))
 
 
 def _worker_episode(task: tuple[int, int]) -> int:
     index, seed = task
+    if "env" not in _WORKER:
+        env = make_env(_WORKER["env_id"])
+        _WORKER.update(env=env, policy=make_policy(_WORKER["policy_name"], env))
     arrays = run_episode(_WORKER["env"], _WORKER["policy"], seed)
     _save_npz_atomic(_episode_path(_WORKER["staging"], index), arrays)
     return index
@@ -457,10 +462,13 @@ def _run_tasks(
         if workers == 1:
             _worker_init(cfg.env_id, cfg.policy, str(staging))
             results: Iterable[int] = map(_worker_episode, todo)
-            for _ in results:
-                bar.update(1)
-            _WORKER["env"].close()
-            _WORKER.clear()
+            try:
+                for _ in results:
+                    bar.update(1)
+            finally:
+                if "env" in _WORKER:
+                    _WORKER["env"].close()
+                _WORKER.clear()
             return
         # spawn: the parent may hold torch threads that fork would copy in a broken state.
         ctx = mp.get_context("spawn")
