@@ -55,10 +55,10 @@ class Run:
     resume_from: Path | None = None  # the checkpoint a phase restores its optimizer/RNG from, then cleared
     resume_meta: dict[str, Any] = field(default_factory=dict)
     progress: bool = True
+    cache: dict[str, Any] = field(default_factory=dict)  # what phases share in one process (data, tokenizer)
 
-    def save(self, tag: str, phase: str, modules: Mapping[str, Any] | None = None,
-             optimizers: Mapping[str, Any] | None = None) -> Path:
-        """Checkpoint the actor, extra modules, optimizers, RNG and counters under `checkpoints/<tag>`."""
+    def save(self, tag: str, phase: str, optimizers: Mapping[str, Any] | None = None) -> Path:
+        """Checkpoint the actor, optimizers, RNG and counters under `checkpoints/<tag>`."""
         from compact_agent.train.checkpoint import save_checkpoint
 
         meta = {
@@ -70,17 +70,16 @@ class Run:
             "metrics": dict(self.metrics),
             "counters": self.state.to_dict(),
         }
-        return save_checkpoint(self.out, tag, self.actor, meta, modules=modules, optimizers=optimizers,
-                               np_rng=self.np_rng, keep=self.recipe.keep_checkpoints)
+        return save_checkpoint(self.out, tag, self.actor, meta, optimizers=optimizers, np_rng=self.np_rng,
+                               keep=self.recipe.keep_checkpoints)
 
-    def restore(self, phase: str, modules: Mapping[str, Any] | None = None,
-                optimizers: Mapping[str, Any] | None = None) -> bool:
-        """If resuming inside `phase`, load its modules, optimizers and RNG state; return whether it did."""
+    def restore(self, phase: str, optimizers: Mapping[str, Any] | None = None) -> bool:
+        """If resuming inside `phase`, load its optimizers and RNG state; return whether it did."""
         from compact_agent.train.checkpoint import load_training_state
 
         if self.resume_from is None or self.resume_meta.get("phase") != phase:
             return False
-        load_training_state(self.resume_from, modules=modules, optimizers=optimizers, np_rng=self.np_rng)
+        load_training_state(self.resume_from, optimizers=optimizers, np_rng=self.np_rng)
         self.resume_from = None
         return True
 
@@ -121,12 +120,12 @@ def ensure_datasets(run: Run) -> dict[str, str]:
 
 def build_actor(recipe: Any) -> Any:
     """A fresh actor for the recipe's first env, variant and model overrides (seeded by the caller)."""
+    from compact_agent.evaluate import make_env
     from compact_agent.train.bc import make_model
-    from compact_agent.train.ppo import make_train_env
 
-    env = make_train_env(recipe.env[:1], seed=recipe.seed)
+    env = make_env(recipe.env[0])
     try:
-        return make_model(env, recipe.variant, recipe.model)
+        return make_model(env, recipe)
     finally:
         env.close()
 
@@ -136,7 +135,7 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
     import numpy as np
     import torch
 
-    from compact_agent.train import bc, ppo
+    from compact_agent.train import bc
     from compact_agent.train.checkpoint import RunState, latest_checkpoint, read_metadata
     from compact_agent.train.logging import RunLogger
 
@@ -185,6 +184,8 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
             state.phases_done.append("bc_done")
             run_.save("bc", "bc_done")  # the checkpoint PPO starts from, and "BC alone" in the comparison
         if recipe.ppo.frames and "ppo" not in state.phases_done:
+            from compact_agent.train import ppo
+
             ppo.train_ppo(run_)
             state.phases_done.append("ppo")
         if "final" not in state.phases_done:
@@ -216,7 +217,8 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
     for env_id in r.env:
         results[env_id] = {}
         for label, policy in policies.items():
-            res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers)
+            res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers,
+                           progress=run_.progress)
             results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
             run_.logger.log("eval", 0, {"env": env_id, "policy": label, **res["metrics"]})
     (run_.out / "eval.json").write_text(json.dumps(results, indent=1))
