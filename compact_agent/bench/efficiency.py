@@ -1,0 +1,263 @@
+"""`compact-agent bench efficiency`: per-decision latency and peak memory, dense context vs compressed memory.
+
+Every configuration is the same `CompactVA` network (same backbone size, dtype and attention kernel:
+`scaled_dot_product_attention(is_causal=True)` with no materialised mask); only the memory layout changes.
+A decision is one step: tokenize the new frame, update the memory, one backbone pass over
+[memory, ego-history, intent] that yields the action logits (the first acceleration token).
+
+- `dense`: 20 raw frames (6,400 tokens at the paper configuration); raw frame tokens are carried in the state,
+  so dense pays only for its backbone pass, the most favourable setting for the baseline.
+- `short`: the paper's short baseline, 9 raw frames (2 s).
+- `compact-scratch`: all 20 frames compressed again, then one backbone pass over the 1,424 memory tokens.
+- `compact-stream`: the state carried; only the new frame goes through the Q-formers.
+
+Peak memory: each configuration runs in a fresh subprocess; its RSS high-water mark
+(`resource.getrusage(RUSAGE_SELF).ru_maxrss`) is read after the timed decisions, and the RSS just before the
+first decision (model, weights and inputs built) is reported too, so the activation peak is the difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+PAPER = {"latency_ratio": 3.3, "memory_ratio": 2.7, "dense_ms": 1253.0, "compact_ms": 377.0,
+         "dense_gb": 10.51, "compact_gb": 3.95, "device": "A100"}
+MODES = ("dense", "short", "compact-scratch", "compact-stream")
+
+
+@dataclass(frozen=True)
+class BenchCase:
+    """One measured configuration: a mode and the history length in frames."""
+
+    mode: str
+    history: int = 20
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r}: expected one of {MODES}")
+        if self.history < 20:
+            raise ValueError(f"history={self.history}: expected >= 20 (the paper's T)")
+
+    @property
+    def name(self) -> str:
+        """Row label, e.g. `compact-stream@40`."""
+        return f"{self.mode}@{self.history}"
+
+
+def case_config(case: BenchCase, d_model: int = 256, n_layers: int = 4, n_heads: int = 8) -> Any:
+    """The paper configuration for a case; extra frames beyond 20 join the most compressed level."""
+    from compact_agent.config import CompactVAConfig
+
+    extra = case.history - 20
+    levels = ((4, 160), (5, 10), (11 + extra, 2))
+    variant = {"dense": "dense", "short": "short"}.get(case.mode, "compact")
+    return CompactVAConfig.paper(variant=variant, history=case.history, levels=levels,
+                                 d_model=d_model, n_layers=n_layers, n_heads=n_heads)
+
+
+def _random_obs(cfg: Any, length: int, seed: int = 0) -> dict[str, Any]:
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    objects = torch.rand(1, length, cfg.n_objects, cfg.object_dim, generator=g)
+    objects[..., 0] = 1.0  # every object row present: the tokenizer's full path
+    return {"ego": torch.randn(1, length, cfg.ego_dim, generator=g), "objects": objects,
+            "grid": torch.rand(1, length, *cfg.grid_shape, generator=g)}
+
+
+def scratch_state(model: Any, obs: dict[str, Any]) -> dict[str, Any]:
+    """The state before the last of L frames, built by compressing the first L-1 frames in one batched pass.
+
+    obs [1, L, ...] are frames 0..L-1 of an episode. Together with `model.steps` on the last frame this is
+    "recompute from scratch": every frame is tokenized and compressed once, the backbone runs once.
+    """
+    import torch
+
+    from compact_agent.memory import replay, segment_starts
+
+    cfg = model.cfg
+    length = obs["ego"].shape[1]
+    prev = {k: v[:, : length - 1] for k, v in obs.items()}
+    n = length - 1
+    empty = {k: v.unsqueeze(1).expand(1, n, *v.shape[1:]) for k, v in model.initial_state(1).items()}
+    start, offset = segment_starts(torch.zeros(1, n, dtype=torch.bool))
+    ego_buf = replay(empty["mem_ego"], prev["ego"], start, offset)[0]  # [n, ego_history, ego_dim]
+    ages = torch.arange(cfg.ego_history - 1, -1, -1)
+    ego_tok = model.ego_enc(ego_buf, ages[None] < (offset[0] + 1)[:, None])
+    frame = model.tokenizer(prev["objects"][0], prev["grid"][0])
+    comps = model.memory.compress(frame, offset[0].to(frame.dtype) * cfg.dt, ego_tok if cfg.qformer_ego else None)
+    state = {"mem_ego": ego_buf[-1:], "mem_step": torch.tensor([[n]])}
+    for k, (c_k, tok, d) in enumerate(model.memory.buffer_shapes()):
+        buf = torch.zeros(1, c_k, tok, d)
+        take = min(c_k, n)
+        buf[0, c_k - take:] = comps[k][n - take:]
+        state[f"mem_l{k}"] = buf
+    return {k: v.unsqueeze(1) for k, v in state.items()}
+
+
+def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int, n_layers: int,
+            n_heads: int) -> dict[str, Any]:
+    """Time `reps` decisions of one case in this process and read its RSS high-water mark."""
+    import torch
+
+    from compact_agent.backbone import CompactVA
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    cfg = case_config(case, d_model, n_layers, n_heads)
+    model = CompactVA(cfg).eval()
+    length = cfg.span
+    obs = _random_obs(cfg, length)
+    last = {k: v[:, -1:] for k, v in obs.items()}
+    is_init = torch.zeros(1, 1, dtype=torch.bool)
+    if case.mode == "compact-scratch":
+        def decide() -> Any:
+            return model.steps(last, scratch_state(model, obs), is_init)["accel_logits"]
+    else:
+        # A full memory carried in the state: the streaming step (raw variants carry raw frame tokens).
+        state = {k: v.unsqueeze(1) for k, v in model.initial_state(1).items()}
+        state["mem_step"] += length
+
+        def decide() -> Any:
+            return model.steps(last, state, is_init)["accel_logits"]
+    rss_before_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    times = []
+    with torch.inference_mode():
+        for i in range(warmup + reps):
+            t0 = time.perf_counter()
+            logits = decide()
+            dt = time.perf_counter() - t0
+            if i >= warmup:
+                times.append(dt)
+    if not torch.isfinite(logits).all():
+        raise RuntimeError(f"{case.name}: non-finite logits")
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"case": case.name, "mode": case.mode, "history": case.history,
+            "memory_tokens": cfg.memory_tokens(), "median_ms": 1e3 * statistics.median(times),
+            "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times), "reps": reps,
+            "peak_rss_mb": peak_kb / 1024, "rss_before_mb": rss_before_kb / 1024,
+            "activation_peak_mb": (peak_kb - rss_before_kb) / 1024,
+            "params": sum(p.numel() for p in model.parameters())}
+
+
+def _run_case(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int, n_layers: int,
+              n_heads: int, timeout: float) -> dict[str, Any]:
+    """Run one case in a fresh interpreter so its memory high-water mark is its own."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "result.json"
+        cmd = [sys.executable, "-m", "compact_agent.bench.efficiency", "--worker", case.mode,
+               "--worker-history", str(case.history), "--worker-out", str(out), "--reps", str(reps),
+               "--warmup", str(warmup), "--threads", str(threads), "--d-model", str(d_model),
+               "--n-layers", str(n_layers), "--n-heads", str(n_heads)]
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{case.name}: worker failed (exit {proc.returncode}):\n{proc.stderr[-2000:]}")
+        return json.loads(out.read_text())
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Ratios against dense@20 and the growth of streaming latency with history, from one run's rows."""
+    by = {r["case"]: r for r in rows}
+    out: dict[str, Any] = {}
+    dense = by.get("dense@20")
+    if dense:
+        for name, r in by.items():
+            if r["history"] == 20 and name != "dense@20":
+                out[f"latency_ratio_dense_vs_{r['mode']}"] = dense["median_ms"] / r["median_ms"]
+                out[f"peak_rss_ratio_dense_vs_{r['mode']}"] = dense["peak_rss_mb"] / r["peak_rss_mb"]
+                if r["activation_peak_mb"] > 0:
+                    out[f"activation_ratio_dense_vs_{r['mode']}"] = (
+                        dense["activation_peak_mb"] / r["activation_peak_mb"])
+    for mode in ("dense", "compact-stream"):
+        hs = sorted(r["history"] for r in rows if r["mode"] == mode)
+        if len(hs) > 1:
+            out[f"latency_growth_{mode}_{hs[0]}_to_{hs[-1]}"] = (
+                by[f"{mode}@{hs[-1]}"]["median_ms"] / by[f"{mode}@{hs[0]}"]["median_ms"])
+    return out
+
+
+def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(payload, f, indent=2)
+    os.replace(tmp, path)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `compact-agent bench efficiency`."""
+    parser.add_argument("--json", type=Path, default=None, help="write the results JSON here")
+    parser.add_argument("--reps", type=int, default=20, help="timed decisions per case (median reported)")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed decisions first")
+    parser.add_argument("--long-reps", type=int, default=5,
+                        help="timed decisions for the 40/80-frame dense cases (each takes seconds on a CPU)")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    parser.add_argument("--histories", type=int, nargs="+", default=[20, 40, 80],
+                        help="history lengths (frames) for the growth table")
+    parser.add_argument("--d-model", type=int, default=256)
+    parser.add_argument("--n-layers", type=int, default=4)
+    parser.add_argument("--n-heads", type=int, default=8)
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per case")
+    parser.add_argument("--worker", choices=MODES, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-history", type=int, default=20, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run every case (one subprocess each), print the table and the ratios, write the JSON."""
+    for name in ("reps", "long_reps", "threads"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')}={getattr(args, name)}: expected >= 1")
+    if args.warmup < 0:
+        raise ValueError(f"--warmup={args.warmup}: expected >= 0")
+    if args.worker:
+        res = _worker(BenchCase(args.worker, args.worker_history), args.reps, args.warmup, args.threads,
+                      args.d_model, args.n_layers, args.n_heads)
+        _atomic_write_json(args.worker_out, res)
+        return 0
+    cases = [BenchCase(m) for m in MODES]
+    cases += [BenchCase(m, h) for h in args.histories if h != 20 for m in ("dense", "compact-stream")]
+    rows = []
+    from tqdm import tqdm
+
+    for case in tqdm(cases, desc="bench efficiency", unit="case"):
+        reps = args.long_reps if (case.history > 20 and case.mode == "dense") else args.reps
+        rows.append(_run_case(case, reps, args.warmup, args.threads, args.d_model, args.n_layers,
+                              args.n_heads, args.timeout))
+    summary = summarise(rows)
+    print(f"{'case':<22}{'tokens':>8}{'median ms':>12}{'peak RSS MB':>13}{'act. MB':>10}{'reps':>6}")
+    for r in rows:
+        print(f"{r['case']:<22}{r['memory_tokens']:>8}{r['median_ms']:>12.1f}{r['peak_rss_mb']:>13.0f}"
+              f"{r['activation_peak_mb']:>10.0f}{r['reps']:>6}")
+    for k, v in summary.items():
+        print(f"{k}: {v:.2f}x")
+    import torch
+
+    payload = {"rows": rows, "summary": summary, "paper": PAPER,
+               "setup": {"d_model": args.d_model, "n_layers": args.n_layers, "n_heads": args.n_heads,
+                         "dtype": "float32", "batch": 1, "threads": args.threads, "device": "cpu",
+                         "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+                         "attention": "F.scaled_dot_product_attention(is_causal=True)",
+                         "peak_memory": "ru_maxrss of a fresh subprocess per case"}}
+    if args.json:
+        _atomic_write_json(args.json, payload)
+    return 0
+
+
+if __name__ == "__main__":
+    _p = argparse.ArgumentParser(prog="python -m compact_agent.bench.efficiency")
+    add_arguments(_p)
+    sys.exit(run(_p.parse_args()))
