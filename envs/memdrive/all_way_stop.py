@@ -7,7 +7,7 @@ import numpy as np
 from memdrive.scenario import STOP_ZONE, V_STOP, MemDriveEnv
 from memdrive.vehicles import STOP_BRAKE_START, TURNS, Vehicle
 
-EGO_BRAKE = 2.2  # mean deceleration of the reference ego approach (for planning NPC arrival times)
+EGO_BRAKE = 2.0  # mean deceleration of the reference ego approach (for planning NPC arrival times)
 
 
 class AllWayStopEnv(MemDriveEnv):
@@ -31,7 +31,7 @@ class AllWayStopEnv(MemDriveEnv):
         d0 = float(rng.uniform(c["ego_start_min"], c["ego_start_max"]))
         v0 = float(rng.uniform(7.0, 9.0))
         self._spawn_ego(self.map.index[(0, turn)], d0, v0)
-        t_ego = (d0 - 1.0 - v0**2 / (2 * EGO_BRAKE)) / v0 + v0 / EGO_BRAKE
+        t_ego = (d0 - 1.0 - v0**2 / (2 * EGO_BRAKE)) / v0 + v0 / EGO_BRAKE - 0.57  # calibrated on the expert
         n = int(rng.integers(c["n_vehicles_min"], c["n_vehicles_max"] + 1))
         base = [int(a) for a in rng.permutation([1, 2, 3])]
         approaches = base[: min(n, 3)] + ([int(rng.choice(base))] if n == 4 else [])
@@ -93,7 +93,13 @@ class AllWayStopEnv(MemDriveEnv):
 
     def box_clear(self, exclude: int) -> bool:
         """No vehicle other than `exclude` is inside the intersection box."""
-        return not any(self.in_box(k) for k in range(len(self.vehicles)) if k != exclude)
+        # A vehicle that has been released counts as in the box until it has left it.
+        for k, v in enumerate(self.vehicles):
+            if k == exclude or not v.active:
+                continue
+            if self.in_box(k) or (k > 0 and v.departed and v.front <= self._route(v).s_line):
+                return False
+        return True
 
     def _npc_walls(self, i: int) -> list[float]:
         v = self.vehicles[i]

@@ -127,7 +127,15 @@ class _Base:
                     a = 1.0  # stopped short of the zone: creep up to it
             else:
                 req = v * v / (2 * dist)
-                a = -req if req >= BRAKE_START else idm_accel(v, V_CRUISE, dist + 2.0, 0.0)
+                a = -req
+                if req < BRAKE_START:
+                    # Largest acceleration after which a comfortable stop is still possible.
+                    for cand in (3.0, 2.0, 1.0, 0.0):
+                        v1 = v + cand * self.dt
+                        d1 = dist - (v + v1) / 2 * self.dt
+                        if cand <= 0.0 or (v1 < V_CRUISE + 0.5 and d1 > 0 and v1 * v1 / (2 * d1) < BRAKE_START):
+                            a = cand
+                            break
                 if v < 1.0 and dist > 1.0:
                     a = max(a, 1.0)
         else:
@@ -342,7 +350,8 @@ class RuleMemorylessPolicy(_RuleLogic):
         """Stopped in the zone now, or pulling away from it (positive acceleration at low speed)."""
         v, acc, off = float(obs["ego"][0]), float(obs["ego"][1]), float(obs["ego"][4])
         in_zone = STOP_ZONE[0] <= off <= STOP_ZONE[1] + 0.3
-        return in_zone and (v < V_STOP or (acc > 0.0 and v < 4.0))
+        # Pulling away from the line uses the strongest bin; creeping up to it uses +1 m/s^2.
+        return in_zone and (v < V_STOP or (acc > 2.0 and v < 4.0))
 
     def act(self, obs: dict[str, np.ndarray]) -> Any:
         """Act on this frame only (the ego's own stop is judged from the frame too)."""

@@ -9,7 +9,7 @@ import numpy as np
 from memdrive.scenario import MemDriveEnv, rect_on_road
 from memdrive.vehicles import Vehicle
 
-EGO_BRAKE = 2.2
+EGO_BRAKE = 2.0
 GAP_GO = 5.5  # s: right of way needs every cross vehicle at least this far (in time) from the conflict
 GAP_VIOLATION = 4.0  # s: entering with a cross vehicle closer than this is a failure to yield
 
@@ -70,7 +70,7 @@ class OccludedCrossingEnv(MemDriveEnv):
                 x0, x1 = sorted((side * near, side * (near + length)))
                 rects.append((x0, -4.0 - gap - depth, x1, -4.0 - gap))
             self.occluder_rects = np.array(rects)
-        t_stop = (d0 - 1.0 - v0**2 / (2 * EGO_BRAKE)) / v0 + v0 / EGO_BRAKE
+        t_stop = (d0 - 1.0 - v0**2 / (2 * EGO_BRAKE)) / v0 + v0 / EGO_BRAKE - 0.57  # calibrated on the expert
         self.hidden_episode = bool(rng.random() < c["hidden_prob"])
         ego_route = self.ego.route
         main_side = int(rng.choice([1, 3]))
@@ -97,6 +97,9 @@ class OccludedCrossingEnv(MemDriveEnv):
         front = s_in - d - v * t_stop
         if front < 5.0:
             return  # would start before the modelled road: skip rather than teleport
+        for o in self.vehicles[1:]:
+            if o.route == route and abs(o.front - front) < 2.0 * max(v, o.v):
+                return  # keep a 2 s headway on the same lane
         self.vehicles.append(Vehicle(route=route, s=front - 2.25, v=v, v_desired=v))
 
     def cross_threats(self, gap: float) -> bool:

@@ -238,10 +238,7 @@ class MemDriveEnv(gym.Env):
         self.xy = np.zeros((n, 2))
         self.heading = np.zeros(n)
         for k, v in enumerate(self.vehicles):
-            r = self.map.routes[v.route]
-            i = int(min(max(v.s / 0.25, 0), len(r.points) - 1))
-            self.xy[k] = r.points[i]
-            self.heading[k] = r.headings[i]
+            self.xy[k], self.heading[k] = self.map.routes[v.route].pose(v.s)
         self.length = np.array([v.length for v in self.vehicles])
         self.width = np.array([v.width for v in self.vehicles])
         self.active = np.array([v.active for v in self.vehicles])

@@ -66,6 +66,9 @@ class UnprotectedLeftEnv(MemDriveEnv):
             front = r.s_line - v * max(t_line, 0.5)
             if front < 5.0:
                 break
+            if any(o.front - front < 1.5 * max(v, o.v) for o in self.vehicles[1:]):
+                t_line += float(rng.uniform(1.8, 4.0))
+                continue  # keep a headway of at least 1.5 s behind the previous oncoming vehicle
             behaviour = "yield" if rng.random() < c["yield_prob"] else "keep"
             self.vehicles.append(Vehicle(route=self.oncoming_route, s=front - 2.25, v=v, v_desired=v,
                                          behaviour=behaviour))
@@ -91,8 +94,15 @@ class UnprotectedLeftEnv(MemDriveEnv):
 
     def _npc_walls(self, i: int) -> list[float]:
         v = self.vehicles[i]
-        if v.kind == "turner" and self.t < v.wait_until:
-            return [v.front]
+        if v.kind == "turner":
+            if v.s > self._route(v).s_line + 4.0:
+                return []
+            line = self.map.routes[self.oncoming_route].s_line
+            # It swings across the through lane's edge as it turns: wait for a gap beside it.
+            busy = any(o.active and o.route == self.oncoming_route and o.v > 0.5 and line - 25.0 < o.front
+                       and o.rear < line + 12.0
+                       for o in self.vehicles[1:])
+            return [v.front] if (self.t < v.wait_until or busy) else []
         if v.behaviour == "yield" and not self.ego_cleared() and v.front < self._route(v).s_line + 0.5:
             return [self._route(v).s_line - 1.0]
         return []

@@ -102,8 +102,12 @@ class Route:
 
     def pose(self, s: float) -> tuple[np.ndarray, float]:
         """Position and heading at arc length s (clamped to the route)."""
-        i = int(np.clip(s / DS, 0, len(self.points) - 1))
-        return self.points[i], float(self.headings[i])
+        # Interpolated: a pose quantised to DS would make speeds estimated from positions jitter.
+        x = min(max(s / DS, 0.0), len(self.points) - 1.000001)
+        i = int(x)
+        f = x - i
+        p = self.points[i] * (1.0 - f) + self.points[i + 1] * f
+        return p, float(self.headings[i] * (1.0 - f) + self.headings[i + 1] * f)
 
     def s_of(self, xy: np.ndarray) -> float:
         """Arc length of the route point nearest to xy (for map matching; not used per frame)."""
