@@ -101,10 +101,20 @@ def test_stop_then_departure_3s_after_right_of_way_fails_go() -> None:
     assert episode_record(stop_trace(wait_steps=7, row_after_stop=0.0))["go_success"]
 
 
-def test_departure_before_right_of_way_fails_go() -> None:
-    r = episode_record(stop_trace(wait_steps=4, row_after_stop=2.0))
-    assert r["departure_delay_s"] is not None and r["departure_delay_s"] < 0
+def test_crossing_before_right_of_way_fails_go() -> None:
+    # Leaves 0.75 s after stopping, right of way only 3 s after stopping: it crosses before having it.
+    r = episode_record(stop_trace(wait_steps=4, row_after_stop=3.0))
+    assert r["departure_delay_s"] == pytest.approx(-2.25)
+    assert r["cross_time_s"] < r["right_of_way_time_s"]
     assert not r["go_success"]
+
+
+def test_anticipating_right_of_way_by_one_sample_passes_go() -> None:
+    # Starts to move one sample before right of way is reported, which then holds before crossing.
+    r = episode_record(stop_trace(wait_steps=4, row_after_stop=1.0))
+    assert r["departure_delay_s"] == pytest.approx(-0.25)
+    assert r["right_of_way_time_s"] <= r["cross_time_s"]
+    assert r["go_success"]
 
 
 def _with_row(infos: list[dict], row: list[bool]) -> list[dict]:

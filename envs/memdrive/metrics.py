@@ -193,7 +193,11 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
         and not any_crash
         and not any_violation
         and departure_delay is not None
-        and 0.0 <= departure_delay <= config.t_tol
+        and departure_delay <= config.t_tol
+        # Starting to roll a moment before right of way is reported is anticipation, not a fault (entering
+        # out of turn is a violation); but the ego must have right of way by the time it crosses.
+        and right_of_way_time is not None
+        and right_of_way_time <= t[k_cross]
     )
     scenario = infos[0].get("scenario")
     return {
