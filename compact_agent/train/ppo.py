@@ -1,0 +1,206 @@
+"""PPO fine-tuning of a BC-trained COMPACT-VA actor with torchrl (Collector + GAE + ClipPPOLoss).
+
+One iteration, top to bottom:
+
+1. the `Collector` rolls the current policy out for `frames_per_batch` steps (its state transforms are
+   added to the env explicitly, so `auto_register_policy_transforms=False`);
+2. GAE in recurrent mode: the critic recomputes every value from the stored frames, re-loading the memory
+   stored where `is_init` is set; `shifted=True` with a budget of one slot per truncation in the batch gives
+   exact next values (the stale collection-time `state_value` is dropped first, FACTS.md);
+3. the batch is cut into contiguous slices of `slice_len` steps (each slice re-loads the memory stored at
+   its first step, so no burn-in is needed) and `epochs` passes of `ClipPPOLoss` run over shuffled
+   minibatches of slices, plus an optional KL(pi || pi_BC) penalty to the frozen BC policy;
+4. during the first `critic_warmup_iters` iterations only the value head learns (the actor and the shared
+   trunk stay at the BC solution, so a random critic cannot push the policy around).
+
+The critic shares the actor's network (`compact_agent.make_critic`): one memory, one trunk, two heads.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+if TYPE_CHECKING:
+    from compact_agent.train.cli import Run
+
+INFO_KEYS = ("arrived", "crashed", "violation")
+
+
+def _gym_env(env_id: str) -> Any:
+    import numpy as np
+    from torchrl.envs import GymWrapper
+    from torchrl.envs.gym_like import default_info_dict_reader
+
+    from compact_agent.evaluate import make_env
+
+    class _OutcomeReader(default_info_dict_reader):
+        """The outcome info keys, as arrays (torchrl's reader expects numpy values, memdrive gives bools)."""
+
+        def __call__(self, info_dict: dict, tensordict: Any) -> Any:
+            return super().__call__({k: np.asarray(info_dict[k]) for k in INFO_KEYS}, tensordict)
+
+    # GymWrapper over gym.make: GymEnv would pass a `frameskip` kwarg the memdrive configs refuse.
+    env = GymWrapper(make_env(env_id), categorical_action_encoding=True)
+    env.set_info_dict_reader(_OutcomeReader(list(INFO_KEYS)))
+    return env
+
+
+def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0) -> Any:
+    """A torchrl env over the recipe's env ids (one sub-env each) with the actor's state transforms."""
+    from functools import partial
+
+    from torchrl.envs import SerialEnv, StepCounter, TransformedEnv
+
+    from compact_agent.policy import make_env_transforms
+
+    base = _gym_env(env_ids[0]) if len(env_ids) == 1 else SerialEnv(
+        len(env_ids), [partial(_gym_env, e) for e in env_ids])
+    env = TransformedEnv(base, make_env_transforms(actor))
+    if max_steps:
+        env.append_transform(StepCounter(max_steps))
+    env.set_seed(seed)
+    return env
+
+
+def _episode_stats(data: Any) -> dict[str, float]:
+    """Returns and outcomes of the episodes that ended in this batch."""
+    done = data["next", "done"].squeeze(-1)
+    n = int(done.sum())
+    out: dict[str, float] = {"episodes": n, "reward_per_step": float(data["next", "reward"].mean())}
+    if n:
+        nxt = data["next"]
+        arrived = nxt["arrived"].squeeze(-1)[done].bool()
+        crashed = nxt["crashed"].squeeze(-1)[done].bool()
+        violation = nxt["violation"].squeeze(-1)[done].bool()
+        out.update(success_rate=float((arrived & ~crashed & ~violation).float().mean()),
+                   collision_rate=float(crashed.float().mean()), violation_rate=float(violation.float().mean()))
+    return out
+
+
+def _slices(data: Any, slice_len: int) -> Any:
+    """[B, T] -> [B * T / slice_len, slice_len] contiguous slices (each re-loads its stored first state)."""
+    b, t = data.shape
+    if t % slice_len:
+        raise ValueError(f"ppo.slice_len={slice_len}: must divide the {t} steps per env of a batch")
+    return data.reshape(b, t // slice_len, slice_len).reshape(-1, slice_len)
+
+
+def _kl_categorical(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Tensor:
+    logp, logq = torch.log_softmax(logits, -1), torch.log_softmax(ref_logits, -1)
+    return (logp.exp() * (logp - logq)).sum(-1)
+
+
+def train_ppo(run: Run) -> None:
+    """The PPO phase: `ppo.frames` environment steps of fine-tuning, started from the BC checkpoint."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import ExplorationType
+    from torchrl.modules import set_recurrent_mode
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    import compact_agent
+    from compact_agent.policy import get_model, make_critic
+
+    p = run.recipe.ppo
+    actor = run.actor
+    model = get_model(actor)
+    critic = make_critic(actor)
+    value_params = list(model.backbone.value_head.parameters())
+    value_ids = {id(x) for x in value_params}
+    trunk_params = [x for x in model.parameters() if id(x) not in value_ids]
+    opt = torch.optim.AdamW([{"params": trunk_params, "lr": p.lr}, {"params": value_params, "lr": p.critic_lr}],
+                            weight_decay=0.0)
+    critic_opt = torch.optim.AdamW(value_params, lr=p.critic_lr, weight_decay=0.0)
+    run.restore("ppo", optimizers={"ppo": opt, "ppo_critic": critic_opt})
+    ref = None
+    if p.kl_to_bc:
+        ref = compact_agent.load(run.out / "checkpoints" / "bc")  # the frozen BC policy
+        for x in ref.parameters():
+            x.requires_grad_(False)
+    loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy, critic_coeff=p.critic_coef,
+                           normalize_advantage=True, loss_critic_type="smooth_l1")
+
+    n_envs = len(run.recipe.env)
+    done_frames = run.state["ppo_frames"]
+    it = run.state["ppo_iter"]
+    env = make_train_env(run.recipe.env, actor, seed=run.recipe.seed + 7919 * (it + 1),
+                         max_steps=p.max_episode_steps)
+    collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
+                          auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM)
+    bar = run.logger.bar(p.frames, f"ppo {run.recipe.variant}", initial=done_frames)
+    t_phase = time.perf_counter()
+    try:
+        for data in collector:
+            t0 = time.perf_counter()
+            if data.batch_dims == 1:
+                data = data.unsqueeze(0)
+            data = data.reshape(n_envs, -1) if data.shape[0] != n_envs else data
+            stats = _episode_stats(data)
+            nxt = data["next"]
+            truncs = int((nxt["done"] & ~nxt["terminated"]).reshape(data.shape[0], -1).sum(-1).max())
+            gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=critic, shifted=True,
+                      shifted_budget=max(1, truncs))
+            data = data.exclude("state_value")
+            model.eval()
+            with torch.no_grad(), set_recurrent_mode(True):
+                gae(data)
+            valid = data.get("shifted_valid", None)
+            if valid is not None and not bool(valid.all()):
+                raise RuntimeError("GAE dropped samples: the shifted budget was too small")
+            warmup = it < p.critic_warmup_iters
+            slices = _slices(data, p.slice_len)
+            per_mb = p.minibatch // p.slice_len
+            model.train()
+            logs: dict[str, list[float]] = {}
+            for _ in range(p.epochs):
+                perm = torch.randperm(slices.shape[0])
+                for start in range(0, slices.shape[0], per_mb):
+                    mb = slices[perm[start:start + per_mb]].clone()
+                    with set_recurrent_mode(True):
+                        losses = loss_mod(mb)
+                    if warmup:
+                        loss = losses["loss_critic"]
+                    else:
+                        loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+                        if ref is not None:
+                            with set_recurrent_mode(True):
+                                cur = actor(mb.select(*actor.in_keys).clone())["logits"]
+                                with torch.no_grad():
+                                    ref_logits = ref(mb.select(*ref.in_keys).clone())["logits"]
+                            kl = _kl_categorical(cur, ref_logits).mean()
+                            loss = loss + p.kl_to_bc * kl
+                            logs.setdefault("kl_to_bc", []).append(float(kl.detach()))
+                    o = critic_opt if warmup else opt
+                    o.zero_grad(set_to_none=True)
+                    loss.backward()
+                    params = value_params if warmup else list(model.parameters())
+                    gn = torch.nn.utils.clip_grad_norm_(params, p.grad_clip)
+                    o.step()
+                    model.zero_grad(set_to_none=True)  # the warm-up leaves trunk gradients behind
+                    for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction",
+                              "kl_approx", "ESS"):
+                        if k in losses.keys():
+                            logs.setdefault(k, []).append(float(losses[k].detach().mean()))
+                    logs.setdefault("grad_norm", []).append(float(gn))
+            frames = data.numel()
+            done_frames += frames
+            it += 1
+            run.state["ppo_frames"] = done_frames
+            run.state["ppo_iter"] = it
+            rec = {k: sum(v) / len(v) for k, v in logs.items()}
+            rec.update(stats, frames=done_frames, critic_warmup=warmup, update_s=time.perf_counter() - t0,
+                       advantage_std=float(data["advantage"].std()), value_mean=float(data["state_value"].mean()))
+            run.logger.log("ppo", it, rec)
+            run.metrics["ppo_last"] = rec
+            bar.update(frames)
+            bar.set_postfix(succ=f"{rec.get('success_rate', float('nan')):.2f}", warm=warmup)
+            run.save(f"ppo-{it:06d}", "ppo", optimizers={"ppo": opt, "ppo_critic": critic_opt})
+            collector.update_policy_weights_()
+    finally:
+        bar.close()
+        collector.shutdown()
+        env.close()
+    run.logger.log("ppo", it, {"phase_wall_s": time.perf_counter() - t_phase})
