@@ -244,12 +244,12 @@ def load_training_state(
     return meta
 
 
-def load_actor_weights(actor: torch.nn.Module, path: str | Path) -> None:
-    """Load `model.safetensors` of a checkpoint into an existing actor (strict: every key must match)."""
+def load_actor_weights(model: torch.nn.Module, path: str | Path) -> None:
+    """Load `model.safetensors` of a checkpoint into the network it was saved from (strict key match)."""
     f = Path(path) / "model.safetensors"
     if not f.is_file():
         raise FileNotFoundError(f"{f} does not exist: {path} is not a model checkpoint")
-    actor.load_state_dict(load_file(str(f)))
+    model.load_state_dict(load_file(str(f)))
 
 
 class RunState:

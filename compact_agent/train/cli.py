@@ -171,9 +171,10 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
         run_.data = ensure_datasets(run_)
         run_.actor = build_actor(recipe)
         if latest is not None:
+            from compact_agent.policy import get_model
             from compact_agent.train.checkpoint import load_actor_weights
 
-            load_actor_weights(run_.actor, latest)
+            load_actor_weights(get_model(run_.actor), latest)
         if "bc" not in state.phases_done:
             bc.train_bc(run_)
             state.phases_done.append("bc")

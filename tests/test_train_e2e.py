@@ -1,0 +1,189 @@
+"""A tiny recipe end to end (BC, DAgger, PPO, eval), SIGKILL + --resume, and eval of the result by the CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+
+import compact_agent
+from compact_agent.cli import main as cli_main
+from compact_agent.train.checkpoint import (
+    latest_checkpoint,
+    list_checkpoints,
+    load_training_state,
+    read_metadata,
+)
+from compact_agent.train.cli import train
+from compact_agent.train.logging import read_metrics
+from compact_agent.train.recipe import load_recipe, parse_recipe
+
+ENV = "memdrive/OccludedCrossing-v0"
+ROOT = Path(__file__).resolve().parents[1]
+# The model tests' CPU-sized configuration (8 frames of history).
+TINY_MODEL = {"d_model": 32, "n_heads": 2, "n_layers": 1, "history": 8, "levels": [[2, 16], [2, 4], [4, 1]],
+              "ego_history": 4}
+
+
+def tiny_recipe(root: Path, **sections: dict) -> dict:
+    """A recipe that runs in seconds: 2 expert episodes, a few BC steps, 2 PPO iterations of 16 frames."""
+    r = {
+        "name": "tiny",
+        "env": ENV,
+        "variant": "compact",
+        "model": TINY_MODEL,
+        "dataset": {"root": str(root), "episodes": 2, "seed": 0, "workers": 1},
+        "bc": {"steps": 4, "batch": 2, "T": 8, "H": 8, "warmup": 1, "log_every": 1, "eval_every": 0,
+               "eval_episodes": 0},
+        "dagger": {"rounds": 0},
+        "ppo": {"frames": 32, "frames_per_batch": 16, "epochs": 1, "minibatch": 8, "slice_len": 8,
+                "critic_warmup_iters": 1, "kl_to_bc": 0.1},
+        "eval": {"episodes": 1, "seed": 1000, "workers": 1, "baselines": ["rule-memoryless"]},
+        "checkpoint_every": 2,
+        "keep_checkpoints": 2,
+        "threads": 1,
+    }
+    for key, value in sections.items():
+        if isinstance(value, dict):
+            r[key] = {**r.get(key, {}), **value}
+        else:
+            r[key] = value
+    return r
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One tiny expert dataset shared by the tests of this file (collected through the first run)."""
+    from compact_agent.collect import collect, default_dataset_id
+
+    root = tmp_path_factory.mktemp("data")
+    collect(ENV, "expert", 2, 0, root, workers=1, dataset_id=default_dataset_id(ENV, "expert"), progress=False)
+    return root
+
+
+def _weights(ckpt: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(ckpt / "model.safetensors"))
+
+
+def _check_all_checkpoints_load(out: Path) -> None:
+    ckpts = list_checkpoints(out)
+    assert ckpts
+    for ckpt in ckpts:
+        actor = compact_agent.load(ckpt)  # the model's own loader accepts every checkpoint directory
+        assert sum(p.numel() for p in actor.parameters()) > 0
+        meta = load_training_state(ckpt, restore_rng=False)
+        assert meta["recipe"]["name"] == "tiny" and "counters" in meta and "git_commit" in meta
+
+
+def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path) -> None:
+    recipe = parse_recipe(tiny_recipe(data_root, dagger={"rounds": 1, "episodes": 1, "steps": 2, "seed": 500}))
+    out = tmp_path / "run"
+    summary = train(recipe, out, progress=False)
+    c = summary["counters"]
+    assert (c["bc_step"], c["dagger_round"], c["ppo_iter"], c["ppo_frames"]) == (4, 1, 2, 32)
+    phases = {r["phase"] for r in read_metrics(out)}
+    assert {"bc", "dagger", "ppo", "eval"} <= phases
+    bc_rec = read_metrics(out, "bc")[0]
+    for key in ("traj", "kl", "commit", "accel_acc", "codebook_active_fraction", "lr"):
+        assert key in bc_rec
+    dagger_rows = [r for r in read_metrics(out, "dagger") if "rows" in r and "expert_executed_frac" in r]
+    assert dagger_rows and dagger_rows[0]["rows"] > 0
+    assert (out / "dagger" / "round_0.npz").is_file()
+    ev = json.loads((out / "eval.json").read_text())
+    assert set(ev[ENV]) == {"final", "bc", "rule-memoryless"}
+    assert 0.0 <= ev[ENV]["final"]["metrics"]["success_rate"] <= 1.0
+    # The critic warm-up moves only the value head: the policy after PPO iteration 1 is still the BC policy.
+    names = [p.name for p in list_checkpoints(out)]
+    assert "bc" in names and "final" in names
+    _check_all_checkpoints_load(out)
+    assert latest_checkpoint(out).name == "final"
+    assert read_metadata(out / "checkpoints" / "final")["phase"] == "done"
+
+
+def test_critic_warmup_moves_only_the_value_head(tmp_path: Path, data_root: Path) -> None:
+    recipe = parse_recipe(tiny_recipe(data_root, ppo={"frames": 16}, eval={"episodes": 0}))
+    out = tmp_path / "run"
+    train(recipe, out, progress=False)
+    before, after = _weights(out / "checkpoints" / "bc"), _weights(out / "checkpoints" / "final")
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("backbone.value_head.") for k in changed), changed
+
+
+def _spawn(recipe_file: Path, out: Path, resume: bool) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "compact_agent", "train", str(recipe_file), "--out", str(out), "--no-progress"]
+    if resume:
+        cmd.append("--resume")
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "MPLBACKEND": "Agg"}
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _kill_when(proc: subprocess.Popen, out: Path, names: tuple[str, ...], timeout: float = 150.0) -> str:
+    """SIGKILL `proc` as soon as `out/latest` points at one of the checkpoints `names`."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended before a checkpoint in {names}: {proc.stderr.read().decode()}")
+        link = out / "latest"
+        if link.is_symlink() and os.readlink(link).split("/")[-1] in names:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            return os.readlink(link)
+        time.sleep(0.05)
+    proc.kill()
+    raise AssertionError(f"no checkpoint in {names} within {timeout} s")
+
+
+def test_sigkill_mid_phase_then_resume(tmp_path: Path, data_root: Path) -> None:
+    rec = tiny_recipe(data_root, bc={"steps": 8}, ppo={"frames": 48}, eval={"episodes": 0})
+    recipe_file = tmp_path / "tiny.yaml"
+    recipe_file.write_text(yaml.safe_dump(rec))
+    out = tmp_path / "run"
+    # Killed inside BC (after its first periodic checkpoint), then inside PPO (after its first iteration).
+    _kill_when(_spawn(recipe_file, out, resume=False), out, ("bc-0000002", "bc-0000004", "bc-0000006"))
+    assert read_metadata(latest_checkpoint(out))["counters"]["bc_step"] < 8
+    _check_all_checkpoints_load(out)
+    _kill_when(_spawn(recipe_file, out, resume=True), out, ("ppo-000001", "ppo-000002"))
+    assert 0 < read_metadata(latest_checkpoint(out))["counters"]["ppo_iter"] < 3
+    _check_all_checkpoints_load(out)
+    summary = train(load_recipe(recipe_file), out, resume=True, progress=False)
+    assert summary["counters"]["bc_step"] == 8 and summary["counters"]["ppo_frames"] == 48
+    _check_all_checkpoints_load(out)
+    # BC resumed exactly: same weights as an uninterrupted run of the same recipe (optimizer, RNG, counters).
+    ref = tmp_path / "ref"
+    train(parse_recipe({**rec, "ppo": {**rec["ppo"], "frames": 0}}), ref, progress=False)
+    a, b = _weights(out / "checkpoints" / "bc"), _weights(ref / "checkpoints" / "bc")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_refuses_a_changed_recipe_and_fresh_run_refuses_old_out(tmp_path: Path, data_root: Path) -> None:
+    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 0}, eval={"episodes": 0})
+    out = tmp_path / "run"
+    train(parse_recipe(rec), out, progress=False)
+    with pytest.raises(ValueError, match="--resume"):
+        train(parse_recipe(rec), out, progress=False)
+    with pytest.raises(ValueError, match="bc.lr"):
+        train(parse_recipe({**rec, "bc": {**rec["bc"], "lr": 1e-2}}), out, resume=True, progress=False)
+
+
+def test_cli_eval_on_the_trained_checkpoint(tmp_path: Path, data_root: Path) -> None:
+    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 0}, eval={"episodes": 0})
+    recipe_file = tmp_path / "tiny.yaml"
+    recipe_file.write_text(yaml.safe_dump(rec))
+    out = tmp_path / "run"
+    assert cli_main(["train", str(recipe_file), "--out", str(out), "--no-progress",
+                     "--json", str(tmp_path / "summary.json")]) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["counters"]["bc_step"] == 2
+    res = tmp_path / "eval.json"
+    assert cli_main(["eval", "--env", ENV, "--policy", f"checkpoint:{out / 'checkpoints' / 'final'}",
+                     "--episodes", "1", "--seed", "2000", "--json", str(res)]) == 0
+    assert json.loads(res.read_text())["episodes"] == 1
+    assert cli_main(["train", str(recipe_file), "--out", str(tmp_path / "x"), "--set", "bc.nope=1"]) == 2
