@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from compact_agent.evaluate import PolicySpec, make_env, resolve_policy, to_env_action
+from compact_agent.evaluate import PolicySpec, atomic_path, make_env, resolve_policy, to_env_action
 
 
 def render_episodes(
@@ -60,17 +59,9 @@ def write_gif(path: str | os.PathLike, frames: list[np.ndarray], fps: float) -> 
         raise ValueError(f"--out {path}: expected a .gif file name")
     if not frames:
         raise ValueError("write_gif: expected at least one frame")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".gif", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".gif") as tmp:
         # Pillow's GIF writer takes the frame duration in milliseconds.
         imageio.mimsave(tmp, frames, format="GIF", duration=1000.0 / fps, loop=0)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 

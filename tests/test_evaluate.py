@@ -159,6 +159,15 @@ def fake_random(env: gym.Env) -> Any:
     return RandomPolicy()
 
 
+def _plain_mode() -> int:
+    """The permissions open() would give a new file under the current umask."""
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def test_fake_expert_stops_and_goes() -> None:
     res = ev.evaluate(FAKE_ID, fake_expert, episodes=6, seed=100, expert=fake_expert, progress=False)
     assert res["metrics"]["stop_sr"] == 1.0
@@ -184,6 +193,7 @@ def test_roller_rolls_through_and_collides(tmp_path: Path) -> None:
     assert saved["metrics"] == res["metrics"]
     assert len(saved["expert_records"]) == 4
     assert not list(tmp_path.glob(".*tmp"))  # atomic write leaves no temporary file
+    assert out.stat().st_mode & 0o777 == _plain_mode()
 
 
 def test_same_seed_pairs_across_policies() -> None:
@@ -298,6 +308,7 @@ def test_render_gif(tmp_path: Path) -> None:
     # Pillow merges identical consecutive frames (the ego waiting at the line) into longer ones.
     assert 10 < len(back) <= len(frames) and back[0].shape[:2] == (32, 96)
     assert not list((tmp_path / "sub").glob(".*"))
+    assert out.stat().st_mode & 0o777 == _plain_mode()
     with pytest.raises(ValueError, match=".gif"):
         rd.write_gif(tmp_path / "ep.png", frames, fps)
 
@@ -334,3 +345,37 @@ def fails_in_workers(env: gym.Env) -> FakeRoller:
 def test_worker_errors_propagate_instead_of_hanging() -> None:
     with pytest.raises(RuntimeError, match="failed in a worker"):
         ev.evaluate(FAKE_ID, fails_in_workers, episodes=2, seed=0, workers=2, expert=None, progress=False)
+
+
+# ------------------------------------------------------------------ the real memdrive envs
+MEMDRIVE_ID = "memdrive/AllWayStop-v0"
+
+
+def test_memdrive_eval_cli_json_and_trace(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from compact_agent import cli
+
+    j, t = tmp_path / "r.json", tmp_path / "t.jsonl"
+    argv = ["eval", "--env", MEMDRIVE_ID, "--policy", "rule-memoryless", "--episodes", "3", "--seed", "50"]
+    assert cli.main([*argv, "--json", str(j), "--trace", str(t), "--no-progress"]) == 0
+    assert "go_sr" in capsys.readouterr().out
+    res = json.loads(j.read_text())
+    assert (res["env"], res["policy"], res["episodes"], res["seed"]) == (MEMDRIVE_ID, "rule-memoryless", 3, 50)
+    assert [r["seed"] for r in res["records"]] == [50, 51, 52]
+    assert [r["seed"] for r in res["expert_records"]] == [50, 51, 52]
+    assert res["counts"]["stop_dur_err_s"][0] >= 1
+    episodes = ev.read_trace(t)
+    records = [episode_record(episodes[i]) for i in sorted(episodes)]
+    assert aggregate(records, res["expert_records"])["metrics"] == res["metrics"]
+
+
+def test_memdrive_workers_match_single_process() -> None:
+    kw = dict(episodes=4, seed=5, expert=None, progress=False)
+    one = ev.evaluate(MEMDRIVE_ID, "random", workers=1, **kw)
+    two = ev.evaluate(MEMDRIVE_ID, "random", workers=2, **kw)
+    assert one["records"] == two["records"]
+
+
+def test_memdrive_render(tmp_path: Path) -> None:
+    frames, fps = rd.render_episodes(MEMDRIVE_ID, "expert", seed=3)
+    assert len(frames) > 5 and frames[0].ndim == 3
+    assert rd.write_gif(tmp_path / "aws.gif", frames, fps).stat().st_size > 0

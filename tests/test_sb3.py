@@ -148,3 +148,24 @@ def test_predictor_resets_on_episode_start() -> None:
         pred.predict({"ego": np.zeros((3, 6), np.float32)})
     with pytest.raises(ValueError, match="reset"):
         PolicyPredictor([object()])
+
+
+def test_memdrive_ppo_trains_saves_and_evaluates(tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    env_id = "memdrive/AllWayStop-v0"
+    env = ev.make_env(env_id)
+    model = PPO("MultiInputPolicy", env, n_steps=32, batch_size=32, n_epochs=1, policy_kwargs={"net_arch": [16]}, seed=0)
+    model.learn(32)
+    model.save(tmp_path / "ppo_aws.zip")
+    res = ev.evaluate(env_id, f"sb3:{tmp_path / 'ppo_aws.zip'}", episodes=2, seed=0, expert=None, progress=False)
+    assert len(res["records"]) == 2 and res["counts"]["success_rate"][1] == 2
+    # And the other way round: the memdrive expert through SB3's evaluate_policy.
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: Monitor(ev.make_env(env_id))])
+    pred = PolicyPredictor.for_vec_env(venv, "expert")
+    rewards, lengths = evaluate_policy(pred, venv, n_eval_episodes=2, return_episode_rewards=True)
+    assert len(rewards) == 2 and all(n > 0 for n in lengths)
