@@ -47,6 +47,11 @@ COMMON_SPEC: dict[str, tuple[type, float, float, Any]] = {
 ACTION_TYPES = ("discrete", "continuous")
 
 
+class UnknownConfigKeyError(ValueError, TypeError):
+    """An unknown env kwarg: a ValueError by this project's rules, a TypeError by Python's (torchrl's
+    GymEnv probes for `frameskip` support by catching the TypeError of an unexpected keyword argument)."""
+
+
 def _check_number(key: str, value: Any, typ: type, lo: float, hi: float) -> Any:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"config {key}={value!r}: expected a {typ.__name__} in [{lo}, {hi}]")
@@ -110,8 +115,9 @@ class MemDriveEnv(gym.Env):
         spec = {**COMMON_SPEC, **self.SPEC}
         unknown = sorted(set(config) - set(spec) - set(self._extra_keys()))
         if unknown:
-            raise ValueError(f"unknown config key {unknown[0]!r} for {self.SCENARIO}; allowed keys: "
-                             f"{sorted(set(spec) | set(self._extra_keys()) | {'action_type', 'render_mode'})}")
+            raise UnknownConfigKeyError(
+                f"unexpected keyword argument {unknown[0]!r}: unknown config key for {self.SCENARIO}; allowed keys: "
+                f"{sorted(set(spec) | set(self._extra_keys()) | {'action_type', 'render_mode'})}")
         out: dict[str, Any] = {}
         for key, (typ, lo, hi, default) in spec.items():
             out[key] = _check_number(key, config[key], typ, lo, hi) if key in config else default

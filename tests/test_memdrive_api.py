@@ -1,0 +1,164 @@
+"""memdrive API: registration, spaces, info keys, env checkers, determinism, config validation."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import memdrive
+import numpy as np
+import pytest
+
+EXPECTED_INFO = {"time", "ego_speed", "line_offset", "stop_required", "right_of_way", "crashed", "violation",
+                 "arrived", "background_crash", "seed", "ego_x", "ego_y", "ego_heading", "scenario"}
+
+
+def test_registration_is_idempotent_and_exports() -> None:
+    memdrive.register_envs()
+    memdrive.register_envs()
+    for env_id in memdrive.ENV_IDS:
+        assert env_id in gym.registry
+    assert memdrive.ENV_IDS == ("memdrive/AllWayStop-v0", "memdrive/OccludedCrossing-v0",
+                                "memdrive/UnprotectedLeft-v0")
+    assert memdrive.ACCEL_BINS == (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
+
+
+def test_memdrive_does_not_import_torch() -> None:
+    code = "import sys, memdrive, gymnasium as g; e = g.make(memdrive.ENV_IDS[0]); e.reset(seed=0); " \
+           "print('torch' in sys.modules, 'compact_agent' in sys.modules, 'pandas' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[:2] == ["False", "False"]
+
+
+@pytest.mark.parametrize("env_id", memdrive.ENV_IDS)
+def test_spaces_and_info_keys(env_id: str) -> None:
+    env = gym.make(env_id)
+    space = env.observation_space
+    assert space["ego"].shape == (6,)
+    assert space["objects"].shape == (8, 7)
+    assert space["grid"].shape == (2, 32, 32)
+    assert env.action_space == gym.spaces.Discrete(7)
+    obs, info = env.reset(seed=3)
+    assert set(info) == EXPECTED_INFO
+    assert info["seed"] == 3 and info["scenario"] == env_id.split("/")[1].removesuffix("-v0")
+    for _ in range(5):
+        obs, r, term, trunc, info = env.step(3)
+        assert space.contains(obs)
+        assert set(info) == EXPECTED_INFO
+        assert isinstance(r, float)
+    assert info["time"] == pytest.approx(5 * 0.25)
+
+
+def test_make_policy_names() -> None:
+    env = gym.make(memdrive.ENV_IDS[0])
+    for name in memdrive.POLICY_NAMES:
+        pol = memdrive.make_policy(name, env)
+        obs, _ = env.reset(seed=0)
+        pol.reset()
+        assert env.action_space.contains(pol.act(obs))
+    with pytest.raises(ValueError, match="expert.*rule-history.*rule-memoryless.*random"):
+        memdrive.make_policy("greedy", env)
+
+
+def test_continuous_action_option() -> None:
+    env = gym.make(memdrive.ENV_IDS[1], action_type="continuous")
+    assert env.action_space.shape == (1,)
+    assert float(env.action_space.low[0]) == -6.0 and float(env.action_space.high[0]) == 3.0
+    obs, _ = env.reset(seed=1)
+    pol = memdrive.make_policy("expert", env)
+    pol.reset()
+    v0 = obs["ego"][0]
+    for _ in range(4):
+        obs, *_ = env.step(np.array([-3.0], np.float32))
+    assert obs["ego"][0] == pytest.approx(max(v0 - 3.0, 0.0), abs=0.05)
+    assert env.action_space.contains(pol.act(obs))
+
+
+@pytest.mark.parametrize("env_id", memdrive.ENV_IDS)
+def test_gymnasium_check_env(env_id: str) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(gym.make(env_id).unwrapped, skip_render_check=True)
+
+
+@pytest.mark.parametrize("env_id", memdrive.ENV_IDS)
+def test_sb3_check_env(env_id: str) -> None:
+    from stable_baselines3.common.env_checker import check_env
+
+    check_env(gym.make(env_id), warn=False)
+
+
+@pytest.mark.parametrize("env_id", memdrive.ENV_IDS)
+def test_torchrl_check_env_specs(env_id: str) -> None:
+    from torchrl.envs import GymEnv
+    from torchrl.envs.utils import check_env_specs
+
+    check_env_specs(GymEnv(env_id), seed=0)
+
+
+def _rollout_digest(env_id: str, seed: int, steps: int = 40) -> str:
+    env = gym.make(env_id)
+    pol = memdrive.make_policy("rule-history", env)
+    obs, info = env.reset(seed=seed)
+    pol.reset()
+    h = hashlib.sha256()
+    for _ in range(steps):
+        for k in sorted(obs):
+            h.update(np.ascontiguousarray(obs[k]).tobytes())
+        h.update(json.dumps(info, sort_keys=True).encode())
+        obs, _, term, trunc, info = env.step(pol.act(obs))
+        if term or trunc:
+            break
+    return h.hexdigest()
+
+
+def test_same_seed_same_episode_within_and_across_processes() -> None:
+    for env_id in memdrive.ENV_IDS:
+        a = _rollout_digest(env_id, 17)
+        assert a == _rollout_digest(env_id, 17)
+        assert a != _rollout_digest(env_id, 18)
+    code = ("import sys; sys.path.insert(0, 'tests'); from test_memdrive_api import _rollout_digest; "
+            "import memdrive; print(' '.join(_rollout_digest(e, 17) for e in memdrive.ENV_IDS))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == [_rollout_digest(e, 17) for e in memdrive.ENV_IDS]
+
+
+def test_reset_without_seed_reports_a_replayable_seed() -> None:
+    env = gym.make(memdrive.ENV_IDS[2])
+    env.reset(seed=5)
+    obs, info = env.reset()
+    obs2, info2 = gym.make(memdrive.ENV_IDS[2]).reset(seed=info["seed"])
+    assert all(np.array_equal(obs[k], obs2[k]) for k in obs)
+
+
+@pytest.mark.parametrize("env_id,kwargs,match", [
+    ("memdrive/AllWayStop-v0", {"n_vehicle": 2}, "unexpected keyword argument 'n_vehicle': unknown config key.*allowed keys"),
+    ("memdrive/AllWayStop-v0", {"n_vehicles_max": -1}, r"n_vehicles_max=-1 out of range.*\[0, 4\]"),
+    ("memdrive/AllWayStop-v0", {"n_vehicles_min": 3, "n_vehicles_max": 2}, "n_vehicles_min=3 must be <="),
+    ("memdrive/UnprotectedLeft-v0", {"yield_prob": 1.5}, r"yield_prob=1.5 out of range.*\[0.0, 1.0\]"),
+    ("memdrive/UnprotectedLeft-v0", {"n_oncoming_min": 1.5}, "n_oncoming_min=1.5.*integer"),
+    ("memdrive/OccludedCrossing-v0", {"occluders": [(-20, -3, -10, 0)]}, r"occluders\[0\].*overlaps the road"),
+    ("memdrive/OccludedCrossing-v0", {"occluders": [(1, 2, 3)]}, r"occluders\[0\].*x0 < x1"),
+    ("memdrive/OccludedCrossing-v0", {"simulation_frequency": 10}, "multiple of policy_frequency"),
+    ("memdrive/OccludedCrossing-v0", {"action_type": "steer"}, "action_type='steer'"),
+    ("memdrive/OccludedCrossing-v0", {"time_limit": 0}, r"time_limit=0 out of range"),
+])
+def test_invalid_config_raises(env_id: str, kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        gym.make(env_id, **kwargs)
+
+
+def test_custom_occluders_accepted() -> None:
+    env = gym.make("memdrive/OccludedCrossing-v0", occluders=[(-40, -10, -9, -5)])
+    env.reset(seed=0)
+    assert np.allclose(env.unwrapped.occluder_rects, [[-40, -10, -9, -5]])
+
+
+def test_bad_action_raises() -> None:
+    env = gym.make(memdrive.ENV_IDS[0]).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action 7"):
+        env.step(7)
