@@ -379,3 +379,21 @@ def test_memdrive_render(tmp_path: Path) -> None:
     frames, fps = rd.render_episodes(MEMDRIVE_ID, "expert", seed=3)
     assert len(frames) > 5 and frames[0].ndim == 3
     assert rd.write_gif(tmp_path / "aws.gif", frames, fps).stat().st_size > 0
+
+
+def test_memdrive_checkpoint_policy(tmp_path: Path) -> None:
+    from compact_agent import policy as cp
+
+    # An untrained "short" model over a 2 s time limit: this checks the plumbing, not the policy.
+    env = ev.make_env(MEMDRIVE_ID)
+    path = cp.save(cp.make_actor(env, variant="short"), tmp_path / "ckpt")
+    res = ev.evaluate(
+        MEMDRIVE_ID,
+        f"checkpoint:{path}",
+        episodes=1,
+        seed=0,
+        expert=None,
+        env_kwargs={"time_limit": 2.0},
+        progress=False,
+    )
+    assert res["policy"] == f"checkpoint:{path}" and 1 <= res["records"][0]["steps"] <= 8
