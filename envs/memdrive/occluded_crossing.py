@@ -18,6 +18,7 @@ class OccludedCrossingEnv(MemDriveEnv):
     """The ego (stop sign) crosses a priority street whose near part is hidden at the line."""
 
     SCENARIO = "OccludedCrossing"
+    STOP_APPROACHES = (0,)
     SPEC = {
         "time_limit": (float, 1.0, 600.0, 35.0),
         "hidden_prob": (float, 0.0, 1.0, 0.5),

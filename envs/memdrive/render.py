@@ -56,13 +56,12 @@ def draw(env: MemDriveEnv) -> np.ndarray:
     dash = (np.floor((x + y) / 2.0) % 2) == 0
     centre = ((np.abs(x) < 0.12) & (np.abs(y) > BOX)) | ((np.abs(y) < 0.12) & (np.abs(x) > BOX))
     img[centre & dash] = LINE
-    if env.stop_required:
-        for a in range(4):
-            c, s = round(np.cos(a * np.pi / 2)), round(np.sin(a * np.pi / 2))
-            # Stop line of approach a: the segment x in [0, 4] at y = -BOX, rotated by a quarter turns.
-            xr = c * x + s * y
-            yr = -s * x + c * y
-            img[(xr >= 0) & (xr <= LANE_WIDTH) & (np.abs(yr + BOX) < 0.3)] = LINE
+    for a in env.STOP_APPROACHES:
+        c, s = round(np.cos(a * np.pi / 2)), round(np.sin(a * np.pi / 2))
+        # Stop line of approach a: the segment x in [0, 4] at y = -BOX, rotated by a quarter turns.
+        xr = c * x + s * y
+        yr = -s * x + c * y
+        img[(xr >= 0) & (xr <= LANE_WIDTH) & (np.abs(yr + BOX) < 0.3)] = LINE
     # Shade what the ego cannot see (coarse visibility field, upsampled).
     coarse = 96
     cx, cy = _pixel_centres(coarse)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -75,6 +76,7 @@ class MemDriveEnv(gym.Env):
     SCENARIO = "base"
     SPEC: dict[str, tuple[type, float, float, Any]] = {}
     stop_required = True
+    STOP_APPROACHES: tuple[int, ...] = (0, 1, 2, 3)  # approaches with a stop sign (for rendering)
 
     def __init__(self, render_mode: str | None = None, action_type: str = "discrete", **config: Any) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -338,27 +340,33 @@ class MemDriveEnv(gym.Env):
         self._post_physics()
 
     def _collisions(self) -> None:
-        act = np.nonzero(self.active)[0]
-        if len(act) < 2:
-            return
-        xy, h = self.xy[act], self.heading[act]
-        L, W = self.length[act], self.width[act]
-        d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
-        reach = (L[:, None] + L[None]) / 2
-        cand = np.argwhere(np.triu(d < reach, 1))
-        if len(cand) == 0:
-            return
-        offs = np.array([-1.0, 0.0, 1.0])
-        dirs = np.stack([np.cos(h), np.sin(h)], 1)
-        circ = xy[:, None] + dirs[:, None] * ((L - W) / 2)[:, None, None] * offs[None, :, None]  # (n, 3, 2)
-        for a, b in cand:
-            dd = np.linalg.norm(circ[a][:, None] - circ[b][None], axis=2)
-            if (dd < (W[a] + W[b]) / 2).any():
-                ia, ib = act[a], act[b]
-                if ia == 0 or ib == 0:
-                    self.crashed = True
-                else:
-                    self.background_crash = True
+        # Python loops over <= 9 vehicles beat numpy's per-call overhead here (this runs every frame).
+        act = [k for k, v in enumerate(self.vehicles) if v.active]
+        xy = self.xy
+        for ia in range(len(act)):
+            a = act[ia]
+            ax, ay = xy[a, 0], xy[a, 1]
+            for ib in range(ia + 1, len(act)):
+                b = act[ib]
+                reach = (self.length[a] + self.length[b]) / 2
+                dx, dy = xy[b, 0] - ax, xy[b, 1] - ay
+                if dx * dx + dy * dy >= reach * reach:
+                    continue
+                if self._overlap(a, b):
+                    if a == 0:
+                        self.crashed = True
+                    else:
+                        self.background_crash = True
+
+    def _overlap(self, a: int, b: int) -> bool:
+        """Three-circle approximation of both rectangles (exact at the sides, rounded at the corners)."""
+        circ = []
+        for k in (a, b):
+            c, s = math.cos(self.heading[k]), math.sin(self.heading[k])
+            off = (self.length[k] - self.width[k]) / 2
+            circ.append([(self.xy[k, 0] + c * off * m, self.xy[k, 1] + s * off * m) for m in (-1.0, 0.0, 1.0)])
+        r = (self.width[a] + self.width[b]) / 2
+        return any((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 < r * r for p in circ[0] for q in circ[1])
 
     # ---------------------------------------------------------------- observation
     def _occluder_segments(self) -> tuple[np.ndarray, np.ndarray]:
@@ -376,9 +384,9 @@ class MemDriveEnv(gym.Env):
         h = self.heading[0]
         return self.xy[0] + np.array([np.cos(h), np.sin(h)]) * self.ego.length / 2
 
-    def visible_mask(self) -> np.ndarray:
+    def visible_mask(self, segments: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """(n,) bool over self.vehicles: which NPCs the ego sees now (the ego itself is False)."""
-        segs, owner = self._occluder_segments()
+        segs, owner = segments if segments is not None else self._occluder_segments()
         idx = np.nonzero(self.active)[0]
         idx = idx[idx > 0]
         vis = np.zeros(len(self.vehicles), dtype=bool)
@@ -389,12 +397,13 @@ class MemDriveEnv(gym.Env):
         return vis
 
     def _observe(self) -> dict[str, np.ndarray]:
-        vis = self.visible_mask()
+        seg_owner = self._occluder_segments()
+        vis = self.visible_mask(seg_owner)
         self._last_visible = vis
         idx = np.nonzero(vis)[0]
         ego = self.ego
         ex, eh = self.xy[0], float(self.heading[0])
-        segs, _ = self._occluder_segments()
+        segs = seg_owner[0]
         grid = P.build_grid(ex, eh, self.sensor_point(), self.xy[idx], self.heading[idx], self.length[idx],
                             self.width[idx], segs, self.config["sensor_range"])
         objects = P.build_objects(ex, eh, self.xy[idx], self.heading[idx], self.length[idx], self.width[idx])

@@ -28,6 +28,7 @@ class UnprotectedLeftEnv(MemDriveEnv):
 
     SCENARIO = "UnprotectedLeft"
     stop_required = False
+    STOP_APPROACHES = ()
     SPEC = {
         "time_limit": (float, 1.0, 600.0, 30.0),
         "n_oncoming_min": (int, 0, 4, 1),

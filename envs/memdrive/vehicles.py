@@ -7,6 +7,7 @@ stop targets ("walls") supplied by the scenario rules.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,7 @@ STOP_BRAKE_START = 1.5  # start braking for a stop target once v^2/(2d) exceeds 
 IDM_T = 1.2
 IDM_S0 = 2.0
 V_MAX = 15.0
+_TWO_SQRT_AB = 2.0 * math.sqrt(A_MAX * B_COMF)
 
 
 def _rot(points: np.ndarray, k: int) -> np.ndarray:
@@ -225,12 +227,13 @@ def stop_accel(v: float, dist: float) -> float:
 
 def idm_accel(v: float, v0: float, gap: float = float("inf"), v_lead: float = 0.0) -> float:
     """Intelligent Driver Model acceleration, clipped to [-B_MAX*1.5, A_MAX]."""
+    # Plain floats: this runs for every NPC on every physics frame, where numpy scalars cost more.
     free = 1.0 - (v / max(v0, 0.1)) ** 4
-    if np.isfinite(gap):
+    if gap != float("inf"):
         dv = v - v_lead
-        s_star = IDM_S0 + max(0.0, v * IDM_T + v * dv / (2.0 * np.sqrt(A_MAX * B_COMF)))
+        s_star = IDM_S0 + max(0.0, v * IDM_T + v * dv / _TWO_SQRT_AB)
         free -= (s_star / max(gap, 0.1)) ** 2
-    return float(np.clip(A_MAX * free, -B_MAX * 1.5, A_MAX))
+    return min(max(A_MAX * free, -B_MAX * 1.5), A_MAX)
 
 
 @dataclass
