@@ -30,7 +30,9 @@ from memdrive.metrics import (
     METRICS,
     MetricsConfig,
     aggregate,
+    bootstrap_interval,
     episode_record,
+    episode_values,
     paired_difference,
 )
 from tqdm import tqdm
@@ -296,6 +298,8 @@ def evaluate(
         def write_trace(f: Any) -> None:
             for _, index, _, infos in results:
                 for step, info in enumerate(infos or []):
+                    if "episode" in info or "step" in info:
+                        raise ValueError(f"info keys {sorted(info)}: 'episode' and 'step' are reserved by --trace")
                     f.write(json.dumps({"episode": index, "step": step, **info}, allow_nan=False) + "\n")
 
         _write_atomic(Path(trace_path), write_trace)
@@ -342,6 +346,9 @@ def compare(results_a: Mapping[str, Any], results_b: Mapping[str, Any]) -> dict[
         raise ValueError(f"compare: env {results_a['env']!r} != {results_b['env']!r}; expected the same env")
     if results_a.get("env_kwargs", {}) != results_b.get("env_kwargs", {}):
         raise ValueError("compare: the two results were run with different env_kwargs")
+    seeds_a = {r["seed"] for r in results_a["records"]}
+    if not seeds_a & {r["seed"] for r in results_b["records"]}:
+        raise ValueError("compare: the two results share no seed; evaluate both with the same --seed")
     rows = {}
     for m in ALL_METRICS:
         if m == "stop_dur_err_s":
@@ -359,8 +366,6 @@ def _expert_of(results: Mapping[str, Any]) -> list[dict[str, Any]] | None:
 
 
 def _paired_dur_err(results_a: Mapping[str, Any], results_b: Mapping[str, Any]) -> dict[str, Any]:
-    from memdrive.metrics import bootstrap_interval, episode_values
-
     ea, eb = _expert_of(results_a), _expert_of(results_b)
     va = episode_values(results_a["records"], "stop_dur_err_s", ea)
     vb = episode_values(results_b["records"], "stop_dur_err_s", eb)

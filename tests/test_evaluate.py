@@ -206,6 +206,9 @@ def test_same_seed_pairs_across_policies() -> None:
     assert cmp["rows"]["go_sr"]["n_pairs"] == 5
     assert cmp["rows"]["collision_rate"]["diff"] == pytest.approx(-1.0)
     assert "go_sr" in ev.format_compare(cmp)
+    c = ev.evaluate(FAKE_ID, fake_roller, episodes=2, seed=500, expert=None, progress=False)
+    with pytest.raises(ValueError, match="share no seed"):
+        ev.compare(a, c)
 
 
 def test_trace_recomputes_metrics(tmp_path: Path) -> None:
