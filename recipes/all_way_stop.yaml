@@ -1,27 +1,32 @@
-# BC with optional DAgger on the all-way stop: the privileged expert relabels the states the student visits.
+# BC with DAgger on the all-way stop: the privileged expert relabels the states the student visits.
+# Same CPU-sized model as the other scenario recipes; no PPO phase (set ppo.frames to add one).
 name: all_way_stop
 env: memdrive/AllWayStop-v0
 variant: compact
+model:
+  d_model: 32
+  n_heads: 2
+  n_layers: 2
 dataset:
   policy: expert
-  episodes: 400
+  episodes: 300
   seed: 0
   workers: 2
 bc:
-  steps: 4000
-  batch: 32
-  lr: 5.0e-4
-  warmup: 200
+  steps: 2000
+  batch: 16
+  lr: 1.0e-3
+  warmup: 100
   T: 20
   H: 8
-  eval_every: 1000
+  eval_every: 500
   eval_episodes: 50
 dagger:
   rounds: 2
   episodes: 50
   beta: 0.5
   beta_decay: 0.5
-  steps: 1000
+  steps: 500
   seed: 50000
 ppo:
   frames: 0
@@ -31,4 +36,4 @@ eval:
   workers: 2
   baselines: [rule-history, rule-memoryless]
 seed: 0
-checkpoint_every: 500
+checkpoint_every: 250

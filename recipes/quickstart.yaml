@@ -1,22 +1,31 @@
 # The README's `make quickstart`: a small expert dataset, BC, a short PPO phase, evaluation.
-# Sized for <= 10 minutes on 2 CPU cores (measured in docs/training.md); far too small for good driving.
+# Sized for <= 10 minutes on 2 CPU cores (measured in docs/training.md): a CPU-sized model with 2 s of
+# history (8 frames), far too little training for good driving. The full recipes are the per-scenario ones.
 name: quickstart
 env: memdrive/OccludedCrossing-v0
 variant: compact
+model:
+  d_model: 32
+  n_heads: 2
+  n_layers: 1
+  history: 8
+  levels: [[2, 16], [2, 4], [4, 1]]
+  ego_history: 4
 dataset:
   policy: expert
-  episodes: 16
+  episodes: 24
   seed: 0
   workers: 2
 bc:
-  steps: 300
+  steps: 150
   batch: 16
   lr: 1.0e-3
   warmup: 20
-  T: 20
+  T: 8
   H: 8
   eval_every: 0
   eval_episodes: 0
+  log_every: 10
 ppo:
   frames: 512
   frames_per_batch: 256
@@ -32,4 +41,4 @@ eval:
   workers: 2
   baselines: [rule-memoryless]
 seed: 0
-checkpoint_every: 100
+checkpoint_every: 50

@@ -1,27 +1,33 @@
 # BC on expert rollouts, then PPO fine-tuning, on the unprotected-left-turn scenario.
+# Sized for the goal of issue 4: BC in <= 30 CPU-minutes on 2 cores (a CPU-sized model: d_model 32,
+# 2 layers, the default 5 s / 20-frame hierarchical memory). Results and wall times: docs/training.md.
 name: unprotected_left
 env: memdrive/UnprotectedLeft-v0
 variant: compact
+model:
+  d_model: 32
+  n_heads: 2
+  n_layers: 2
 dataset:
   policy: expert
-  episodes: 400
+  episodes: 300
   seed: 0
   workers: 2
 bc:
-  steps: 4000
-  batch: 32
-  lr: 5.0e-4
+  steps: 2000
+  batch: 16
+  lr: 1.0e-3
   weight_decay: 0.01
-  warmup: 200
+  warmup: 100
   lambda_kl: 0.1
   lambda_commit: 0.25
   T: 20
   H: 8
   grad_clip: 1.0
-  eval_every: 1000
+  eval_every: 500
   eval_episodes: 50
 ppo:
-  frames: 40000
+  frames: 20480
   frames_per_batch: 1024
   epochs: 4
   minibatch: 256
@@ -30,7 +36,7 @@ ppo:
   gamma: 0.99
   lmbda: 0.95
   entropy: 0.005
-  critic_warmup_iters: 5
+  critic_warmup_iters: 3
   kl_to_bc: 0.05
   lr: 3.0e-5
   critic_lr: 3.0e-4
@@ -40,4 +46,4 @@ eval:
   workers: 2
   baselines: [rule-history, rule-memoryless]
 seed: 0
-checkpoint_every: 500
+checkpoint_every: 250

@@ -1,0 +1,162 @@
+"""`python -m compact_agent.quickstart` (what `make quickstart` runs): a small version of the whole pipeline.
+
+1. collect a small expert dataset (`recipes/quickstart.yaml`),
+2. train COMPACT-VA on it: BC, then a short PPO phase,
+3. train the `short` variant (1 s of history, no memory) the same way on the same data,
+4. evaluate both, and rule-memoryless, on held-out seeds; print the table and the wall time of each phase,
+5. write a GIF of one episode of the trained policy.
+
+`--reference` instead evaluates the reference policies (expert, rule-history, rule-memoryless) on every
+scenario with a few episodes and writes one GIF per scenario: no training, about a minute.
+Re-running continues an interrupted quickstart (`--resume` of each run) and reuses finished ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+DEFAULT_RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "quickstart.yaml"
+REFERENCE_POLICIES = ("expert", "rule-history", "rule-memoryless")
+COLUMNS = ("success_rate", "go_sr", "stop_sr", "collision_rate", "violation_rate", "timeout_rate")
+
+
+def _rate(res: dict[str, Any], key: str) -> str:
+    value = res["metrics"].get(key)
+    if value is None:
+        return "-"
+    ci = res.get("ci95", {}).get(key)
+    if ci and ci[0] is not None and ci[1] is not None:
+        return f"{100 * value:5.1f} [{100 * ci[0]:4.0f},{100 * ci[1]:4.0f}]"
+    return f"{100 * value:5.1f}"
+
+
+def format_table(rows: dict[str, dict[str, Any]], title: str) -> str:
+    """Rows of results (label -> evaluate() output) as a text table of rates in % with 95% intervals."""
+    width = 18
+    lines = [title, f"{'policy':<24}" + "".join(f"{c:>{width}}" for c in COLUMNS)]
+    for label, res in rows.items():
+        lines.append(f"{label:<24}" + "".join(f"{_rate(res, c):>{width}}" for c in COLUMNS))
+    return "\n".join(lines)
+
+
+def _phase_times(out: Path) -> dict[str, float]:
+    from compact_agent.train.logging import read_metrics
+
+    times: dict[str, float] = {}
+    for rec in read_metrics(out):
+        if "phase_wall_s" in rec:
+            times[rec["phase"]] = times.get(rec["phase"], 0.0) + rec["phase_wall_s"]
+        if rec["phase"] == "collect" and "wall_s" in rec:
+            times["collect"] = times.get("collect", 0.0) + rec["wall_s"]
+    return times
+
+
+def _gif(env_id: str, policy: str, seed: int, path: Path) -> Path:
+    from compact_agent.render import render_episodes, write_gif
+
+    frames, fps = render_episodes(env_id, policy, seed=seed, episodes=1)
+    return write_gif(path, frames, fps)
+
+
+def reference(out: Path, episodes: int, seed: int, gif: bool, workers: int) -> int:
+    """Evaluate the reference policies on every scenario and write one GIF per scenario."""
+    import memdrive
+
+    from compact_agent.evaluate import evaluate
+
+    out.mkdir(parents=True, exist_ok=True)
+    for env_id in memdrive.ENV_IDS:
+        rows = {p: evaluate(env_id, p, episodes=episodes, seed=seed, workers=workers, progress=False)
+                for p in REFERENCE_POLICIES}
+        print(format_table(rows, f"\n{env_id}  ({episodes} episodes, seeds {seed}..{seed + episodes - 1})"))
+        if gif:
+            name = env_id.split("/")[-1].split("-")[0].lower()
+            print(f"wrote {_gif(env_id, 'expert', seed, out / f'{name}_expert.gif')}")
+    return 0
+
+
+def quickstart(recipe_path: Path, out: Path, overrides: list[str], gif: bool, progress: bool) -> dict[str, Any]:
+    """Train compact and short with the recipe on shared data, evaluate, print the table; return results."""
+    from compact_agent.evaluate import evaluate
+    from compact_agent.train.cli import train
+    from compact_agent.train.recipe import load_recipe
+
+    t_start = time.perf_counter()
+    runs: dict[str, Path] = {}
+    summaries: dict[str, dict[str, Any]] = {}
+    base_overrides = [f"dataset.root={out / 'data'}", *overrides]
+    for variant in ("compact", "short"):
+        # Evaluation is done below, once, on the same seeds for every policy.
+        recipe = load_recipe(recipe_path, [*base_overrides, f"variant={variant}", f"name=quickstart-{variant}",
+                                           "eval.episodes=0"])
+        run_dir = out / variant
+        runs[variant] = run_dir
+        if (run_dir / "summary.json").is_file():
+            print(f"{variant}: reusing the finished run in {run_dir}")
+            summaries[variant] = json.loads((run_dir / "summary.json").read_text())
+            continue
+        print(f"{variant}: training in {run_dir}", flush=True)
+        summaries[variant] = train(recipe, run_dir, resume=(run_dir / "recipe.json").is_file(), progress=progress)
+    recipe = load_recipe(recipe_path, base_overrides)
+    ev = recipe.eval
+    policies = {
+        "compact BC+PPO": f"checkpoint:{runs['compact'] / 'checkpoints' / 'final'}",
+        "compact BC": f"checkpoint:{runs['compact'] / 'checkpoints' / 'bc'}",
+        "short BC+PPO": f"checkpoint:{runs['short'] / 'checkpoints' / 'final'}",
+        **{name: name for name in ev.baselines},
+    }
+    t_eval = time.perf_counter()
+    tables = {}
+    for env_id in recipe.env:
+        rows = {label: evaluate(env_id, pol, episodes=ev.episodes, seed=ev.seed, workers=ev.workers,
+                                progress=progress) for label, pol in policies.items()}
+        tables[env_id] = rows
+        print(format_table(rows, f"\n{env_id}  ({ev.episodes} held-out episodes, seeds {ev.seed}.."
+                                 f"{ev.seed + ev.episodes - 1}; rates in % [95% CI])"))
+    eval_s = time.perf_counter() - t_eval
+    times = {v: _phase_times(p) for v, p in runs.items()}
+    print("\nwall time per phase (s): " + "; ".join(
+        f"{v}: " + ", ".join(f"{k} {s:.0f}" for k, s in t.items()) for v, t in times.items())
+        + f"; evaluation {eval_s:.0f}; total {time.perf_counter() - t_start:.0f}")
+    if gif:
+        env_id = recipe.env[0]
+        name = env_id.split("/")[-1].split("-")[0].lower()
+        print(f"wrote {_gif(env_id, policies['compact BC+PPO'], ev.seed, out / f'{name}_compact.gif')}")
+    result = {"tables": {e: {k: {"metrics": r["metrics"], "ci95": r.get("ci95")} for k, r in rows.items()}
+                         for e, rows in tables.items()},
+              "phase_wall_s": times, "eval_wall_s": eval_s, "total_wall_s": time.perf_counter() - t_start}
+    (out / "quickstart.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `python -m compact_agent.quickstart`."""
+    parser = argparse.ArgumentParser(prog="python -m compact_agent.quickstart", description=__doc__.splitlines()[0])
+    parser.add_argument("--recipe", default=str(DEFAULT_RECIPE), help="recipe (default recipes/quickstart.yaml)")
+    parser.add_argument("--out", default="runs/quickstart", help="output directory (default runs/quickstart)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a recipe value (repeatable)")
+    parser.add_argument("--reference", action="store_true",
+                        help="only evaluate the reference policies on every scenario (no training)")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per policy with --reference")
+    parser.add_argument("--seed", type=int, default=100_000, help="first seed with --reference")
+    parser.add_argument("--no-gif", action="store_true", help="do not render GIFs")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    try:
+        if args.reference:
+            return reference(Path(args.out), args.episodes, args.seed, not args.no_gif, workers=1)
+        quickstart(Path(args.recipe), Path(args.out), args.overrides, not args.no_gif, not args.no_progress)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"quickstart: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
