@@ -25,6 +25,7 @@ import sys
 import time
 import warnings
 from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -470,13 +471,21 @@ def _run_tasks(
                     _WORKER["env"].close()
                 _WORKER.clear()
             return
-        # spawn: the parent may hold torch threads that fork would copy in a broken state.
+        # spawn: the parent may hold torch threads that fork would copy in a broken state. An executor, not
+        # a Pool: a worker that dies raises BrokenProcessPool here instead of being respawned forever.
         ctx = mp.get_context("spawn")
-        with ctx.Pool(
-            workers, initializer=_worker_init, initargs=(cfg.env_id, cfg.policy, str(staging))
+        with ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_worker_init, initargs=(cfg.env_id, cfg.policy, str(staging))
         ) as pool:
-            for _ in pool.imap_unordered(_worker_episode, todo):
-                bar.update(1)
+            futures = [pool.submit(_worker_episode, task) for task in todo]
+            try:
+                for fut in as_completed(futures):
+                    fut.result()
+                    bar.update(1)
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
     finally:
         bar.close()
 
