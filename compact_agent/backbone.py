@@ -129,8 +129,7 @@ class CompactVA(nn.Module):
         ego_tok = self.ego_enc(ego_buf.reshape(n, *ego_buf.shape[2:]), ego_valid.reshape(n, -1))
         frame = self.tokenizer(obs["objects"].reshape(n, *obs["objects"].shape[2:]),
                                obs["grid"].reshape(n, *obs["grid"].shape[2:]))
-        time_s = (n_seen.reshape(n) - 1).to(frame.dtype) * cfg.dt
-        comps = self.memory.compress(frame, time_s, ego_tok if cfg.qformer_ego else None)
+        comps = self.memory.compress(frame, ego_tok if cfg.qformer_ego else None)
         bufs = [replay(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset)
                 for k, c in enumerate(comps)]
         mem = self.memory.assemble([x.reshape(n, *x.shape[2:]) for x in bufs], n_seen.reshape(n))

@@ -4,8 +4,9 @@ Design (DESIGN.md section 3, docs/model.md):
 
 * Cascade, computed on arrival. A new frame is compressed by every level at once: level 1 reads the frame's
   tokens, level k+1 reads level k's output for that same frame (the paper's cascade). Compression therefore
-  depends only on the frame, its ego-history token and its own episode time, never on when it changes level,
-  and the memory at step t is a pure function of the last T frames.
+  depends only on the frame, its ego-history token and the level's time token, never on when it changes
+  level, and the memory at step t is a pure function of the last T frames (and, through the ego-history
+  token, of the ego states just before them).
 * State. Level k keeps a FIFO of its compressions of the last C_k = n_1 + ... + n_k frames; its oldest n_k
   entries are the frames currently in level k. Per-step cost is one frame through K small Q-formers plus
   one backbone pass over a fixed number of tokens: it does not grow with episode length.
@@ -125,7 +126,8 @@ class HierarchicalMemory(nn.Module):
                 m_in, r_in = m, r
             self.compressors = nn.ModuleList(comps)
             self.buffer_lengths = [max(ages) + 1 for ages, _, _ in self.layout]
-        self.frame_time = TimeEmbedding(d)  # the frame's own episode time, a Q-former conditioning token
+        self.frame_time = TimeEmbedding(d)  # Q-former time token (see compress)
+        self.register_buffer("entry_age", torch.tensor([min(ages) for ages, _, _ in self.layout]), persistent=False)
         self.age = nn.Embedding(cfg.span, d)  # re-applied time embedding in the backbone (age of the frame)
         self.sensor = nn.Parameter(torch.randn(cfg.n_cam, d) * 0.02)  # re-applied camera embedding
         self.empty = nn.Parameter(torch.randn(len(self.layout), d) * 0.02)  # slot before the episode began
@@ -136,18 +138,21 @@ class HierarchicalMemory(nn.Module):
         return [(c, self.cfg.n_cam * m, self.cfg.d_model)
                 for c, (_, m, _) in zip(self.buffer_lengths, self.layout, strict=True)]
 
-    def compress(self, frame: torch.Tensor, time_s: torch.Tensor, ego_token: torch.Tensor | None) -> list[torch.Tensor]:
+    def compress(self, frame: torch.Tensor, ego_token: torch.Tensor | None) -> list[torch.Tensor]:
         """One frame per row: [N, n_cam, n_img, d] -> per level [N, n_cam*m_k, d] (cascade)."""
         x = frame.flatten(1, 2)
         if self.cfg.raw:
             return [x]
-        cond = [self.frame_time(time_s)[:, None]]
-        if ego_token is not None:
-            cond.append(ego_token[:, None])
-        cond_t = torch.cat(cond, dim=1)
+        n = x.shape[0]
+        # Time token of level k: the frame's age when it enters level k. It is fixed per level because the
+        # compression must not depend on when it is read; the backbone re-applies the current age.
+        times = self.frame_time(self.entry_age.to(x.dtype) * self.cfg.dt)  # [K, d]
         outs = []
-        for comp in self.compressors:
-            x = comp(x, cond_t)
+        for k, comp in enumerate(self.compressors):
+            cond = [times[k].expand(n, 1, -1)]
+            if ego_token is not None:
+                cond.append(ego_token[:, None])
+            x = comp(x, torch.cat(cond, dim=1))
             outs.append(x)
         return outs
 

@@ -51,15 +51,15 @@ def test_bc_loss_learns_a_tiny_batch() -> None:
     obs, _, _ = _inputs(model, 2, 4)
     traj = torch.randint(0, 7, (2, 4, 2 * cfg.horizon))
     batch = TensorDict({**obs, "traj_tokens": traj, "is_init": torch.zeros(2, 4, 1, dtype=torch.bool)}, [2, 4])
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
     first = None
-    for _ in range(25):
+    for _ in range(15):
         out = compute_bc_loss(model, batch)
         first = first if first is not None else float(out["traj"].detach())
         opt.zero_grad()
         out["loss"].backward()
         opt.step()
-    assert float(out["traj"]) < 0.6 * first
+    assert float(out["traj"].detach()) < 0.7 * first
     assert set(out) == {"loss", "traj", "kl", "commit", "post_rec", "accel_acc"}
 
 

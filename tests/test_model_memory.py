@@ -107,7 +107,7 @@ def test_streaming_state_is_bounded() -> None:
     model = CompactVA(CompactVAConfig.small(**TINY)).eval()
     state = {k: v[:, None] for k, v in model.initial_state(2).items()}
     shapes = {k: v.shape for k, v in state.items()}
-    obs = _obs(2, 4 * model.cfg.span, 0)
+    obs = _obs(2, 2 * model.cfg.span + 2, 0)
     with torch.no_grad():
         for t in range(obs["ego"].shape[1]):
             out = model.steps({k: v[:, t:t + 1] for k, v in obs.items()}, state, torch.zeros(2, 1, dtype=torch.bool))

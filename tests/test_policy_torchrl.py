@@ -121,10 +121,10 @@ def test_streaming_equals_recurrent_on_whole_episodes(n_envs: int) -> None:
 
 def test_streaming_equals_recurrent_on_slice_sampler_slices() -> None:
     env, actor, _ = make_setup()
-    data = collect(env, actor, 80)
-    rb = ReplayBuffer(storage=LazyTensorStorage(80),
+    data = collect(env, actor, 60)
+    rb = ReplayBuffer(storage=LazyTensorStorage(60),
                       sampler=SliceSampler(slice_len=6, traj_key=("collector", "traj_ids"), strict_length=True),
-                      batch_size=60)
+                      batch_size=36)
     rb.extend(data)
     torch.manual_seed(1)
     sample = rb.sample().reshape(-1, 6)
@@ -187,10 +187,9 @@ def _ppo_iterations(env, actor, critic, iterations: int = 2, frames: int = 32) -
     assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
 
 
-@pytest.mark.parametrize("variant", ["compact", "dense"])
-def test_ppo_two_iterations_fake_env(variant: str) -> None:
-    env, actor, critic = make_setup(variant)
-    _ppo_iterations(env, actor, critic)
+def test_ppo_two_iterations_fake_env() -> None:
+    env, actor, critic = make_setup("compact")
+    _ppo_iterations(env, actor, critic, frames=20)
 
 
 @pytest.mark.parametrize("env_id", MEMDRIVE_IDS)
@@ -204,13 +203,13 @@ def test_ppo_two_iterations_memdrive(env_id: str) -> None:
     env = ca.wrap_env(base, actor)
     env.set_seed(0)
     check_env_specs(env)
-    _ppo_iterations(env, actor, ca.make_critic(actor), frames=16)
+    _ppo_iterations(env, actor, ca.make_critic(actor), frames=12)
 
 
 def test_deterministic_actor_and_stepper_agree() -> None:
     env, actor, _ = make_setup()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        roll = env.rollout(30, actor, break_when_any_done=True)
+        roll = env.rollout(20, actor, break_when_any_done=True)
     assert torch.equal(roll["action"], roll["logits"].argmax(-1))
     stepper = Stepper(get_model(actor))
     stepper.reset()

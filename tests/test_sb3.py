@@ -169,3 +169,37 @@ def test_memdrive_ppo_trains_saves_and_evaluates(tmp_path: Path) -> None:
     pred = PolicyPredictor.for_vec_env(venv, "expert")
     rewards, lengths = evaluate_policy(pred, venv, n_eval_episodes=2, return_episode_rewards=True)
     assert len(rewards) == 2 and all(n > 0 for n in lengths)
+
+
+def test_memdrive_extractor_shapes_and_row_order() -> None:
+    import torch
+
+    from compact_agent.sb3 import MemDriveExtractor
+
+    space = gym.make(FAKE_ID).observation_space
+    ext = MemDriveExtractor(space, features_dim=24)
+    torch.manual_seed(0)
+    obs = {k: torch.rand(3, *v.shape) for k, v in space.spaces.items()}
+    obs["objects"][..., 0] = torch.tensor([1.0, 1.0, 1.0, 0, 0, 0, 0, 0])
+    out = ext(obs)
+    assert out.shape == (3, 24)
+    shuffled = dict(obs, objects=obs["objects"][:, [2, 0, 1, 3, 4, 5, 6, 7]])
+    assert torch.allclose(ext(shuffled), out, atol=1e-6)  # object rows are a set
+    junk = obs["objects"].clone()
+    junk[:, 3:, 1:] = 99.0  # absent rows carry no information
+    assert torch.allclose(ext(dict(obs, objects=junk)), out, atol=1e-6)
+    with pytest.raises(ValueError, match="MemDriveExtractor"):
+        MemDriveExtractor(gym.spaces.Dict({"ego": gym.spaces.Box(0, 1, (6,))}))
+
+
+def test_memdrive_extractor_trains_with_ppo(tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+
+    from compact_agent.sb3 import MemDriveExtractor
+
+    kwargs = {"features_extractor_class": MemDriveExtractor, "features_extractor_kwargs": {"features_dim": 32}}
+    model = PPO("MultiInputPolicy", gym.make(FAKE_ID), n_steps=32, batch_size=32, n_epochs=1, policy_kwargs=kwargs)
+    model.learn(32)
+    model.save(tmp_path / "ext.zip")
+    res = ev.evaluate(FAKE_ID, f"sb3:{tmp_path / 'ext.zip'}", episodes=1, seed=0, expert=None, progress=False)
+    assert res["records"][0]["steps"] > 0
