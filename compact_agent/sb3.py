@@ -4,6 +4,8 @@
   `stable_baselines3.common.evaluation.evaluate_policy` can evaluate them.
 - `load_sb3_policy`: a saved SB3 / sb3-contrib model (PPO, RecurrentPPO, DQN) as a reset()/act(obs) policy,
   which is what `compact-agent eval --policy sb3:PATH` uses.
+- `MemDriveExtractor`: an SB3 features extractor for memdrive's Dict observation (ego MLP, object rows
+  pooled without regard to order, a small CNN over the BEV grid), for `policy_kwargs`.
 
 SB3 model files hold cloudpickled objects: load only files you trust (our own checkpoints never unpickle).
 """
@@ -19,6 +21,9 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
 
 SUPPORTED_ALGOS: tuple[str, ...] = ("PPO", "RecurrentPPO", "DQN")
 
@@ -141,3 +146,44 @@ def load_sb3_policy(path: str | os.PathLike, env: gym.Env, deterministic: bool =
     model = _algo_class(algorithm).load(str(path), device="cpu")
     check_for_correct_spaces(env, model.observation_space, model.action_space)
     return SB3Policy(model, algorithm, deterministic=deterministic)
+
+
+class MemDriveExtractor(BaseFeaturesExtractor):
+    """Features of a memdrive observation {ego (E,), objects (N, F) with a present flag first, grid (C, H, W)}."""
+
+    def __init__(self, observation_space: gym.spaces.Dict, features_dim: int = 128) -> None:
+        shapes = _memdrive_shapes(observation_space)
+        super().__init__(observation_space, features_dim)
+        (e,), (_, f), (c, _, _) = shapes["ego"], shapes["objects"], shapes["grid"]
+        self.ego_net = nn.Sequential(nn.Linear(e, 32), nn.ReLU())
+        self.obj_net = nn.Sequential(nn.Linear(f, 32), nn.ReLU(), nn.Linear(32, 32), nn.ReLU())
+        self.grid_net = nn.Sequential(
+            nn.Conv2d(c, 16, 5, stride=2, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.AdaptiveAvgPool2d(4),
+            nn.Flatten(),
+        )
+        self.head = nn.Sequential(nn.Linear(32 + 32 + 32 * 16, features_dim), nn.ReLU())
+
+    def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, features_dim) features; absent object rows (present flag 0) do not contribute."""
+        objects = observations["objects"]
+        present = (objects[..., 0] > 0.5).to(objects.dtype).unsqueeze(-1)
+        # Row features are >= 0 (ReLU), so zeroing absent rows makes them neutral for the max.
+        rows = (self.obj_net(objects) * present).amax(dim=1)
+        return self.head(torch.cat([self.ego_net(observations["ego"]), rows, self.grid_net(observations["grid"])], 1))
+
+
+def _memdrive_shapes(space: gym.Space) -> dict[str, tuple[int, ...]]:
+    ranks = {"ego": 1, "objects": 2, "grid": 3}
+    if not isinstance(space, gym.spaces.Dict) or set(space.spaces) != set(ranks):
+        raise ValueError(f"MemDriveExtractor: expected a Dict space with keys {sorted(ranks)}, got {space}")
+    shapes = {}
+    for key, rank in ranks.items():
+        sub = space.spaces[key]
+        if not isinstance(sub, gym.spaces.Box) or len(sub.shape) != rank:
+            raise ValueError(f"MemDriveExtractor: observation[{key!r}] must be a rank-{rank} Box, got {sub}")
+        shapes[key] = tuple(sub.shape)
+    return shapes
