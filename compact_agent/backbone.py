@@ -110,15 +110,19 @@ class CompactVA(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def steps(self, obs: dict[str, torch.Tensor], state: dict[str, torch.Tensor], is_init: torch.Tensor,
-              traj: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+              traj: torch.Tensor | None = None, last_only: bool = False) -> dict[str, torch.Tensor]:
         """Run B sequences of L steps. obs [B, L, ...]; state [B, L, ...] = state stored before each step;
         is_init [B, L] bool (re-load the stored state there; step 0 always loads it).
 
         Returns accel_logits [B, L, n_accel], value [B, L], next-state entries `next_<name>` [B, L, ...],
         memory tokens and latent terms; with traj [B, L, 2H] also teacher-forced logits of every token.
+        `last_only`: compress all L frames but decide only at the last step (outputs have L = 1); this is
+        "recompute the memory from the stored frames" for one decision.
         """
         cfg = self.cfg
         b, length = is_init.shape
+        if last_only and traj is not None:
+            raise ValueError("last_only=True is for single decisions; pass traj=None")
         start, offset = segment_starts(is_init)
         bi = torch.arange(b, device=is_init.device)[:, None]
         n_seen = state["mem_step"][..., 0][bi, start] + offset + 1  # frames seen including this one
@@ -130,8 +134,13 @@ class CompactVA(nn.Module):
         frame = self.tokenizer(obs["objects"].reshape(n, *obs["objects"].shape[2:]),
                                obs["grid"].reshape(n, *obs["grid"].shape[2:]))
         comps = self.memory.compress(frame, ego_tok if cfg.qformer_ego else None)
-        bufs = [replay(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset)
+        times = torch.tensor([length - 1], device=is_init.device) if last_only else None
+        bufs = [replay(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset, times)
                 for k, c in enumerate(comps)]
+        if last_only:
+            ego_tok = ego_tok.view(b, length, -1)[:, -1]
+            ego_buf, n_seen, length = ego_buf[:, -1:], n_seen[:, -1:], 1
+            n = b
         mem = self.memory.assemble([x.reshape(n, *x.shape[2:]) for x in bufs], n_seen.reshape(n))
         out: dict[str, torch.Tensor] = {"memory_tokens": mem}
         if self.latent is not None:

@@ -206,19 +206,22 @@ def segment_starts(is_init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return start, t - start
 
 
-def replay(stored: torch.Tensor, new: torch.Tensor, start: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+def replay(stored: torch.Tensor, new: torch.Tensor, start: torch.Tensor, offset: torch.Tensor,
+           times: torch.Tensor | None = None) -> torch.Tensor:
     """Recurrent-mode FIFOs after each step: what `push` gives step by step from the state stored at `start`.
 
-    stored [B, L, C, *] (state going into each step), new [B, L, *] (each step's entry) -> [B, L, C, *].
+    stored [B, L, C, *] (state going into each step), new [B, L, *] (each step's entry), start/offset [B, L]
+    from `segment_starts` -> [B, L, C, *]; with `times` [L'] only those steps -> [B, L', C, *].
     """
     b, length, c = stored.shape[:3]
     dev = stored.device
+    t = torch.arange(length, device=dev) if times is None else times.to(dev)
+    start, offset = start[:, t], offset[:, t]
     ages = torch.arange(c - 1, -1, -1, device=dev)  # age of FIFO slot i (slot C-1 is the newest)
     n_new = (offset + 1)[..., None]  # entries pushed since the segment start, this step included
-    use_new = ages < n_new  # [B, L, C]
+    use_new = ages < n_new  # [B, L', C]
     bi = torch.arange(b, device=dev)[:, None, None]
-    t = torch.arange(length, device=dev)[None, :, None]
-    from_new = new[bi, (t - ages).clamp(min=0)]
+    from_new = new[bi, (t[None, :, None] - ages).clamp(min=0)]
     from_old = stored[bi, start[..., None], (c - 1 - (ages - n_new)).clamp(0, c - 1)]
     mask = use_new.view(*use_new.shape, *([1] * (stored.dim() - 3)))
     return torch.where(mask, from_new, from_old)

@@ -128,3 +128,19 @@ def test_empty_slots_before_episode_start() -> None:
     lvl2 = mem[: 4 * 2]  # the oldest level: 4 frames x 2 cameras x 1 token, all before the episode
     assert torch.allclose(lvl2 - lvl2[0], torch.zeros_like(lvl2))
     assert not torch.allclose(mem[-n_new:], mem[-n_new - 1].expand(n_new, -1))
+
+
+def test_last_only_recompute_equals_streaming_decision() -> None:
+    torch.manual_seed(0)
+    model = CompactVA(CompactVAConfig.small(**TINY)).eval()
+    length = model.cfg.span + 3
+    obs = _obs(2, length, 5)
+    state = {k: v[:, None].expand(2, length, *v.shape[1:]) for k, v in model.initial_state(2).items()}
+    init = torch.zeros(2, length, dtype=torch.bool)
+    with torch.no_grad():
+        full = model.steps(obs, state, init)
+        last = model.steps(obs, state, init, last_only=True)
+    assert last["accel_logits"].shape == (2, 1, 7)
+    assert torch.allclose(last["accel_logits"][:, 0], full["accel_logits"][:, -1], atol=1e-5)
+    for k in model.state_spec():
+        assert torch.equal(last[f"next_{k}"][:, 0], full[f"next_{k}"][:, -1])
