@@ -77,7 +77,8 @@ class OccludedCrossingEnv(MemDriveEnv):
         main_side = int(rng.choice([1, 3]))
         if self.hidden_episode:
             # Seen far away on the approach, inside the hidden stretch when the ego is at the line.
-            self._add_cross(rng, main_side, ego_route, t_stop, float(rng.uniform(15.0, 40.0)), None)
+            # 2.8-4.8 s from the conflict at the stop: far enough to be behind the wall, too close to go.
+            self._add_cross(rng, main_side, ego_route, t_stop, None, float(rng.uniform(2.8, 4.8)))
         elif rng.random() < 0.5:
             # Control: also seen on the approach, but far enough that going at once is safe.
             self._add_cross(rng, main_side, ego_route, t_stop, None, float(rng.uniform(9.0, 14.0)))
