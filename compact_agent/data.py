@@ -55,11 +55,12 @@ def resolve_dataset_dir(path_or_id: str | os.PathLike) -> Path:
         raise ValueError(f"{p} is not a Minari dataset (no data/metadata.json)")
     from minari.storage import get_dataset_path
 
-    q = get_dataset_path(str(path_or_id))
-    if (q / "data" / "metadata.json").exists():
-        return q
+    if not p.is_absolute():
+        q = get_dataset_path(str(path_or_id))
+        if (q / "data" / "metadata.json").exists():
+            return q
     raise FileNotFoundError(
-        f"no Minari dataset at path or id {str(path_or_id)!r} (MINARI_DATASETS_PATH={q.parent})"
+        f"no Minari dataset at path or id {str(path_or_id)!r} (datasets root for ids: {get_dataset_path()})"
     )
 
 

@@ -254,3 +254,40 @@ def test_bad_env_or_policy_writes_nothing(tmp_path) -> None:
     with pytest.raises(ValueError, match="callable"):
         collect(FAKE_ID, "test_collect:nothing_here", 1, 0, tmp_path / "b")
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_real_env_through_the_cli(tmp_path, capsys) -> None:
+    import minari
+
+    from compact_agent.cli import main
+    from compact_agent.trajectory import CONTRACT_ACCEL_BINS
+
+    out = tmp_path / "real"
+    rc = main(["collect", "--env", "memdrive/OccludedCrossing-v0", "--policy", "expert", "--episodes", "3",
+               "--seed", "900", "--out", str(out), "--no-progress"])  # fmt: skip
+    assert rc == 0
+    path = out / "occludedcrossing-expert-v0"
+    assert main(["data", "check", str(path)]) == 0
+    assert "OK" in capsys.readouterr().out
+    ds = minari.MinariDataset(path / "data")
+    assert ds.total_episodes == 3
+    ep = next(ds.iterate_episodes())
+    t = len(ep.rewards)
+    assert ep.observations["grid"].shape == (t + 1, 2, 32, 32) and ep.actions.shape == (t,)
+    for key in (
+        "ego_x",
+        "ego_y",
+        "ego_heading",
+        "ego_speed",
+        "crashed",
+        "violation",
+        "arrived",
+        "line_offset",
+    ):
+        assert ep.infos[key].shape == (t + 1,)
+    # Realised acceleration = the action's bin unless the speed clips at 0 / max or the episode ends mid-step.
+    dv = np.diff(ep.infos["ego_speed"]) / 0.25
+    cmd = np.asarray(CONTRACT_ACCEL_BINS)[ep.actions]
+    assert np.mean(np.abs(dv - cmd) < 1e-6) > 0.9
+    assert list(ds.storage.get_episode_metadata([2]))[0]["seed"] == 902
+    assert main(["data", "check", str(tmp_path / "missing")]) == 2
