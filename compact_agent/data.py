@@ -60,7 +60,7 @@ def resolve_dataset_dir(path_or_id: str | os.PathLike) -> Path:
         if (q / "data" / "metadata.json").exists():
             return q
     raise FileNotFoundError(
-        f"no Minari dataset at path or id {str(path_or_id)!r} (datasets root for ids: {get_dataset_path()})"
+        f"no Minari dataset at path or id {str(path_or_id)!r} (datasets root for ids: {os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')})"
     )
 
 

@@ -210,3 +210,24 @@ def test_data_check_cut_episode(dataset, tmp_path) -> None:
             g[name] = v
     with pytest.raises(ValueError, match="exactly one terminal"):
         check_dataset(str(ds))
+
+
+@pytest.fixture(scope="module")
+def expert_left(tmp_path_factory):
+    root = tmp_path_factory.mktemp("expert")
+    return collect("memdrive/UnprotectedLeft-v0", "expert", 6, 4000, root, progress=False)
+
+
+def test_tokenizer_on_expert_trajectories(expert_left) -> None:
+    data = SequenceData(expert_left, history=20)
+    rows = data.buffer.storage[:]
+    full = rows["future_mask"].all(dim=1)
+    poses = rows["future_pose"][full].double()
+    v0 = rows["pose"][full, 3].double()
+    tok = data.tokenizer
+    assert tok.n_curv_bins == 32 and tok.curv_range[1] > 0.05  # a left turn: positive curvature in range
+    ade, fde = ade_fde(tok.decode(rows["future_tokens"][full], poses[:, 0], v0).double(), poses)
+    assert ade < 0.10 and fde < 0.25
+    assert (rows["future_tokens"][:, 0] == rows["action"]).float().mean() > 0.9
+    w = data.sample_windows(8, generator=torch.Generator().manual_seed(0))
+    assert w["grid"].shape == (8, 20, 2, 32, 32) and w["future_tokens"].shape == (8, 16)
