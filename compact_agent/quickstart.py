@@ -45,12 +45,16 @@ def format_table(rows: dict[str, dict[str, Any]], title: str) -> str:
 
 
 def _phase_times(out: Path) -> dict[str, float]:
+    """Wall (and main-process CPU) seconds per phase of a run, summed over resumes, from metrics.jsonl."""
     from compact_agent.train.logging import read_metrics
 
     times: dict[str, float] = {}
     for rec in read_metrics(out):
         if "phase_wall_s" in rec:
             times[rec["phase"]] = times.get(rec["phase"], 0.0) + rec["phase_wall_s"]
+            if "phase_cpu_s" in rec:
+                key = f"{rec['phase']}_cpu"
+                times[key] = times.get(key, 0.0) + rec["phase_cpu_s"]
         if rec["phase"] == "collect" and "wall_s" in rec:
             times["collect"] = times.get("collect", 0.0) + rec["wall_s"]
     return times

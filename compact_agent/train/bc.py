@@ -243,9 +243,10 @@ def train_bc(run: Run) -> None:
     model = model_of(run.actor)
     opt = make_optimizer(model, b.lr, b.weight_decay)
     run.restore("bc", optimizers={"bc": opt})
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     _fit(run, data, opt, "bc_step", b.steps, b.lr, b.warmup, "bc", "bc")
-    run.logger.log("bc", run.state["bc_step"], {"phase_wall_s": time.perf_counter() - t0})
+    run.logger.log("bc", run.state["bc_step"], {"phase_wall_s": time.perf_counter() - t0,
+                                                "phase_cpu_s": time.process_time() - c0})
     if b.eval_episodes and b.steps:
         ckpt = run.save(f"bc-{run.state['bc_step']:07d}", "bc", optimizers={"bc": opt})
         run.metrics["bc_eval"] = closed_loop_eval(run, ckpt, b.eval_episodes, "bc", run.state["bc_step"])
@@ -258,7 +259,7 @@ def train_dagger(run: Run) -> None:
     model = model_of(run.actor)
     opt = make_optimizer(model, b.lr, b.weight_decay)
     run.restore("dagger", optimizers={"dagger": opt})
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     while run.state["dagger_round"] < g.rounds:
         r = run.state["dagger_round"]
         path = run.out / "dagger" / f"round_{r}.npz"
@@ -272,7 +273,8 @@ def train_dagger(run: Run) -> None:
         run.state["dagger_round"] = r + 1
         run.state["dagger_step"] = 0
         run.save(f"dagger{r}-{g.steps:07d}", "dagger", optimizers={"dagger": opt})
-    run.logger.log("dagger", g.rounds, {"phase_wall_s": time.perf_counter() - t0})
+    run.logger.log("dagger", g.rounds, {"phase_wall_s": time.perf_counter() - t0,
+                                        "phase_cpu_s": time.process_time() - c0})
 
 
 def dagger_rollouts(run: Run, round_: int) -> tuple[TensorDict, dict[str, float]]:

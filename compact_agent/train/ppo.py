@@ -131,7 +131,7 @@ def train_ppo(run: Run) -> None:
     collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                           auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM)
     bar = run.logger.bar(p.frames, f"ppo {run.recipe.variant}", initial=done_frames)
-    t_phase = time.perf_counter()
+    t_phase, c_phase = time.perf_counter(), time.process_time()
     try:
         for data in collector:
             t0 = time.perf_counter()
@@ -203,4 +203,5 @@ def train_ppo(run: Run) -> None:
         bar.close()
         collector.shutdown()
         env.close()
-    run.logger.log("ppo", it, {"phase_wall_s": time.perf_counter() - t_phase})
+    run.logger.log("ppo", it, {"phase_wall_s": time.perf_counter() - t_phase,
+                               "phase_cpu_s": time.process_time() - c_phase})
