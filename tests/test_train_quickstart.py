@@ -1,0 +1,30 @@
+"""The quickstart entry point: the reference mode runs every scenario; bad overrides fail before any work."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from compact_agent import quickstart
+
+
+def test_reference_mode_runs_every_scenario(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert quickstart.main(["--reference", "--episodes", "1", "--no-gif", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    for env_id in ("memdrive/AllWayStop-v0", "memdrive/OccludedCrossing-v0", "memdrive/UnprotectedLeft-v0"):
+        assert env_id in out
+    for policy in quickstart.REFERENCE_POLICIES:
+        assert policy in out
+
+
+def test_bad_override_fails_fast(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert quickstart.main(["--out", str(tmp_path / "q"), "--set", "bc.stepz=3"]) == 2
+    assert "bc.stepz" in capsys.readouterr().err
+    assert not (tmp_path / "q" / "compact").exists()
+
+
+def test_format_table_shows_rates_with_intervals() -> None:
+    res = {"metrics": {"success_rate": 0.5, "go_sr": None}, "ci95": {"success_rate": [0.25, 0.75]}}
+    table = quickstart.format_table({"x": res}, "title")
+    assert "50.0 [  25,  75]" in table and "title" in table
