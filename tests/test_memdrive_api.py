@@ -6,6 +6,7 @@ import hashlib
 import json
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import memdrive
@@ -81,7 +82,9 @@ def test_continuous_action_option() -> None:
 def test_gymnasium_check_env(env_id: str) -> None:
     from gymnasium.utils.env_checker import check_env
 
-    check_env(gym.make(env_id).unwrapped, skip_render_check=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # the checker's complaints are warnings: make them fail
+        check_env(gym.make(env_id, render_mode="rgb_array").unwrapped)
 
 
 @pytest.mark.parametrize("env_id", memdrive.ENV_IDS)
