@@ -101,7 +101,9 @@ def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path) -
     ev = json.loads((out / "eval.json").read_text())
     assert set(ev[ENV]) == {"final", "bc", "rule-memoryless"}
     assert 0.0 <= ev[ENV]["final"]["metrics"]["success_rate"] <= 1.0
-    # The critic warm-up moves only the value head: the policy after PPO iteration 1 is still the BC policy.
+    # After the warm-up iteration the actor itself moves too (PPO updates reach the shared trunk).
+    before, after = _weights(out / "checkpoints" / "bc"), _weights(out / "checkpoints" / "final")
+    assert any(not torch.equal(before[k], after[k]) for k in before if not k.startswith("backbone.value_head."))
     names = [p.name for p in list_checkpoints(out)]
     assert "bc" in names and "final" in names
     _check_all_checkpoints_load(out)

@@ -31,6 +31,7 @@ def test_defaults_validate() -> None:
         ({"bc": {"lr": -1.0}}, "bc.lr"),
         ({"ppo": {"gamma": 1.5}}, "ppo.gamma"),
         ({"ppo": {"minibatch": 10, "slice_len": 4}}, "ppo.minibatch"),
+        ({"ppo": {"frames_per_batch": 100, "slice_len": 16, "minibatch": 32}}, "ppo.slice_len"),
         ({"dagger": {"beta": 2}}, "dagger.beta"),
         ({"variant": "huge"}, "variant"),
         ({"env": ["memdrive/Nope-v0"]}, "env[0]"),

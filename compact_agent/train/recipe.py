@@ -319,6 +319,9 @@ def validate(recipe: Recipe) -> Recipe:
     if p.frames_per_batch % len(recipe.env):
         raise ValueError(f"ppo.frames_per_batch: expected a multiple of the number of envs ({len(recipe.env)}), "
                          f"got {p.frames_per_batch}")
+    if (p.frames_per_batch // len(recipe.env)) % p.slice_len:
+        raise ValueError(f"ppo.slice_len: expected a divisor of the {p.frames_per_batch // len(recipe.env)} "
+                         f"steps per env of a batch (ppo.frames_per_batch / envs), got {p.slice_len}")
     if p.minibatch % p.slice_len or p.minibatch > p.frames_per_batch:
         raise ValueError(f"ppo.minibatch: expected a multiple of ppo.slice_len ({p.slice_len}) and <= "
                          f"ppo.frames_per_batch ({p.frames_per_batch}), got {p.minibatch}")
