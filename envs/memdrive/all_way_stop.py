@@ -63,6 +63,8 @@ class AllWayStopEnv(MemDriveEnv):
                     dist, veh.v = 0.0, 0.0
                     veh.t_stop = t_stop  # already waiting at its line when the episode starts
                 veh.s = target - dist - veh.length / 2
+            # Extreme configs can plan a start before the modelled road: start at its beginning instead.
+            veh.s = max(veh.s, veh.length / 2)
             last_on[a] = veh
             self.vehicles.append(veh)
 
