@@ -294,12 +294,11 @@ class SequenceData:
         hist = index[:, None] - (self.history - 1) + torch.arange(self.history)[None, :]  # [B, T]
         safe = hist.clamp_min(0)
         mask = (hist >= 0) & (td["episode"][safe] == td["episode"][index][:, None])
-        out = td[index].exclude(*self.obs_keys, "info")
+        out = td.exclude(*self.obs_keys, "info")[index]  # exclude first: do not gather frames twice
         for k in (*self.obs_keys, "pose", "action"):
-            v = td[k][safe]
-            m = mask.reshape(*mask.shape, *([1] * (v.ndim - 2)))
-            name = k if k in self.obs_keys else f"history_{k}"
-            out[name] = torch.where(m, v, torch.zeros((), dtype=v.dtype))
+            v = td[k][safe]  # a fresh gathered copy: zero the invalid frames in place
+            v[~mask] = 0
+            out[k if k in self.obs_keys else f"history_{k}"] = v
         out["history_mask"] = mask
         out["info"] = td["info"][index]
         return out
