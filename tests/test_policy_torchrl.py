@@ -22,6 +22,16 @@ from compact_agent.policy import Stepper, get_model, get_module
 torch.set_num_threads(1)
 
 TINY = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Batched envs raise torch's thread count when they start; put it back for every test."""
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(1)
+
+
 MEMDRIVE_IDS = ["memdrive/AllWayStop-v0", "memdrive/OccludedCrossing-v0", "memdrive/UnprotectedLeft-v0"]
 
 
@@ -187,23 +197,44 @@ def _ppo_iterations(env, actor, critic, iterations: int = 2, frames: int = 32) -
     assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
 
 
-def test_ppo_two_iterations_fake_env() -> None:
-    env, actor, critic = make_setup("compact")
+@pytest.mark.parametrize("variant", ["compact", "dense", "compact-cont"])
+def test_ppo_two_iterations_fake_env(variant: str) -> None:
+    env, actor, critic = make_setup(variant)
     _ppo_iterations(env, actor, critic, frames=20)
 
 
-@pytest.mark.parametrize("env_id", MEMDRIVE_IDS)
-def test_ppo_two_iterations_memdrive(env_id: str) -> None:
+def _memdrive_setup(env_id: str):
     memdrive = pytest.importorskip("memdrive")
     del memdrive
     if env_id not in gym.registry:
         pytest.skip(f"{env_id} is not registered yet")
+    torch.manual_seed(0)
     base = GymWrapper(gym.make(env_id), categorical_action_encoding=True)
     actor = ca.make_actor(base, "compact", tiny_config())
     env = ca.wrap_env(base, actor)
     env.set_seed(0)
+    return env, actor
+
+
+@pytest.mark.parametrize("env_id", MEMDRIVE_IDS)
+def test_ppo_two_iterations_memdrive(env_id: str) -> None:
+    env, actor = _memdrive_setup(env_id)
     check_env_specs(env)
     _ppo_iterations(env, actor, ca.make_critic(actor), frames=12)
+
+
+def test_streaming_equals_recurrent_on_memdrive() -> None:
+    env, actor = _memdrive_setup("memdrive/OccludedCrossing-v0")
+    data = collect(env, actor, 30)
+    logits, value, logp = recompute(actor, data)
+    assert torch.allclose(logits, data["logits"], atol=1e-5)
+    assert torch.allclose(value, data["state_value"], atol=1e-5)
+    assert torch.allclose(logp, data["action_log_prob"], atol=1e-5)
+    sl = data[10:30].clone()  # a slice starting mid-episode, from its stored memory
+    assert int(sl["mem_step"][0]) > 0
+    logits, value, _ = recompute(actor, sl)
+    assert torch.allclose(logits, sl["logits"], atol=1e-5)
+    assert torch.allclose(value, sl["state_value"], atol=1e-5)
 
 
 def test_deterministic_actor_and_stepper_agree() -> None:
