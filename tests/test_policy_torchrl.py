@@ -107,6 +107,21 @@ def test_check_env_specs_with_primer() -> None:
     assert int(td["mem_step"]) == 0
 
 
+def test_collector_auto_registers_the_primer() -> None:
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    torch.manual_seed(0)
+    base = GymWrapper(FakeMemdriveEnv(), categorical_action_encoding=True)
+    actor = ca.make_actor(base, "compact", tiny_config())
+    env = TransformedEnv(base, InitTracker())
+    env.set_seed(0)
+    col = Collector(env, actor, frames_per_batch=30, total_frames=30, auto_register_policy_transforms=True)
+    data = next(iter(col))
+    col.shutdown()
+    steps = data["mem_step"].flatten()
+    assert steps[0] == 0 and (steps[1:] == torch.where(data["is_init"].flatten()[1:], 0, steps[:-1] + 1)).all()
+
+
 def test_missing_primer_is_an_error() -> None:
     base = GymWrapper(FakeMemdriveEnv(), categorical_action_encoding=True)
     actor = ca.make_actor(base, "compact", tiny_config())
