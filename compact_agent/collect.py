@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Iterable
@@ -248,6 +249,15 @@ def _worker_init(env_id: str, policy_name: str, staging: str) -> None:
     # policy are built on the first task, where an error propagates to the parent.
     _WORKER.clear()
     _WORKER.update(env_id=env_id, policy_name=policy_name, staging=Path(staging))
+    # A SIGKILLed parent cannot stop its workers; without this they would go on writing episodes into the
+    # staging directory (racing a --resume) and then wait forever on the dead parent's queue.
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+
+
+def _exit_with_parent(parent: int, period: float = 0.5) -> None:
+    while os.getppid() == parent:
+        time.sleep(period)
+    os._exit(1)
 
 
 def _worker_episode(task: tuple[int, int]) -> int:

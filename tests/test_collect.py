@@ -215,7 +215,7 @@ def test_sigkill_then_resume_gives_complete_dataset(tmp_path) -> None:
     import minari
 
     out = tmp_path / "out"
-    args = ["--episodes", "8", "--seed", "3", "--out", str(out), "--dataset-id", "k-v0"]
+    args = ["--episodes", "12", "--seed", "3", "--out", str(out), "--dataset-id", "k-v0", "--workers", "2"]
     proc = subprocess.Popen(_cli(*args), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     staging = out / ".staging-k-v0"
     deadline = time.time() + 60
@@ -223,8 +223,11 @@ def test_sigkill_then_resume_gives_complete_dataset(tmp_path) -> None:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    time.sleep(1.5)  # the orphaned workers notice within 0.5 s and exit: no more episodes appear
     n_staged = len(list(staging.glob("episode_*.npz")))
-    assert 2 <= n_staged < 8, "the run must be killed mid-way"
+    time.sleep(1.5)
+    assert len(list(staging.glob("episode_*.npz"))) == n_staged
+    assert 2 <= n_staged < 12, "the run must be killed mid-way"
     assert not (out / "k-v0").exists()  # nothing that loads as a dataset
     # Without --resume it refuses to clobber the interrupted run.
     r = subprocess.run(_cli(*args), env=_env(), capture_output=True, text=True)
@@ -232,17 +235,10 @@ def test_sigkill_then_resume_gives_complete_dataset(tmp_path) -> None:
     r = subprocess.run(_cli(*args, "--resume"), env=_env(), capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     ds = minari.MinariDataset(out / "k-v0" / "data")
-    ref = collect(
-        FAKE_ID,
-        POLICY,
-        8,
-        3,  # same dynamics without the delay
-        tmp_path / "ref",
-        dataset_id="k-v0",
-        progress=False,
-    )
+    # The uninterrupted reference: the same dynamics without the delay.
+    ref = collect(FAKE_ID, POLICY, 12, 3, tmp_path / "ref", dataset_id="k-v0", progress=False)
     ref_ds = minari.MinariDataset(ref / "data")
-    assert ds.total_episodes == ref_ds.total_episodes == 8
+    assert ds.total_episodes == ref_ds.total_episodes == 12
     assert ds.total_steps == ref_ds.total_steps
     for e1, e2 in zip(ds.iterate_episodes(), ref_ds.iterate_episodes(), strict=True):
         np.testing.assert_array_equal(e1.observations["ego"], e2.observations["ego"])
