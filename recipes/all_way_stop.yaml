@@ -6,7 +6,8 @@ variant: compact
 model:
   d_model: 32
   n_heads: 2
-  n_layers: 2
+  n_layers: 1
+  levels: [[4, 4], [5, 2], [11, 1]]   # 5 s / 20 frames; 74 memory tokens (the default small config has 190)
 dataset:
   policy: expert
   episodes: 300
@@ -37,3 +38,4 @@ eval:
   baselines: [rule-history, rule-memoryless]
 seed: 0
 checkpoint_every: 250
+threads: 1  # the second core runs the env workers; see recipes/quickstart.yaml

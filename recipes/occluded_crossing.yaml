@@ -1,13 +1,14 @@
 # BC on expert rollouts, then PPO fine-tuning, on the dynamic-occlusion scenario.
-# Sized for the goal of issue 4: BC in <= 30 CPU-minutes on 2 cores (a CPU-sized model: d_model 32,
-# 2 layers, the default 5 s / 20-frame hierarchical memory). Results and wall times: docs/training.md.
+# Sized for the goal of issue 4, BC in <= 30 CPU-minutes: a CPU-sized model (d_model 32, 1 layer, 5 s /
+# 20-frame hierarchical memory with 74 tokens), ~0.75 CPU-s per BC step. Results: docs/training.md.
 name: occluded_crossing
 env: memdrive/OccludedCrossing-v0
 variant: compact
 model:
   d_model: 32
   n_heads: 2
-  n_layers: 2
+  n_layers: 1
+  levels: [[4, 4], [5, 2], [11, 1]]   # 5 s / 20 frames; 74 memory tokens (the default small config has 190)
 dataset:
   policy: expert
   episodes: 300
@@ -47,3 +48,4 @@ eval:
   baselines: [rule-history, rule-memoryless]
 seed: 0
 checkpoint_every: 250
+threads: 1  # the second core runs the env workers; see recipes/quickstart.yaml

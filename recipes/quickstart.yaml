@@ -17,7 +17,7 @@ dataset:
   seed: 0
   workers: 2
 bc:
-  steps: 150
+  steps: 300
   batch: 16
   lr: 1.0e-3
   warmup: 20
@@ -41,4 +41,7 @@ eval:
   workers: 2
   baselines: [rule-memoryless]
 seed: 0
-checkpoint_every: 50
+checkpoint_every: 100
+# One torch thread: the other core runs the collection/evaluation workers, and on a busy machine two
+# threads per process spin-wait (measured: ~6x the CPU time per BC step under load).
+threads: 1
