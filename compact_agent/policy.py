@@ -9,6 +9,7 @@ step (and at step 0), so SliceSampler slices starting mid-episode get their real
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -248,9 +250,24 @@ def load_model(path: str | os.PathLike[str]) -> CompactVA:
     if extra:
         raise ValueError(f"{d}: unexpected files {sorted(extra)}; refusing to load anything but "
                          f"{CONFIG_FILE}, {WEIGHTS_FILE} (+ {sorted(_ALLOWED_EXTRA)})")
-    cfg = CompactVAConfig.from_json((d / CONFIG_FILE).read_text())
+    cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
+    try:
+        cfg = CompactVAConfig.from_json(cfg_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{cfg_path}: not valid JSON ({exc})") from exc
+    except (ValueError, TypeError) as exc:  # TypeError: a field of the wrong kind reaches the dataclass
+        raise ValueError(f"{cfg_path}: {exc}") from exc
+    try:
+        tensors = load_file(str(w_path))
+    except SafetensorError as exc:
+        raise ValueError(f"{w_path}: not a readable safetensors file ({exc})") from exc
     model = CompactVA(cfg)
-    model.load_state_dict(load_file(str(d / WEIGHTS_FILE)), strict=True)
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        # torch's message is multi-line; keep its first lines, which name the mismatching tensors.
+        detail = "; ".join(line.strip() for line in str(exc).splitlines()[1:4] if line.strip())
+        raise ValueError(f"{d}: weights in {WEIGHTS_FILE} do not match {CONFIG_FILE}: {detail}") from exc
     return model.eval()
 
 

@@ -98,3 +98,23 @@ def test_load_stepper_checks_the_env_layout(tmp_path) -> None:
     stepper = ca.load_stepper(path, FakeMemdriveEnv())
     obs, _ = FakeMemdriveEnv().reset(seed=0)
     assert 0 <= stepper.act(obs) < 7
+
+
+@pytest.mark.parametrize("corruption", ["json", "list", "field", "weights", "mismatch"])
+def test_corrupt_checkpoints_are_value_errors_naming_the_file(corruption: str, tmp_path) -> None:
+    path = ca.save(ca.make_actor(_env(), "compact", tiny_config()), tmp_path / "ck")
+    cfg = path / "config.json"
+    if corruption == "json":
+        cfg.write_text("{not json")
+    elif corruption == "list":
+        cfg.write_text("[1, 2]")
+    elif corruption == "field":
+        cfg.write_text(cfg.read_text().replace('"d_latent": 32', '"d_latent": "big"'))
+    elif corruption == "weights":
+        w = path / "model.safetensors"
+        w.write_bytes(w.read_bytes()[:100])
+    else:
+        cfg.write_text(cfg.read_text().replace('"d_latent": 32', '"d_latent": 16'))
+    with pytest.raises(ValueError, match=str(path)) as err:
+        ca.load(path)
+    assert "\n" not in str(err.value)
