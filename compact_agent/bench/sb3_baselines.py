@@ -1,0 +1,207 @@
+"""Train stable-baselines3 baselines on a memdrive env, for `compact-agent bench suite --policies sb3:PATH`.
+
+    python -m compact_agent.bench.sb3_baselines --env memdrive/OccludedCrossing-v0 --algo ppo \
+        --timesteps 50000 --seed 0 --out runs/sb3/occluded_ppo.zip
+
+Settings follow highway-env's own `scripts/sb3_highway_{ppo,dqn}.py` (rl-baselines3-zoo has none for
+intersections): PPO pi/vf [256, 256], lr 5e-4, batch 64, 10 epochs, 128 steps per env per rollout; DQN
+[256, 256], lr 5e-4, buffer 15000, learning_starts 200, batch 32, target update every 50 steps.
+RecurrentPPO (no highway-env script) uses the PPO settings plus a 128-unit LSTM, but 4 epochs of batch
+256 (the step-by-step LSTM backward is ~10x slower per minibatch than the MLP's on this CPU). One deliberate change:
+gamma defaults to 0.99, not highway-env's 0.8. highway-env decides at 1 Hz with a dense per-step reward;
+memdrive decides at 4 Hz and pays its main reward (+1 arrive, -1 collision) at the end of 30-140 step
+episodes, where 0.8**40 ~ 1e-4 would make it invisible. `--gamma 0.8` reproduces the original.
+
+The model zip is written atomically (a killed run never leaves a truncated zip at PATH) with a
+`PATH.json` sidecar: settings, timesteps, wall time, training steps/s and the last episodes' returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "dqn")
+EXTRACTORS: tuple[str, ...] = ("flatten", "memdrive")
+
+
+def default_hyperparams(algo: str, n_envs: int) -> dict[str, Any]:
+    """Constructor kwargs (highway-env's sb3 script settings, gamma 0.99) for `algo` with `n_envs` envs."""
+    if algo in ("ppo", "recurrent-ppo"):
+        # highway-env: n_steps = batch_size * 12 // n_cpu with 6 CPUs -> 128 per env.
+        params: dict[str, Any] = {
+            "n_steps": 128,
+            "batch_size": 64,
+            "n_epochs": 10,
+            "learning_rate": 5e-4,
+            "gamma": 0.99,
+            "policy_kwargs": {"net_arch": {"pi": [256, 256], "vf": [256, 256]}},
+        }
+        if algo == "recurrent-ppo":
+            params["policy_kwargs"]["lstm_hidden_size"] = 128
+            # sb3-contrib unrolls the LSTM step by step in Python and backpropagates per minibatch: with
+            # highway-env's 10 epochs x batch 64 it measured 13 steps/s here; 4 x 256 gives ~40 steps/s.
+            params["n_epochs"] = 4
+            params["batch_size"] = 256
+        return params
+    if algo == "dqn":
+        return {
+            "learning_rate": 5e-4,
+            "buffer_size": 15000,
+            "learning_starts": 200,
+            "batch_size": 32,
+            "gamma": 0.99,
+            "train_freq": 1,
+            "gradient_steps": 1,
+            "target_update_interval": 50,
+            "policy_kwargs": {"net_arch": [256, 256]},
+        }
+    raise ValueError(f"algo {algo!r}: expected one of {list(ALGOS)}")
+
+
+def _check_tensorboard(tensorboard_log: str | None) -> None:
+    # SB3 raises only at learn(), after building everything; fail before any work instead.
+    if tensorboard_log is not None and importlib.util.find_spec("tensorboard") is None:
+        raise ValueError(
+            f"--tensorboard-log {tensorboard_log!r}: tensorboard is not installed; drop the option or install it"
+        )
+
+
+def train_baseline(
+    env_id: str,
+    algo: str,
+    timesteps: int,
+    seed: int,
+    out: str | Path,
+    n_envs: int = 4,
+    gamma: float | None = None,
+    extractor: str = "flatten",
+    tensorboard_log: str | None = None,
+    verbose: int = 1,
+    threads: int | None = 1,
+) -> dict[str, Any]:
+    """Train one SB3 baseline on `env_id`, save it atomically at `out` (.zip); return the sidecar metadata."""
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from compact_agent.evaluate import atomic_path, make_env, write_json
+    from compact_agent.sb3 import MemDriveExtractor
+
+    if algo not in ALGOS:
+        raise ValueError(f"algo {algo!r}: expected one of {list(ALGOS)}")
+    if extractor not in EXTRACTORS:
+        raise ValueError(f"extractor {extractor!r}: expected one of {list(EXTRACTORS)}")
+    if not isinstance(timesteps, int) or timesteps < 1:
+        raise ValueError(f"timesteps={timesteps!r}: expected an int >= 1")
+    if not isinstance(n_envs, int) or n_envs < 1:
+        raise ValueError(f"n_envs={n_envs!r}: expected an int >= 1")
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed={seed!r}: expected an int >= 0")
+    out = Path(out)
+    if out.suffix != ".zip":
+        raise ValueError(f"out {str(out)!r}: expected a path ending in .zip (SB3 appends .zip otherwise)")
+    _check_tensorboard(tensorboard_log)
+    if threads is not None:
+        if not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads={threads!r}: expected an int >= 1 or None")
+        # Small MLP updates on a shared 2-core CPU: extra intra-op threads measured ~15x slower, not faster.
+        torch.set_num_threads(threads)
+    make_env(env_id).close()  # an unknown id fails here with the list of known ones
+
+    params = default_hyperparams(algo, n_envs)
+    if gamma is not None:
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma={gamma!r}: expected 0 < gamma <= 1")
+        params["gamma"] = float(gamma)
+    if extractor == "memdrive":
+        params["policy_kwargs"]["features_extractor_class"] = MemDriveExtractor
+    # DummyVecEnv: the 2 shared cores gain little from subprocess envs and the policy update dominates.
+    vec_env = make_vec_env(lambda: make_env(env_id), n_envs=n_envs, seed=seed)
+    if algo == "ppo":
+        from stable_baselines3 import PPO
+
+        model = PPO("MultiInputPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
+                    tensorboard_log=tensorboard_log, **params)
+    elif algo == "recurrent-ppo":
+        from sb3_contrib import RecurrentPPO
+
+        model = RecurrentPPO("MultiInputLstmPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
+                             tensorboard_log=tensorboard_log, **params)
+    else:
+        from stable_baselines3 import DQN
+
+        model = DQN("MultiInputPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
+                    tensorboard_log=tensorboard_log, **params)
+    start = time.perf_counter()
+    model.learn(total_timesteps=timesteps, progress_bar=False)
+    wall = time.perf_counter() - start
+    with atomic_path(out, suffix=".zip") as tmp:
+        model.save(str(tmp))
+    returns = [float(ep["r"]) for ep in model.ep_info_buffer]
+    meta = {
+        "env": env_id,
+        "algo": algo,
+        "timesteps": int(model.num_timesteps),
+        "requested_timesteps": timesteps,
+        "seed": seed,
+        "n_envs": n_envs,
+        "extractor": extractor,
+        "torch_threads": torch.get_num_threads(),
+        "hyperparams": {k: v for k, v in params.items() if k != "policy_kwargs"},
+        "policy_kwargs": {k: (v.__name__ if isinstance(v, type) else v) for k, v in params["policy_kwargs"].items()},
+        "wall_s": wall,
+        "steps_per_s": model.num_timesteps / wall if wall > 0 else None,
+        "last_episodes": len(returns),
+        "last_mean_return": float(np.mean(returns)) if returns else None,
+        "python": platform.python_version(),
+    }
+    write_json(out.with_suffix(".zip.json"), meta)
+    vec_env.close()
+    return meta
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line arguments of `python -m compact_agent.bench.sb3_baselines`."""
+    p = argparse.ArgumentParser(prog="python -m compact_agent.bench.sb3_baselines", description=__doc__.split("\n")[0])
+    p.add_argument("--env", required=True, help="memdrive env id, e.g. memdrive/OccludedCrossing-v0")
+    p.add_argument("--algo", required=True, choices=ALGOS)
+    p.add_argument("--timesteps", type=int, required=True, help="environment steps to train for")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="model path, ending in .zip")
+    p.add_argument("--n-envs", type=int, default=4, help="DummyVecEnv sub-envs (default 4)")
+    p.add_argument("--gamma", type=float, default=None, help="discount (default 0.99; highway-env uses 0.8)")
+    p.add_argument("--extractor", choices=EXTRACTORS, default="flatten",
+                   help="flatten: SB3's CombinedExtractor; memdrive: compact_agent.sb3.MemDriveExtractor")
+    p.add_argument("--tensorboard-log", default=None, help="TensorBoard dir (needs tensorboard installed)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no SB3 training log")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: train, save, print the sidecar metadata; bad input -> one line on stderr, exit 2."""
+    args = build_parser().parse_args(argv)
+    try:
+        meta = train_baseline(
+            args.env, args.algo, args.timesteps, args.seed, args.out, n_envs=args.n_envs, gamma=args.gamma,
+            extractor=args.extractor, tensorboard_log=args.tensorboard_log, verbose=0 if args.quiet else 1,
+            threads=args.threads,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(meta, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
