@@ -1,0 +1,243 @@
+"""Crash safety: SIGKILL at the moments the existing tests do not reach, then rerun / --resume.
+
+Already covered elsewhere: SIGKILL of `collect` while staging episodes on a fake env with one worker
+(tests/test_collect.py) and SIGKILL of `train` mid-phase then `--resume` (tests/test_train_e2e.py). Here:
+`collect` on a memdrive env with two worker processes (no orphans, resume equals an uninterrupted run),
+`collect` killed while it builds the Minari dataset, `eval --json --trace` killed mid-run, and a kill
+injected between the filesystem steps of the checkpoint writers (`compact_agent.save`, `save_checkpoint`).
+`bench suite` has no module yet (compact_agent/bench/suite.py); its test is to be added with it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import memdrive
+import numpy as np
+import pytest
+
+ENV = memdrive.ENV_IDS[1]
+CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _children(pid: int) -> list[int]:
+    """Pids whose parent is `pid` (from /proc; psutil is not a dependency)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _wait_for(cond: object, timeout: float, proc: subprocess.Popen) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if cond():  # type: ignore[operator]
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"process ended (rc {proc.returncode}) before the kill point: "
+                                 f"{proc.stderr.read().decode()[-2000:] if proc.stderr else ''}")
+        time.sleep(0.01)
+    raise AssertionError("kill point not reached in time")
+
+
+def _collect_cmd(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "compact_agent.collect", "--env", ENV, "--policy", "rule-history",
+            "--episodes", "40", "--seed", "5", "--out", str(out), "--dataset-id", "crash-v0", "--no-progress",
+            *extra]
+
+
+def _assert_same_dataset(a: Path, b: Path) -> None:
+    import minari
+
+    da, db = minari.MinariDataset(a / "data"), minari.MinariDataset(b / "data")
+    assert da.total_episodes == db.total_episodes == 40 and da.total_steps == db.total_steps
+    for ea, eb in zip(da.iterate_episodes(), db.iterate_episodes(), strict=True):
+        for k in ("ego", "objects", "grid"):
+            np.testing.assert_array_equal(ea.observations[k], eb.observations[k])
+        np.testing.assert_array_equal(ea.actions, eb.actions)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from compact_agent.collect import collect
+
+    return collect(ENV, "rule-history", 40, 5, tmp_path_factory.mktemp("ref"), dataset_id="crash-v0",
+                   progress=False)
+
+
+def test_sigkill_collect_with_two_workers_then_resume(tmp_path: Path, reference: Path) -> None:
+    from compact_agent.cli import main
+
+    out = tmp_path / "out"
+    staging = out / ".staging-crash-v0"
+    proc = subprocess.Popen(_collect_cmd(out, "--workers", "2"), env=CHILD_ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    _wait_for(lambda: len(list(staging.glob("episode_*.npz"))) >= 3, 120, proc)
+    workers = _children(proc.pid)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_staged = len(list(staging.glob("episode_*.npz")))
+    assert 3 <= n_staged < 40, "the run must be killed mid-way"
+    # Orphaned spawn workers notice the dead parent and exit instead of running on.
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), f"orphaned workers still running: {workers}"
+    # Nothing under the dataset's name: `data check` refuses, a fresh run refuses to clobber the staging.
+    assert not (out / "crash-v0").exists()
+    assert main(["data", "check", str(out / "crash-v0")]) == 2
+    r = subprocess.run(_collect_cmd(out, "--workers", "2"), env=CHILD_ENV, capture_output=True, text=True)
+    assert r.returncode == 2 and "--resume" in r.stderr
+    r = subprocess.run(_collect_cmd(out, "--workers", "2", "--resume"), env=CHILD_ENV, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    _assert_same_dataset(out / "crash-v0", reference)
+    assert main(["data", "check", str(out / "crash-v0")]) == 0
+
+
+def test_sigkill_collect_while_building_the_dataset_then_resume(tmp_path: Path, reference: Path) -> None:
+    from compact_agent.cli import main
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen(_collect_cmd(out), env=CHILD_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _wait_for(lambda: any(out.glob(".build-*/*")), 120, proc)  # Minari is writing the dataset
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "crash-v0").exists(), "a half-built dataset is visible under its final name"
+    assert main(["data", "check", str(out / "crash-v0")]) == 2
+    r = subprocess.run(_collect_cmd(out, "--resume"), env=CHILD_ENV, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    _assert_same_dataset(out / "crash-v0", reference)
+    assert not list(out.glob(".build-*")), "the killed run's build directory was left behind"
+
+
+def test_sigkill_eval_mid_run_leaves_no_results_and_rerun_completes(tmp_path: Path) -> None:
+    from compact_agent.evaluate import evaluate
+
+    js, trace = tmp_path / "r.json", tmp_path / "t.jsonl"
+    cmd = [sys.executable, "-m", "compact_agent.cli", "eval", "--env", ENV, "--policy", "rule-history",
+           "--episodes", "60", "--seed", "3", "--expert", "none", "--json", str(js), "--trace", str(trace)]
+    proc = subprocess.Popen(cmd, env=CHILD_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    buf = b""
+    os.set_blocking(proc.stderr.fileno(), False)  # type: ignore[union-attr]
+    deadline = time.time() + 120
+    while time.time() < deadline:  # tqdm reports episodes done on stderr
+        chunk = proc.stderr.read() if proc.stderr else None  # type: ignore[union-attr]
+        buf += chunk or b""
+        done = [int(m) for m in __import__("re").findall(rb"\| *(\d+)/60", buf)]
+        if done and max(done) >= 5:
+            break
+        assert proc.poll() is None, buf.decode()[-2000:]
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not js.exists() and not trace.exists(), "partial results under the final names"
+    ref = evaluate(ENV, "rule-history", 60, 3, expert=None, json_path=js, trace_path=trace, progress=False)
+    res = json.loads(js.read_text())
+    assert res["episodes"] == 60 and len(res["records"]) == 60 and res["metrics"] == json.loads(
+        json.dumps(ref["metrics"]))
+    assert {json.loads(line)["episode"] for line in trace.read_text().splitlines()} == set(range(60))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "t.jsonl"]  # no temporaries left
+
+
+# ------------------------------------------------------------------------------ kill injected between fs steps
+
+def _inject(mode: str, dest: Path, kill_after: int) -> int:
+    """Save once, then save again over it in a forked child that SIGKILLs itself right after its
+    `kill_after`-th os.replace; return the child's wait status as a signal number (negative) or exit code.
+
+    A fork, not a fresh interpreter: the same kill, without paying torch's import for every kill point.
+    """
+    import gymnasium as gym
+    import torch
+
+    import compact_agent.train.checkpoint as ck
+    from compact_agent import policy as cp
+    from compact_agent.config import CompactVAConfig
+
+    cfg = CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
+                                levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    torch.manual_seed(0)
+    actor = cp.make_actor(gym.make("memdrive/AllWayStop-v0"), "compact", cfg)
+
+    def save() -> None:
+        if mode == "policy":
+            cp.save(actor, dest)
+        else:
+            ck.save_checkpoint(dest, "final", actor, {"phase": "final", "counters": {}},
+                               np_rng=np.random.default_rng(0))
+
+    save()  # a complete first version
+    pid = os.fork()
+    if pid == 0:  # child: never returns into pytest
+        try:
+            calls = [0]
+            real = os.replace
+
+            def replace(a: object, b: object) -> None:
+                real(a, b)
+                calls[0] += 1
+                if calls[0] == kill_after:
+                    os.kill(os.getpid(), signal.SIGKILL)
+
+            os.replace = replace  # type: ignore[assignment]
+            save()
+        finally:
+            os._exit(3)
+    _, status = os.waitpid(pid, 0)
+    return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+
+
+_POLICY_SAVE_DEFECT = ("compact_agent/policy.py save: overwriting an existing checkpoint moves it aside "
+                       "(os.replace(dest, old)) before moving the new one in (os.replace(tmp, dest)); a kill between "
+                       "the two leaves no checkpoint at DIR at all (the previous one survives only in a hidden "
+                       ".DIR.old-* directory that load never looks at)")
+_TRAIN_SAVE_DEFECT = ("compact_agent/train/checkpoint.py save_checkpoint: re-saving a tag (train() saves 'final' "
+                      "twice) moves the old directory aside before renaming the new one in; a kill between the two "
+                      "leaves <out>/latest dangling, so latest_checkpoint raises 'not a complete checkpoint' and "
+                      "`train --resume` cannot continue")
+
+
+@pytest.mark.parametrize("kill_after", [
+    pytest.param(1, marks=pytest.mark.xfail(strict=True, reason=_POLICY_SAVE_DEFECT)), 2])
+def test_policy_save_killed_between_renames_leaves_a_loadable_checkpoint(tmp_path: Path, kill_after: int) -> None:
+    from compact_agent import policy as cp
+
+    dest = tmp_path / "ck"
+    assert _inject("policy", dest, kill_after) == -signal.SIGKILL
+    cp.load(dest)  # the old or the new version, either is complete
+
+
+# save_checkpoint's renames: 1-2 inside compact_agent.save of the temporary dir, 3 moves the old `final`
+# aside, 4 renames the new one in, 5 repoints `latest`.
+@pytest.mark.parametrize("kill_after", [
+    1, 2, pytest.param(3, marks=pytest.mark.xfail(strict=True, reason=_TRAIN_SAVE_DEFECT)), 4, 5])
+def test_train_checkpoint_resave_killed_between_renames_is_resumable(tmp_path: Path, kill_after: int) -> None:
+    from compact_agent import policy as cp
+    from compact_agent.train.checkpoint import latest_checkpoint, read_metadata
+
+    out = tmp_path / "run"
+    assert _inject("train", out, kill_after) == -signal.SIGKILL
+    latest = latest_checkpoint(out)
+    assert latest is not None and read_metadata(latest)["phase"] == "final"
+    cp.load(latest)
