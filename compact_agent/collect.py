@@ -313,11 +313,12 @@ def _to_buffer(index: int, ep: dict[str, np.ndarray]) -> Any:
     observations = obs if obs else ep["obs"]  # non-Dict observation spaces are stored under "obs"
     meta = json.loads(str(ep["meta"]))
     infos = {k[len("info.") :]: v for k, v in ep.items() if k.startswith("info.")}
-    options = {"scenario_params": meta["scenario_params"], "strings": meta["strings"]}
+    # JSON strings: HDF5 attributes cannot hold None, empty dicts or ragged lists that scenario params may have.
+    options = {"scenario_params": json.dumps(meta["scenario_params"]), "strings": json.dumps(meta["strings"])}
     return EpisodeBuffer(
         id=index,
         seed=meta["seed"],
-        options=_h5_safe(options),
+        options=options,
         observations=observations,
         actions=ep["action"],
         rewards=ep["reward"],
@@ -325,19 +326,6 @@ def _to_buffer(index: int, ep: dict[str, np.ndarray]) -> Any:
         truncations=ep["truncated"],
         infos=infos,
     )
-
-
-def _h5_safe(d: dict) -> dict:
-    """HDF5 attributes cannot hold None or nested lists of mixed types: keep those as JSON strings."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out[k] = _h5_safe(v) if v else "{}"
-        elif isinstance(v, (bool, int, float, str)):
-            out[k] = v
-        else:
-            out[k] = json.dumps(v)
-    return out
 
 
 def _build_dataset(cfg: RunConfig, staging: Path, out: Path, info_keys: list[str]) -> Path:

@@ -71,6 +71,30 @@ def open_minari(path_or_id: str | os.PathLike) -> Any:
     return minari.MinariDataset(resolve_dataset_dir(path_or_id) / "data")
 
 
+def episode_metadata(path_or_id: str | os.PathLike, indices: list[int] | None = None) -> list[dict]:
+    """Per-episode metadata of a collected dataset: id, seed, total_steps, scenario_params, strings (decoded)."""
+    ds = open_minari(path_or_id)
+    indices = list(range(ds.total_episodes)) if indices is None else list(indices)
+    out = []
+    for m in ds.storage.get_episode_metadata(indices):
+        opts = m.get("options", {})
+        try:
+            params = json.loads(opts.get("scenario_params", "{}"))
+            strings = json.loads(opts.get("strings", "{}"))
+        except (TypeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"episode {m.get('id')}: malformed scenario metadata ({exc})") from exc
+        out.append(
+            {
+                "id": int(m["id"]),
+                "seed": m.get("seed"),
+                "total_steps": int(m["total_steps"]),
+                "scenario_params": params,
+                "strings": strings,
+            }
+        )
+    return out
+
+
 def _fingerprint(dataset_dir: Path, tokenizer: TrajectoryTokenizer) -> str:
     """Hash of the dataset files' sizes and mtimes plus the tokenizer: the cache key of tokens.npz."""
     h = hashlib.sha256(json.dumps(tokenizer.to_dict(), sort_keys=True).encode())
@@ -314,7 +338,7 @@ class SequenceData:
         idx = start[:, None] + torch.arange(length)[None, :]
         safe = idx.clamp_max(self.num_rows - 1)
         mask = (idx < self.num_rows) & (self._td["episode"][safe] == self._td["episode"][start][:, None])
-        out = self._td[safe].clone()
+        out = self._td[safe]  # advanced indexing: already a copy
         out["mask"] = mask
         is_init = out["is_init"].clone()
         is_init[:, 0] = True

@@ -137,6 +137,8 @@ def test_names() -> None:
 def test_dataset_round_trip_through_minari(tmp_path) -> None:
     import minari
 
+    from compact_agent.data import episode_metadata  # not at module level: workers import this module
+
     out = tmp_path / "data"
     path = collect(FAKE_ID, POLICY, 3, 10, out, dataset_id="fake-expert-v0", progress=False)
     assert path == out / "fake-expert-v0" and (path / "collection.json").exists()
@@ -170,9 +172,11 @@ def test_dataset_round_trip_through_minari(tmp_path) -> None:
         assert "scenario" not in ep.infos  # strings go to the episode metadata
     metas = list(ds.storage.get_episode_metadata(range(3)))
     assert [m["seed"] for m in metas] == [10, 11, 12]
+    decoded = episode_metadata(path)
     env.reset(seed=11)
-    assert metas[1]["options"]["scenario_params"]["line"] == pytest.approx(env.unwrapped.line)
-    assert metas[1]["options"]["strings"]["scenario"] == "fake"
+    assert decoded[1]["seed"] == 11 and decoded[1]["total_steps"] == len(ds[1].rewards)
+    assert decoded[1]["scenario_params"]["line"] == pytest.approx(env.unwrapped.line)
+    assert decoded[1]["strings"]["scenario"] == "fake"
     coll = json.loads((path / "collection.json").read_text())
     assert coll["env_id"] == FAKE_ID and coll["episodes"] == 3 and "ego_heading" in coll["info_keys"]
 
