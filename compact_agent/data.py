@@ -132,6 +132,24 @@ def future_pose_windows(poses: np.ndarray, horizon: int) -> tuple[np.ndarray, np
     return ext[idx], mask
 
 
+def _iter_episode_poses(ddir: Path) -> Any:
+    """Pose arrays [T+1, 4] of every episode; for HDF5 read only the four info datasets, not the frames."""
+    meta = json.loads((ddir / "data" / "metadata.json").read_text())
+    if meta.get("data_format") != "hdf5":
+        for ep in open_minari(ddir).iterate_episodes():
+            yield _episode_poses(ep)
+        return
+    import h5py
+
+    with h5py.File(ddir / "data" / "main_data.hdf5", "r") as f:
+        for i in range(int(meta["total_episodes"])):
+            infos = f[f"episode_{i}/infos"]
+            missing = [k for k in POSE_KEYS if k not in infos]
+            if missing:
+                raise ValueError(f"episode {i} lacks the pose info keys {missing}")
+            yield np.stack([np.asarray(infos[k][()], dtype=np.float64) for k in POSE_KEYS], axis=-1)
+
+
 @dataclass
 class TokenCache:
     """Future poses, controls and tokens of every row of a dataset, with the tokenizer that made them."""
@@ -170,10 +188,8 @@ def compute_tokens(
                     z["future_pose"], z["future_controls"], z["future_tokens"], z["future_mask"], cached_tok
                 )
     request = {"tokenizer": tok.to_dict(), "fit": fit}
-    ds = open_minari(ddir)
     windows, masks, speeds = [], [], []
-    for ep in ds.iterate_episodes():
-        poses = _episode_poses(ep)
+    for poses in _iter_episode_poses(ddir):
         w, m = future_pose_windows(poses, tok.horizon)
         windows.append(w)
         masks.append(m)
