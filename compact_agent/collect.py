@@ -78,9 +78,9 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     dt = time.perf_counter() - t0
-    print(
-        f"wrote {args.episodes} episodes to {path} in {dt:.1f} s ({60 * args.episodes / dt:.1f} episodes/min)"
-    )
+    # After --resume only part of the episodes were played in this run: no rate then.
+    rate = "" if args.resume else f" ({60 * args.episodes / dt:.1f} episodes/min)"
+    print(f"wrote {args.episodes} episodes to {path} in {dt:.1f} s{rate}")
     return 0
 
 
