@@ -9,10 +9,13 @@ step (and at step 0), so SliceSampler slices starting mid-episode get their real
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import json
 import os
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -212,28 +215,53 @@ def wrap_env(env: Any, actor: Any) -> TransformedEnv:
 
 
 # -------------------------------------------------------------------------------------- save / load
+def _exchange(a: Path, b: Path) -> None:
+    """Swap two existing directory entries in one atomic step (Linux renameat2 RENAME_EXCHANGE)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    fn = getattr(libc, "renameat2", None)
+    if fn is None:
+        raise OSError(errno.ENOSYS, "renameat2 is not available", str(b))
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err), str(b))
+
+
 def save(actor: Any, path: str | os.PathLike[str]) -> Path:
-    """Write `config.json` + `model.safetensors` to directory `path` atomically (tmp dir + rename)."""
+    """Write `config.json` + `model.safetensors` to directory `path` atomically.
+
+    The files go to a temporary sibling directory first; a new `path` is then created by one rename, an
+    existing one is swapped with the temporary directory in one atomic exchange, so a crash at any point
+    leaves either the old or the new complete checkpoint at `path` (at worst plus a hidden temporary dir).
+    """
     model = get_model(actor)
     dest = Path(path)
+    if dest.exists() and not dest.is_dir():
+        raise ValueError(f"{dest}: exists and is not a directory")
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
     try:
         (tmp / CONFIG_FILE).write_text(model.cfg.to_json())
         tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
         save_file(tensors, str(tmp / WEIGHTS_FILE))
-        if dest.exists():
-            if not dest.is_dir():
-                raise ValueError(f"{dest}: exists and is not a directory")
-            old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
-            os.replace(dest, old / dest.name)
+        if not dest.exists():
             os.replace(tmp, dest)
-            shutil.rmtree(old)
         else:
-            os.replace(tmp, dest)
+            try:
+                _exchange(tmp, dest)
+            except OSError as exc:
+                if exc.errno not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+                    raise
+                warnings.warn(f"{dest}: the filesystem cannot exchange directories atomically ({exc}); "
+                              "overwriting with two renames (a crash between them leaves no checkpoint)",
+                              stacklevel=2)
+                old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
+                os.replace(dest, old / dest.name)
+                os.replace(tmp, dest)
+                shutil.rmtree(old)
     finally:
         if tmp.exists():
-            shutil.rmtree(tmp)
+            shutil.rmtree(tmp)  # after an exchange this is the previous version
     return dest
 
 

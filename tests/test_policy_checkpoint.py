@@ -118,3 +118,20 @@ def test_corrupt_checkpoints_are_value_errors_naming_the_file(corruption: str, t
     with pytest.raises(ValueError, match=str(path)) as err:
         ca.load(path)
     assert "\n" not in str(err.value)
+
+
+def test_overwrite_is_one_atomic_exchange(tmp_path, monkeypatch) -> None:
+    from compact_agent import policy as cp
+
+    ca.save(ca.make_actor(_env(), "dense", tiny_config("dense")), tmp_path / "ck")
+    calls = []
+
+    def no_replace(a, b):
+        calls.append((a, b))
+        raise AssertionError("overwriting must not move the old checkpoint aside")
+
+    monkeypatch.setattr(cp.os, "replace", no_replace)
+    ca.save(ca.make_actor(_env(), "compact", tiny_config()), tmp_path / "ck")
+    assert calls == []
+    assert get_model(ca.load(tmp_path / "ck")).cfg.variant == "compact"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck"]
