@@ -28,21 +28,35 @@ def _load(module: str) -> tuple[Callable[[argparse.ArgumentParser], None], Calla
     return mod.add_arguments, mod.run
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Build the argument parser with every subcommand."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """Build the parser; only the module of `command` (all of them when None) is imported."""
     parser = argparse.ArgumentParser(prog="compact-agent", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, module, help_text in _COMMANDS:
         p = sub.add_parser(name, help=help_text, description=help_text)
+        if command is not None and name != command:
+            continue  # listed for `--help`, its module not imported
         add_arguments, run = _load(module)
         add_arguments(p)
         p.set_defaults(_run=run)
     return parser
 
 
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand named in argv (the first word that is not an option), if it is one of ours."""
+    names = {name for name, _, _ in _COMMANDS}
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in names else None
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `compact-agent` console script."""
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = _command_of(argv)
+    # An unknown or missing command imports nothing: argparse then reports it.
+    parser = build_parser(command) if command is not None else build_parser("")
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
