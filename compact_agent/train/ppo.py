@@ -5,8 +5,9 @@ One iteration, top to bottom:
 1. the `Collector` rolls the current policy out for `frames_per_batch` steps (its state transforms are
    added to the env explicitly, so `auto_register_policy_transforms=False`);
 2. GAE in recurrent mode: the critic recomputes every value from the stored frames, re-loading the memory
-   stored where `is_init` is set; `shifted=True` with a budget of one slot per truncation in the batch gives
-   exact next values (the stale collection-time `state_value` is dropped first, FACTS.md);
+   stored where `is_init` is set; `shifted=True` with `shifted_budget` = truncations in the batch + 1 (the
+   last step's next entry) gives exact next values (the stale collection-time `state_value` is dropped
+   first, FACTS.md);
 3. the batch is cut into contiguous slices of `slice_len` steps (each slice re-loads the memory stored at
    its first step, so no burn-in is needed) and `epochs` passes of `ClipPPOLoss` run over shuffled
    minibatches of slices, plus an optional KL(pi || pi_BC) penalty to the frozen BC policy;
@@ -141,8 +142,10 @@ def train_ppo(run: Run) -> None:
             stats = _episode_stats(data)
             nxt = data["next"]
             truncs = int((nxt["done"] & ~nxt["terminated"]).reshape(data.shape[0], -1).sum(-1).max())
+            # One slot per internal truncation plus one for the batch's last step (whose next entry
+            # is not the following row); fewer slots would mask samples out (measured).
             gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=critic, shifted=True,
-                      shifted_budget=max(1, truncs))
+                      shifted_budget=truncs + 1)
             data = data.exclude("state_value")
             model.eval()
             with torch.no_grad(), set_recurrent_mode(True):
