@@ -112,12 +112,15 @@ def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path) -
 
 
 def test_critic_warmup_moves_only_the_value_head(tmp_path: Path, data_root: Path) -> None:
-    recipe = parse_recipe(tiny_recipe(data_root, ppo={"frames": 16}, eval={"episodes": 0}))
+    # Episodes cut at 6 steps: the batch holds truncations, which GAE's shifted mode must budget for.
+    recipe = parse_recipe(tiny_recipe(data_root, ppo={"frames": 16, "max_episode_steps": 6}, eval={"episodes": 0}))
     out = tmp_path / "run"
     train(recipe, out, progress=False)
     before, after = _weights(out / "checkpoints" / "bc"), _weights(out / "checkpoints" / "final")
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed and all(k.startswith("backbone.value_head.") for k in changed), changed
+    ppo = [r for r in read_metrics(out, "ppo") if "frames" in r]
+    assert ppo[0]["episodes"] >= 2  # the truncations happened
 
 
 def _spawn(recipe_file: Path, out: Path, resume: bool) -> subprocess.Popen:
