@@ -6,8 +6,9 @@
 Settings follow highway-env's own `scripts/sb3_highway_{ppo,dqn}.py` (rl-baselines3-zoo has none for
 intersections): PPO pi/vf [256, 256], lr 5e-4, batch 64, 10 epochs, 128 steps per env per rollout; DQN
 [256, 256], lr 5e-4, buffer 15000, learning_starts 200, batch 32, target update every 50 steps.
-RecurrentPPO (no highway-env script) uses the PPO settings plus a 128-unit LSTM, but 4 epochs of batch
-256 (the step-by-step LSTM backward is ~10x slower per minibatch than the MLP's on this CPU). One deliberate change:
+RecurrentPPO (no highway-env script) uses the PPO settings plus a 128-unit LSTM, but 64 steps per env
+per rollout, one minibatch of all of them and 4 epochs (sb3-contrib's step-by-step LSTM backward is ~10x
+slower per minibatch than the MLP's on this CPU). One deliberate change:
 gamma defaults to 0.99, not highway-env's 0.8. highway-env decides at 1 Hz with a dense per-step reward;
 memdrive decides at 4 Hz and pays its main reward (+1 arrive, -1 collision) at the end of 30-140 step
 episodes, where 0.8**40 ~ 1e-4 would make it invisible. `--gamma 0.8` reproduces the original.
@@ -48,10 +49,12 @@ def default_hyperparams(algo: str, n_envs: int) -> dict[str, Any]:
         }
         if algo == "recurrent-ppo":
             params["policy_kwargs"]["lstm_hidden_size"] = 128
-            # sb3-contrib unrolls the LSTM step by step in Python and backpropagates per minibatch: with
-            # highway-env's 10 epochs x batch 64 it measured 13 steps/s here; 4 x 256 gives ~40 steps/s.
+            # sb3-contrib unrolls the LSTM step by step in Python and backpropagates each minibatch through
+            # the whole unroll: highway-env's 10 epochs x batch 64 measured 13 steps/s here. Shorter rollouts
+            # (64 per env, truncated BPTT of 16 s) in one minibatch of 4 x 64, 4 epochs, cost ~4x less.
+            params["n_steps"] = 64
             params["n_epochs"] = 4
-            params["batch_size"] = 256
+            params["batch_size"] = 64 * n_envs
         return params
     if algo == "dqn":
         return {
