@@ -1,4 +1,4 @@
-"""The efficiency benchmark's code paths: from-scratch recompute equals streaming, configs, a tiny run."""
+"""The efficiency benchmark's configurations and a tiny end-to-end run (last_only == streaming: test_model_*)."""
 
 from __future__ import annotations
 
@@ -6,28 +6,8 @@ import argparse
 import json
 
 import pytest
-import torch
 
-from compact_agent.backbone import CompactVA
 from compact_agent.bench import efficiency
-from compact_agent.config import CompactVAConfig
-
-
-@pytest.mark.parametrize("variant", ["compact", "naive", "dense"])
-def test_scratch_recompute_equals_streaming(variant: str) -> None:
-    torch.manual_seed(0)
-    cfg = CompactVAConfig.small(variant=variant)
-    model = CompactVA(cfg).eval()
-    length = cfg.span + 3  # longer than the memory: old frames must fall out identically
-    obs = efficiency._random_obs(cfg, length, seed=1)
-    state = {k: v.unsqueeze(1) for k, v in model.initial_state(1).items()}
-    no_init = torch.zeros(1, 1, dtype=torch.bool)
-    with torch.no_grad():
-        for t in range(length):
-            out = model.steps({k: v[:, t:t + 1] for k, v in obs.items()}, state, no_init)
-            state = {k: out[f"next_{k}"] for k in state}
-        scratch = model.steps({k: v[:, -1:] for k, v in obs.items()}, efficiency.scratch_state(model, obs), no_init)
-    torch.testing.assert_close(scratch["accel_logits"], out["accel_logits"], rtol=0, atol=1e-5)
 
 
 def test_case_configs_match_the_paper_token_counts() -> None:

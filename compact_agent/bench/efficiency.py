@@ -8,7 +8,8 @@ A decision is one step: tokenize the new frame, update the memory, one backbone 
 - `dense`: 20 raw frames (6,400 tokens at the paper configuration); raw frame tokens are carried in the state,
   so dense pays only for its backbone pass, the most favourable setting for the baseline.
 - `short`: the paper's short baseline, 9 raw frames (2 s).
-- `compact-scratch`: all 20 frames compressed again, then one backbone pass over the 1,424 memory tokens.
+- `compact-scratch`: all 20 frames compressed again (`steps(..., last_only=True)`), then one backbone pass
+  over the 1,424 memory tokens.
 - `compact-stream`: the state carried; only the new frame goes through the Q-formers.
 
 Peak memory: each configuration runs in a fresh subprocess; its RSS high-water mark
@@ -77,36 +78,6 @@ def _random_obs(cfg: Any, length: int, seed: int = 0) -> dict[str, Any]:
             "grid": torch.rand(1, length, *cfg.grid_shape, generator=g)}
 
 
-def scratch_state(model: Any, obs: dict[str, Any]) -> dict[str, Any]:
-    """The state before the last of L frames, built by compressing the first L-1 frames in one batched pass.
-
-    obs [1, L, ...] are frames 0..L-1 of an episode. Together with `model.steps` on the last frame this is
-    "recompute from scratch": every frame is tokenized and compressed once, the backbone runs once.
-    """
-    import torch
-
-    from compact_agent.memory import replay, segment_starts
-
-    cfg = model.cfg
-    length = obs["ego"].shape[1]
-    prev = {k: v[:, : length - 1] for k, v in obs.items()}
-    n = length - 1
-    empty = {k: v.unsqueeze(1).expand(1, n, *v.shape[1:]) for k, v in model.initial_state(1).items()}
-    start, offset = segment_starts(torch.zeros(1, n, dtype=torch.bool))
-    ego_buf = replay(empty["mem_ego"], prev["ego"], start, offset)[0]  # [n, ego_history, ego_dim]
-    ages = torch.arange(cfg.ego_history - 1, -1, -1)
-    ego_tok = model.ego_enc(ego_buf, ages[None] < (offset[0] + 1)[:, None])
-    frame = model.tokenizer(prev["objects"][0], prev["grid"][0])
-    comps = model.memory.compress(frame, offset[0].to(frame.dtype) * cfg.dt, ego_tok if cfg.qformer_ego else None)
-    state = {"mem_ego": ego_buf[-1:], "mem_step": torch.tensor([[n]])}
-    for k, (c_k, tok, d) in enumerate(model.memory.buffer_shapes()):
-        buf = torch.zeros(1, c_k, tok, d)
-        take = min(c_k, n)
-        buf[0, c_k - take:] = comps[k][n - take:]
-        state[f"mem_l{k}"] = buf
-    return {k: v.unsqueeze(1) for k, v in state.items()}
-
-
 def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int, n_layers: int,
             n_heads: int) -> dict[str, Any]:
     """Time `reps` decisions of one case in this process and read its RSS high-water mark."""
@@ -123,8 +94,12 @@ def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int,
     last = {k: v[:, -1:] for k, v in obs.items()}
     is_init = torch.zeros(1, 1, dtype=torch.bool)
     if case.mode == "compact-scratch":
+        # All frames of the window compressed again in one batched pass; the backbone runs once (last step).
+        empty = {k: v.unsqueeze(1).expand(1, length, *v.shape[1:]) for k, v in model.initial_state(1).items()}
+        no_init = torch.zeros(1, length, dtype=torch.bool)
+
         def decide() -> Any:
-            return model.steps(last, scratch_state(model, obs), is_init)["accel_logits"]
+            return model.steps(obs, empty, no_init, last_only=True)["accel_logits"]
     else:
         # A full memory carried in the state: the streaming step (raw variants carry raw frame tokens).
         state = {k: v.unsqueeze(1) for k, v in model.initial_state(1).items()}
