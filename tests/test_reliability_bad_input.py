@@ -168,9 +168,6 @@ def test_latent_size_mismatch_between_config_and_weights(checkpoint: Path, tmp_p
     assert _snapshot(ck) == before
 
 
-@pytest.mark.xfail(strict=True, reason="compact_agent/policy.py load_model: a config/weights shape mismatch "
-                   "escapes as torch's RuntimeError from load_state_dict (multi-line, not naming the checkpoint) "
-                   "instead of a ValueError naming the directory, so `compact-agent eval` prints a traceback")
 def test_latent_size_mismatch_is_a_value_error_naming_the_checkpoint(checkpoint: Path, tmp_path: Path) -> None:
     from compact_agent import policy as cp
 
@@ -359,14 +356,6 @@ def _corruptions() -> list[tuple[str, Any]]:
 
 
 CORRUPTIONS = _corruptions()
-# Which corruptions policy.load_model turns into a ValueError naming the file (see the xfail reasons).
-_WEIGHTS_DEFECT = ("compact_agent/policy.py load_model: a truncated/empty model.safetensors raises "
-                   "safetensors' SafetensorError (not a ValueError, message without the path), so "
-                   "`compact-agent eval --policy checkpoint:DIR` exits 1 with a traceback instead of exit 2")
-_CONFIG_DEFECT = ("compact_agent/policy.py load_model: unparseable config.json raises json.JSONDecodeError "
-                  "whose message ('Expecting property name ... line 1 column 2') names neither config.json "
-                  "nor the checkpoint directory; a JSON list gives 'config: expected a JSON object, got list', "
-                  "again without the file")
 
 
 @pytest.mark.parametrize(("name", "corrupt"), CORRUPTIONS, ids=[n for n, _ in CORRUPTIONS])
@@ -378,16 +367,13 @@ def test_corrupted_checkpoint_refused_files_untouched(name: str, corrupt: Any, c
     corrupt(ck)
     before = _snapshot(ck)
     listing = sorted(p.name for p in tmp_path.iterdir())
-    with pytest.raises(Exception):  # noqa: B017 -- the exception type is checked by the test below
+    with pytest.raises(ValueError):
         cp.load(ck)
     assert _snapshot(ck) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == listing
 
 
-@pytest.mark.parametrize(("name", "corrupt"), [
-    pytest.param(n, c, marks=pytest.mark.xfail(strict=True, reason=_WEIGHTS_DEFECT)) if "weights" in n
-    or "header" in n else pytest.param(n, c, marks=pytest.mark.xfail(strict=True, reason=_CONFIG_DEFECT))
-    if n in ("garbage-config", "list-config") else (n, c) for n, c in CORRUPTIONS], ids=[n for n, _ in CORRUPTIONS])
+@pytest.mark.parametrize(("name", "corrupt"), CORRUPTIONS, ids=[n for n, _ in CORRUPTIONS])
 def test_corrupted_checkpoint_value_error_naming_the_file(name: str, corrupt: Any, checkpoint: Path,
                                                           tmp_path: Path) -> None:
     from compact_agent import policy as cp
@@ -400,10 +386,8 @@ def test_corrupted_checkpoint_value_error_naming_the_file(name: str, corrupt: An
     assert "config.json" in msg or "model.safetensors" in msg or str(ck) in msg or "codebook_size" in msg, msg
 
 
-@pytest.mark.parametrize(("name", "corrupt"), [
-    pytest.param(n, c, marks=pytest.mark.xfail(strict=True, reason=_WEIGHTS_DEFECT)) if "weights" in n
-    else (n, c) for n, c in CORRUPTIONS if n in ("truncated-weights", "garbage-config")],
-    ids=["truncated-weights", "garbage-config"])
+@pytest.mark.parametrize(("name", "corrupt"), [c for c in CORRUPTIONS if c[0] in ("truncated-weights", "garbage-config")],
+                         ids=["truncated-weights", "garbage-config"])
 def test_corrupted_checkpoint_cli_exit_2(name: str, corrupt: Any, checkpoint: Path, tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     from compact_agent.cli import main

@@ -5,7 +5,7 @@ Already covered elsewhere: SIGKILL of `collect` while staging episodes on a fake
 `collect` on a memdrive env with two worker processes (no orphans, resume equals an uninterrupted run),
 `collect` killed while it builds the Minari dataset, `eval --json --trace` killed mid-run, and a kill
 injected between the filesystem steps of the checkpoint writers (`compact_agent.save`, `save_checkpoint`).
-`bench suite` has no module yet (compact_agent/bench/suite.py); its test is to be added with it.
+`bench suite` killed mid-run then --resume is tested by its owner (tests/test_bench_suite.py).
 """
 
 from __future__ import annotations
@@ -162,9 +162,13 @@ def test_sigkill_eval_mid_run_leaves_no_results_and_rerun_completes(tmp_path: Pa
 
 # ------------------------------------------------------------------------------ kill injected between fs steps
 
+_RENAMES = ("replace", "rename")  # os functions that publish a file system change; plus policy._exchange
+
+
 def _inject(mode: str, dest: Path, kill_after: int) -> int:
     """Save once, then save again over it in a forked child that SIGKILLs itself right after its
-    `kill_after`-th os.replace; return the child's wait status as a signal number (negative) or exit code.
+    `kill_after`-th rename (os.replace, os.rename or compact_agent.policy's atomic exchange); return the
+    negative signal number if it was killed, else its exit code (3: it finished before that rename).
 
     A fork, not a fresh interpreter: the same kill, without paying torch's import for every kill point.
     """
@@ -192,15 +196,20 @@ def _inject(mode: str, dest: Path, kill_after: int) -> int:
     if pid == 0:  # child: never returns into pytest
         try:
             calls = [0]
-            real = os.replace
 
-            def replace(a: object, b: object) -> None:
-                real(a, b)
-                calls[0] += 1
-                if calls[0] == kill_after:
-                    os.kill(os.getpid(), signal.SIGKILL)
+            def killing(real: object) -> object:
+                def wrapped(*a: object, **kw: object) -> object:
+                    out = real(*a, **kw)  # type: ignore[operator]
+                    calls[0] += 1
+                    if calls[0] == kill_after:
+                        os.kill(os.getpid(), signal.SIGKILL)
+                    return out
+                return wrapped
 
-            os.replace = replace  # type: ignore[assignment]
+            for name in _RENAMES:
+                setattr(os, name, killing(getattr(os, name)))
+            if hasattr(cp, "_exchange"):
+                cp._exchange = killing(cp._exchange)  # type: ignore[assignment]
             save()
         finally:
             os._exit(3)
@@ -208,36 +217,40 @@ def _inject(mode: str, dest: Path, kill_after: int) -> int:
     return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
 
 
-_POLICY_SAVE_DEFECT = ("compact_agent/policy.py save: overwriting an existing checkpoint moves it aside "
-                       "(os.replace(dest, old)) before moving the new one in (os.replace(tmp, dest)); a kill between "
-                       "the two leaves no checkpoint at DIR at all (the previous one survives only in a hidden "
-                       ".DIR.old-* directory that load never looks at)")
-_TRAIN_SAVE_DEFECT = ("compact_agent/train/checkpoint.py save_checkpoint: re-saving a tag (train() saves 'final' "
-                      "twice) moves the old directory aside before renaming the new one in; a kill between the two "
-                      "leaves <out>/latest dangling, so latest_checkpoint raises 'not a complete checkpoint' and "
-                      "`train --resume` cannot continue")
+def _every_kill_point(mode: str, tmp_path: Path, check: object) -> list[str]:
+    """Kill the re-save after each of its renames in turn; return what `check(dest)` raised per kill point."""
+    problems = []
+    for k in range(1, 20):
+        dest = tmp_path / f"k{k}" / ("ck" if mode == "policy" else "run")
+        rc = _inject(mode, dest, k)
+        if rc == 3:  # the save finished before a k-th rename: every kill point was tried
+            assert k > 1, "the re-save made no rename at all"
+            return problems
+        assert rc == -signal.SIGKILL, rc
+        try:
+            check(dest)  # type: ignore[operator]
+        except Exception as exc:  # noqa: BLE001 -- reported with the kill point
+            problems.append(f"killed after rename {k}: {type(exc).__name__}: {exc}")
+    raise AssertionError("more than 19 renames in one save")
 
 
-@pytest.mark.parametrize("kill_after", [
-    pytest.param(1, marks=pytest.mark.xfail(strict=True, reason=_POLICY_SAVE_DEFECT)), 2])
-def test_policy_save_killed_between_renames_leaves_a_loadable_checkpoint(tmp_path: Path, kill_after: int) -> None:
+def test_policy_save_killed_after_any_rename_leaves_a_loadable_checkpoint(tmp_path: Path) -> None:
     from compact_agent import policy as cp
 
-    dest = tmp_path / "ck"
-    assert _inject("policy", dest, kill_after) == -signal.SIGKILL
-    cp.load(dest)  # the old or the new version, either is complete
+    assert _every_kill_point("policy", tmp_path, cp.load) == []
 
 
-# save_checkpoint's renames: 1-2 inside compact_agent.save of the temporary dir, 3 moves the old `final`
-# aside, 4 renames the new one in, 5 repoints `latest`.
-@pytest.mark.parametrize("kill_after", [
-    1, 2, pytest.param(3, marks=pytest.mark.xfail(strict=True, reason=_TRAIN_SAVE_DEFECT)), 4, 5])
-def test_train_checkpoint_resave_killed_between_renames_is_resumable(tmp_path: Path, kill_after: int) -> None:
+@pytest.mark.xfail(strict=True, reason="compact_agent/train/checkpoint.py save_checkpoint: re-saving a tag (train() "
+                   "saves 'final' twice) does os.replace(final, old) then os.replace(tmp, final); a SIGKILL between "
+                   "the two leaves <out>/latest pointing at a missing checkpoints/final, so latest_checkpoint raises "
+                   "'... which is not a complete checkpoint' and `train --resume` cannot continue")
+def test_train_checkpoint_resave_killed_after_any_rename_is_resumable(tmp_path: Path) -> None:
     from compact_agent import policy as cp
     from compact_agent.train.checkpoint import latest_checkpoint, read_metadata
 
-    out = tmp_path / "run"
-    assert _inject("train", out, kill_after) == -signal.SIGKILL
-    latest = latest_checkpoint(out)
-    assert latest is not None and read_metadata(latest)["phase"] == "final"
-    cp.load(latest)
+    def check(out: Path) -> None:
+        latest = latest_checkpoint(out)
+        assert latest is not None and read_metadata(latest)["phase"] == "final"
+        cp.load(latest)
+
+    assert _every_kill_point("train", tmp_path, check) == []
