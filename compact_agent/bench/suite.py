@@ -26,7 +26,7 @@ from typing import Any
 
 from memdrive.metrics import RATE_METRICS, aggregate, paired_difference
 
-from compact_agent.evaluate import EXPERT, evaluate, make_env, resolve_policy, write_json
+from compact_agent.evaluate import EXPERT, atomic_path, evaluate, make_env, resolve_policy, write_json
 
 CELL_VERSION = 1
 # Table columns, in order: metric key, header.
@@ -179,7 +179,8 @@ def run_suite(
     }
     write_json(out / "summary.json", summary)
     md = format_summary(summary)
-    (out / "summary.md").write_text(md + "\n")
+    with atomic_path(out / "summary.md") as tmp:
+        tmp.write_text(md + "\n")
     if json_path is not None:
         write_json(json_path, summary)
     return summary
