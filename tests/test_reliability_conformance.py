@@ -97,6 +97,14 @@ def test_common_wrappers(env_id: str, opts: dict) -> None:
         np.testing.assert_array_equal(s_obs[k][-1], p_obs[k])
 
 
+@pytest.mark.parametrize("env_id", memdrive.ENV_IDS)
+def test_make_max_episode_steps_truncates(env_id: str) -> None:
+    env = gym.make(env_id, max_episode_steps=3)
+    env.reset(seed=0)
+    flags = [env.step(3)[2:4] for _ in range(3)]
+    assert flags[:2] == [(False, False)] * 2 and flags[2] == (False, True)
+
+
 def test_vector_env_sync() -> None:
     envs = gym.vector.SyncVectorEnv([lambda e=e: gym.make(e) for e in memdrive.ENV_IDS])
     obs, infos = envs.reset(seed=[0, 1, 2])
