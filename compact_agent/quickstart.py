@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -107,6 +108,11 @@ def quickstart(recipe_path: Path, out: Path, overrides: list[str], gif: bool, pr
         print(f"{variant}: training in {run_dir}", flush=True)
         summaries[variant] = train(recipe, run_dir, resume=(run_dir / "recipe.json").is_file(), progress=progress)
     recipe = load_recipe(recipe_path, base_overrides)
+    if recipe.threads:  # as train() does: also for the evaluation workers spawned below
+        import torch
+
+        torch.set_num_threads(recipe.threads)
+        os.environ["OMP_NUM_THREADS"] = str(recipe.threads)
     ev = recipe.eval
     policies = {
         "compact BC+PPO": f"checkpoint:{runs['compact'] / 'checkpoints' / 'final'}",

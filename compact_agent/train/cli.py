@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import time
 from collections.abc import Mapping, Sequence
@@ -156,6 +157,8 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
 
     if recipe.threads:
         torch.set_num_threads(recipe.threads)
+        # Inherited by the collection/evaluation worker processes spawned later (they start their own torch).
+        os.environ["OMP_NUM_THREADS"] = str(recipe.threads)
     random.seed(recipe.seed)
     np.random.seed(recipe.seed)
     torch.manual_seed(recipe.seed)
