@@ -233,6 +233,14 @@ def compute_tokens(
 
 def dataset_to_tensordict(dataset_dir: str | os.PathLike, tokens: TokenCache | None = None) -> TensorDict:
     """All steps of a Minari dataset as one TensorDict of rows [N] (layout in the module docstring)."""
+    try:
+        return _dataset_to_tensordict(dataset_dir, tokens)
+    except OSError as exc:  # h5py reports truncated or corrupt files as OSError, naming no file
+        raise ValueError(f"dataset {dataset_dir}: unreadable data file ({exc}); run "
+                         f"`compact-agent data check {dataset_dir}`") from exc
+
+
+def _dataset_to_tensordict(dataset_dir: str | os.PathLike, tokens: TokenCache | None) -> TensorDict:
     ds = open_minari(dataset_dir)
     cols: dict[str, list[np.ndarray]] = {}
     info_keys: list[str] | None = None

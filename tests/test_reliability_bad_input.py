@@ -54,20 +54,11 @@ def _spec_cases() -> list[tuple[str, str, Any, str]]:
 
 
 SPEC_CASES = _spec_cases()
-_INT_NONFINITE = ("envs/memdrive/scenario.py _check_number: an int config key given NaN raises "
-                  "'cannot convert float NaN to integer' (a ValueError naming neither key nor value) and given inf "
-                  "raises OverflowError (not a ValueError), from `float(value) != int(value)` before the range check")
 
 
 def _spec_params() -> list[Any]:
-    from memdrive.scenario import COMMON_SPEC
-
-    out = []
-    for env_id, key, value, kind in SPEC_CASES:
-        typ = {**COMMON_SPEC, **_env_classes()[env_id].SPEC}[key][0]
-        marks = [pytest.mark.xfail(strict=True, reason=_INT_NONFINITE)] if typ is int and kind in ("nan", "inf") else []
-        out.append(pytest.param(env_id, key, value, kind, marks=marks, id=f"{env_id.split('/')[1]}-{key}-{kind}"))
-    return out
+    return [pytest.param(env_id, key, value, kind, id=f"{env_id.split('/')[1]}-{key}-{kind}")
+            for env_id, key, value, kind in SPEC_CASES]
 
 
 @pytest.mark.parametrize(("env_id", "key", "value", "kind"), _spec_params())
@@ -95,14 +86,8 @@ def test_option_keys_reject_bad_values(env_id: str, kwargs: dict, match: str) ->
         _env_classes()[env_id](**kwargs)
 
 
-_OCCLUDER_DEFECT = ("envs/memdrive/occluded_crossing.py _validate_extra: occluders with a non-numeric entry "
-                    "(occluders='wall' or [(1, 2, 3, 'x')]) raise float()'s \"could not convert string to float: "
-                    "'w'\", which names neither the occluders key nor the offending rectangle")
-
-
 @pytest.mark.parametrize("value", [
-    pytest.param("wall", marks=pytest.mark.xfail(strict=True, reason=_OCCLUDER_DEFECT)),
-    pytest.param([(1, 2, 3, "x")], marks=pytest.mark.xfail(strict=True, reason=_OCCLUDER_DEFECT)),
+    "wall", [(1, 2, 3, "x")],
     [(-40, -10, -50, -5)], [(float("nan"), -10, -9, -5)], 7])
 def test_occluders_reject_bad_values(value: Any) -> None:
     with pytest.raises(ValueError, match="occluders"):
@@ -436,9 +421,6 @@ def test_truncated_dataset_loader_refuses_and_leaves_files_untouched(dataset: Pa
     assert sorted(str(p) for p in tmp_path.rglob("*")) == listing  # no token cache or lock file left
 
 
-@pytest.mark.xfail(strict=True, reason="compact_agent/data.py dataset_to_tensordict: a truncated main_data.hdf5 "
-                   "escapes as h5py's OSError 'Unable to synchronously open file (truncated file: eof = ...)' "
-                   "naming no file (and not a ValueError, so `compact-agent train` on it prints a traceback)")
 def test_truncated_dataset_loader_error_names_the_file(dataset: Path, tmp_path: Path) -> None:
     from compact_agent.data import dataset_to_tensordict
 
@@ -447,7 +429,7 @@ def test_truncated_dataset_loader_error_names_the_file(dataset: Path, tmp_path: 
     _truncate_h5(ds)
     before = _snapshot(ds)
     listing = sorted(str(p) for p in tmp_path.rglob("*"))
-    with pytest.raises((ValueError, OSError)) as err:
+    with pytest.raises(ValueError) as err:
         dataset_to_tensordict(ds)
     assert "main_data.hdf5" in str(err.value) or str(ds) in str(err.value), str(err.value)
     assert _snapshot(ds) == before

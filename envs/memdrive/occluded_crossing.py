@@ -43,7 +43,10 @@ class OccludedCrossingEnv(MemDriveEnv):
         except TypeError as exc:
             raise ValueError(f"config occluders={value!r}: expected a list of (x0, y0, x1, y1)") from exc
         for k, r in enumerate(items):
-            arr = np.asarray(r, dtype=float).reshape(-1)
+            try:
+                arr = np.asarray(r, dtype=float).reshape(-1)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"config occluders[{k}]={r!r}: expected 4 numbers (x0, y0, x1, y1)") from exc
             if arr.shape != (4,) or not np.all(np.isfinite(arr)) or arr[0] >= arr[2] or arr[1] >= arr[3]:
                 raise ValueError(f"config occluders[{k}]={r!r}: expected (x0, y0, x1, y1) with x0 < x1, y0 < y1")
             if rect_on_road(tuple(arr)):

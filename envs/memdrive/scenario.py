@@ -56,10 +56,11 @@ class UnknownConfigKeyError(ValueError, TypeError):
 def _check_number(key: str, value: Any, typ: type, lo: float, hi: float) -> Any:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ValueError(f"config {key}={value!r}: expected a {typ.__name__} in [{lo}, {hi}]")
+    # Finite and in range first: NaN/inf would otherwise reach int() and raise an error naming no key.
+    if not (np.isfinite(float(value)) and lo <= float(value) <= hi):
+        raise ValueError(f"config {key}={value!r} out of range: expected a finite {typ.__name__} in [{lo}, {hi}]")
     if typ is int and float(value) != int(value):
         raise ValueError(f"config {key}={value!r}: expected an integer in [{lo}, {hi}]")
-    if not (lo <= float(value) <= hi):
-        raise ValueError(f"config {key}={value!r} out of range: expected {typ.__name__} in [{lo}, {hi}]")
     return typ(value)
 
 
