@@ -227,6 +227,28 @@ def _exchange(a: Path, b: Path) -> None:
         raise OSError(err, os.strerror(err), str(b))
 
 
+def replace_dir(tmp: Path, dest: Path) -> None:
+    """Put the complete directory `tmp` at `dest` atomically; an existing `dest` ends up at `tmp`.
+
+    A new `dest` is one rename; an existing one is swapped in one atomic exchange, so a crash at any point
+    leaves either the old or the new complete directory at `dest`. The caller removes `tmp` afterwards.
+    """
+    if not dest.exists():
+        os.replace(tmp, dest)
+        return
+    try:
+        _exchange(tmp, dest)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+            raise
+        warnings.warn(f"{dest}: the filesystem cannot exchange directories atomically ({exc}); "
+                      "overwriting with two renames (a crash between them leaves no checkpoint)", stacklevel=3)
+        old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
+        os.replace(dest, old / dest.name)
+        os.replace(tmp, dest)
+        shutil.rmtree(old)
+
+
 def save(actor: Any, path: str | os.PathLike[str]) -> Path:
     """Write `config.json` + `model.safetensors` to directory `path` atomically.
 
@@ -244,21 +266,7 @@ def save(actor: Any, path: str | os.PathLike[str]) -> Path:
         (tmp / CONFIG_FILE).write_text(model.cfg.to_json())
         tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
         save_file(tensors, str(tmp / WEIGHTS_FILE))
-        if not dest.exists():
-            os.replace(tmp, dest)
-        else:
-            try:
-                _exchange(tmp, dest)
-            except OSError as exc:
-                if exc.errno not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
-                    raise
-                warnings.warn(f"{dest}: the filesystem cannot exchange directories atomically ({exc}); "
-                              "overwriting with two renames (a crash between them leaves no checkpoint)",
-                              stacklevel=2)
-                old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
-                os.replace(dest, old / dest.name)
-                os.replace(tmp, dest)
-                shutil.rmtree(old)
+        replace_dir(tmp, dest)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)  # after an exchange this is the previous version

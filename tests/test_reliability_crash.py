@@ -240,10 +240,6 @@ def test_policy_save_killed_after_any_rename_leaves_a_loadable_checkpoint(tmp_pa
     assert _every_kill_point("policy", tmp_path, cp.load) == []
 
 
-@pytest.mark.xfail(strict=True, reason="compact_agent/train/checkpoint.py save_checkpoint: re-saving a tag (train() "
-                   "saves 'final' twice) does os.replace(final, old) then os.replace(tmp, final); a SIGKILL between "
-                   "the two leaves <out>/latest pointing at a missing checkpoints/final, so latest_checkpoint raises "
-                   "'... which is not a complete checkpoint' and `train --resume` cannot continue")
 def test_train_checkpoint_resave_killed_after_any_rename_is_resumable(tmp_path: Path) -> None:
     from compact_agent import policy as cp
     from compact_agent.train.checkpoint import latest_checkpoint, read_metadata

@@ -183,7 +183,7 @@ RECIPE = Path(__file__).resolve().parent.parent / "recipes" / "quickstart.yaml"
 KEYS = st.sampled_from(["bc.lr", "bc.steps", "bc.batch", "ppo.frames", "seed", "model.d_model", "model.levels",
                         "dataset.episodes", "dataset.policy", "nosuch", "bc.nosuch", "bc", "model.x.y", ".",
                         "bc..lr", "env", "variant", "threads"])
-# Malformed YAML values ("'[") are left to the xfail below.
+# Malformed YAML values ("'[") have their own test below.
 VALUES = st.sampled_from(["1", "0", "-1", "1e-3", "abc", "[1, 2]", "{a: 1}", "", "null", "true", "1.5", "[[8, 1]]",
                           "expert", "compact"])
 
@@ -203,9 +203,6 @@ def test_set_overrides_parse_or_raise_value_error(pairs: list[tuple[str, str]], 
     assert recipe.to_dict()["name"] == "quickstart"
 
 
-@pytest.mark.xfail(strict=True, reason="compact_agent/train/recipe.py _apply_override: the value of `--set KEY=VALUE` "
-                   "goes through yaml.safe_load unguarded, so malformed YAML (--set bc.lr=\"'[\") raises "
-                   "yaml.scanner.ScannerError (not a ValueError): `compact-agent train` exits 1 with a traceback")
 @pytest.mark.parametrize("value", ["'[", "[1, 2", "{a: "])
 def test_set_override_with_malformed_yaml_is_a_value_error(value: str) -> None:
     from compact_agent.train.recipe import parse_recipe

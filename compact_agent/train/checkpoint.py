@@ -31,6 +31,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from compact_agent.policy import replace_dir
+
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 METADATA = "metadata.json"
@@ -116,13 +118,10 @@ def save_checkpoint(
     for f in tmp.iterdir():  # a checkpoint must survive a power cut, not only a killed process
         with open(f, "rb") as fh:
             os.fsync(fh.fileno())
-    if final.exists():  # re-saving the same tag after a resume: the older copy is replaced
-        old = root / f".old-{tag}-{os.getpid()}"
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, final)
+    # Re-saving a tag (after a resume, or `final` twice) swaps atomically: `latest` never dangles.
+    replace_dir(tmp, final)
+    if tmp.exists():
+        shutil.rmtree(tmp)  # the previous version of the tag
     _point_latest(Path(out), final)
     _prune(root, keep, protect=final)
     return final
