@@ -147,3 +147,19 @@ def test_bad_names_exit_2_before_any_work(
     assert main(["bench", "suite", *extra, "--out", str(out), "--no-progress"]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("algo, expected, steps", [("dqn", "DQN", 300), ("recurrent-ppo", "RecurrentPPO", 128)])
+def test_sb3_dqn_and_recurrent_ppo_save_and_load_as_policies(tmp_path: Path, algo: str, expected: str, steps: int) -> None:
+    from compact_agent.evaluate import make_env, resolve_policy, run_episode
+    from compact_agent.sb3 import sb3_algorithm
+
+    model = tmp_path / f"{algo}.zip"
+    meta = train_baseline(ENVS[1], algo, timesteps=steps, seed=1, out=model, n_envs=1, verbose=0)
+    assert sb3_algorithm(model) == expected and meta["timesteps"] >= steps
+    env = make_env(ENVS[1])
+    try:
+        infos, outcome = run_episode(env, resolve_policy(f"sb3:{model}", env), seed=4)
+    finally:
+        env.close()
+    assert infos[0]["seed"] == 4 and (outcome["terminated"] or outcome["truncated"])
