@@ -9,4 +9,5 @@ nav:
   - Model: model.md
   - Training: training.md
   - Benchmarks: benchmarks.md
+  - Suite benchmark: benchmarks_suite.md
   - Reliability: reliability.md
