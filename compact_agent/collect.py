@@ -489,15 +489,10 @@ def _run_tasks(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m compact_agent.collect ...`: the same command without the other subcommands' imports."""
-    parser = argparse.ArgumentParser(prog="compact-agent collect", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"compact-agent collect: error: {exc}", file=sys.stderr)
-        return 2
+    """`python -m compact_agent.collect ...`: the same as `compact-agent collect ...`."""
+    from compact_agent.cli import main as cli_main
+
+    return cli_main(["collect", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -157,15 +157,10 @@ def check_dataset(path: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m compact_agent.data_cli check PATH`, without the other subcommands' imports."""
-    parser = argparse.ArgumentParser(prog="compact-agent data")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"compact-agent data: error: {exc}", file=sys.stderr)
-        return 2
+    """`python -m compact_agent.data_cli check PATH`: the same as `compact-agent data check PATH`."""
+    from compact_agent.cli import main as cli_main
+
+    return cli_main(["data", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
