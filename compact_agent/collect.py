@@ -34,6 +34,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from compact_agent.checks import require_int
+
 # Pose keys the trajectory tokenizer needs at every step (docs/contracts.md).
 POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
 STAGING_PREFIX = ".staging-"
@@ -405,12 +407,9 @@ def collect(
     progress: bool = True,
 ) -> Path:
     """Collect `episodes` episodes of `policy` on `env_id` into a Minari dataset under `out`; return its path."""
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
-    if not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    require_int("episodes", episodes, 1)
+    require_int("workers", workers, 1)
+    require_int("seed", seed, 0)
     dataset_id = dataset_id or default_dataset_id(env_id, policy)
     _check_dataset_id(dataset_id)
     out = Path(out)

@@ -37,6 +37,8 @@ from memdrive.metrics import (
 )
 from tqdm import tqdm
 
+from compact_agent.checks import require_int
+
 
 class Policy(Protocol):
     """What evaluation needs of a policy: reset at episode start, then one action per observation."""
@@ -239,12 +241,9 @@ def evaluate(
     The expert is also run on the same seeds (unless it is the policy itself, or `expert` is None) so that
     the stop duration error can be paired by seed.
     """
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes={episodes!r}: expected an int >= 1")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers={workers!r}: expected an int >= 1")
-    if not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed={seed!r}: expected an int >= 0")
+    require_int("episodes", episodes, 1)
+    require_int("workers", workers, 1)
+    require_int("seed", seed, 0)
     specs: dict[str, PolicySpec] = {"policy": policy_name}
     expert_is_policy = expert is not None and policy_name == expert
     if expert is not None and not expert_is_policy:

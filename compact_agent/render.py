@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from compact_agent.checks import require_int
 from compact_agent.evaluate import PolicySpec, atomic_path, make_env, resolve_policy, to_env_action
 
 
@@ -21,8 +22,7 @@ def render_episodes(
     env_kwargs: Mapping[str, Any] | None = None,
 ) -> tuple[list[np.ndarray], float]:
     """RGB frames of `episodes` episodes (seeds seed, seed+1, ...) and the env's frames per second."""
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes={episodes!r}: expected an int >= 1")
+    require_int("episodes", episodes, 1)
     env = make_env(env_id, env_kwargs, render_mode="rgb_array")
     try:
         policy = resolve_policy(policy_name, env)

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from compact_agent.checks import require_int
+
 ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "dqn")
 EXTRACTORS: tuple[str, ...] = ("flatten", "memdrive")
 
@@ -103,19 +105,15 @@ def train_baseline(
         raise ValueError(f"algo {algo!r}: expected one of {list(ALGOS)}")
     if extractor not in EXTRACTORS:
         raise ValueError(f"extractor {extractor!r}: expected one of {list(EXTRACTORS)}")
-    if not isinstance(timesteps, int) or timesteps < 1:
-        raise ValueError(f"timesteps={timesteps!r}: expected an int >= 1")
-    if not isinstance(n_envs, int) or n_envs < 1:
-        raise ValueError(f"n_envs={n_envs!r}: expected an int >= 1")
-    if not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed={seed!r}: expected an int >= 0")
+    require_int("timesteps", timesteps, 1)
+    require_int("n_envs", n_envs, 1)
+    require_int("seed", seed, 0)
     out = Path(out)
     if out.suffix != ".zip":
         raise ValueError(f"out {str(out)!r}: expected a path ending in .zip (SB3 appends .zip otherwise)")
     _check_tensorboard(tensorboard_log)
     if threads is not None:
-        if not isinstance(threads, int) or threads < 1:
-            raise ValueError(f"threads={threads!r}: expected an int >= 1 or None")
+        require_int("threads", threads, 1)
         # Small MLP updates on a shared 2-core CPU: extra intra-op threads measured ~15x slower, not faster.
         torch.set_num_threads(threads)
     make_env(env_id).close()  # an unknown id fails here with the list of known ones

@@ -26,6 +26,7 @@ from typing import Any
 
 from memdrive.metrics import RATE_METRICS, aggregate, paired_difference
 
+from compact_agent.checks import require_int
 from compact_agent.evaluate import EXPERT, atomic_path, evaluate, make_env, resolve_policy, write_json
 
 CELL_VERSION = 1
@@ -135,12 +136,9 @@ def run_suite(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate every (env, policy) cell on seeds seed..seed+episodes-1, then summarise; return the summary."""
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes={episodes!r}: expected an int >= 1")
-    if not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed={seed!r}: expected an int >= 0")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers={workers!r}: expected an int >= 1")
+    require_int("episodes", episodes, 1)
+    require_int("seed", seed, 0)
+    require_int("workers", workers, 1)
     envs, policies = list(envs), list(policies)
     ref = validate(envs, policies, reference)
     out = Path(out)
