@@ -412,7 +412,7 @@ def collect(
     require_int("seed", seed, 0)
     dataset_id = dataset_id or default_dataset_id(env_id, policy)
     _check_dataset_id(dataset_id)
-    out = Path(out)
+    out = Path(out).absolute()  # Minari resolves data paths against its own root: a relative one doubles
     final = out / dataset_id
     if final.exists():
         raise ValueError(f"dataset {final} already exists; choose another --dataset-id or --out")

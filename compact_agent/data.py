@@ -46,7 +46,7 @@ OBS_KEYS = ("ego", "objects", "grid")
 
 def resolve_dataset_dir(path_or_id: str | os.PathLike) -> Path:
     """Dataset directory (the one holding `data/`) from a path (dataset or its data/ dir) or a Minari id."""
-    p = Path(path_or_id)
+    p = Path(path_or_id).absolute()  # Minari joins relative data paths onto its own root
     if (p / "data" / "metadata.json").exists():
         return p
     if (p / "metadata.json").exists() and p.name == "data":
@@ -55,7 +55,7 @@ def resolve_dataset_dir(path_or_id: str | os.PathLike) -> Path:
         raise ValueError(f"{p} is not a Minari dataset (no data/metadata.json)")
     from minari.storage import get_dataset_path
 
-    if not p.is_absolute():
+    if not Path(path_or_id).is_absolute():
         q = get_dataset_path(str(path_or_id))
         if (q / "data" / "metadata.json").exists():
             return q

@@ -181,6 +181,19 @@ def test_dataset_round_trip_through_minari(tmp_path) -> None:
     assert coll["env_id"] == FAKE_ID and coll["episodes"] == 3 and "ego_heading" in coll["info_keys"]
 
 
+def test_relative_output_path(tmp_path, monkeypatch) -> None:
+    """`--out runs/data` (relative, as `make quickstart` uses) must not double the path inside Minari."""
+    import minari
+
+    from compact_agent.data import dataset_to_tensordict
+
+    monkeypatch.chdir(tmp_path)
+    path = collect(FAKE_ID, POLICY, 2, 0, Path("runs") / "data", dataset_id="rel-v0", progress=False)
+    assert path.is_absolute() and (tmp_path / "runs" / "data" / "rel-v0" / "data" / "main_data.hdf5").exists()
+    assert minari.MinariDataset(path / "data").total_episodes == 2
+    assert int(dataset_to_tensordict(Path("runs") / "data" / "rel-v0")["episode"].max()) == 1
+
+
 def test_two_workers_match_one(tmp_path) -> None:
     import minari
 
