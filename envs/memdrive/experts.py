@@ -89,6 +89,10 @@ class _Base:
         self.observe(obs)
         if off > 0.3:
             self.committed = True
+        return self._decide(obs)
+
+    def _decide(self, obs: dict[str, np.ndarray]) -> Any:
+        """Go or hold, the acceleration for it, one decision step of time, in the env's action format."""
         go = self.committed or self.may_go(obs)
         a = self._control(obs, go)
         self.t += self.dt
@@ -359,12 +363,7 @@ class RuleMemorylessPolicy(_RuleLogic):
             self._start_episode()
         self.ego_t_stop = self.t if self.stopped_now(obs) else None
         self.committed = float(obs["ego"][4]) > 0.3
-        go = self.committed or self.may_go(obs)
-        a = self._control(obs, go)
-        self.t += self.dt
-        if self.continuous:
-            return np.array([np.clip(a, -6.0, 3.0)], dtype=np.float32)
-        return _bin(a)
+        return self._decide(obs)
 
     def vehicles(self, obs: dict[str, np.ndarray]) -> list[Track]:
         """Detections of this frame as tracks without speed."""
