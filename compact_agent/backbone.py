@@ -110,7 +110,8 @@ class CompactVA(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def steps(self, obs: dict[str, torch.Tensor], state: dict[str, torch.Tensor], is_init: torch.Tensor,
-              traj: torch.Tensor | None = None, last_only: bool = False) -> dict[str, torch.Tensor]:
+              traj: torch.Tensor | None = None, last_only: bool = False,
+              decode: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Run B sequences of L steps. obs [B, L, ...]; state [B, L, ...] = state stored before each step;
         is_init [B, L] bool (re-load the stored state there; step 0 always loads it).
 
@@ -118,6 +119,8 @@ class CompactVA(nn.Module):
         memory tokens and latent terms; with traj [B, L, 2H] also teacher-forced logits of every token.
         `last_only`: compress all L frames but decide only at the last step (outputs have L = 1); this is
         "recompute the memory from the stored frames" for one decision.
+        `decode` [B, L] bool: compress every frame but run the latent and backbone only where True (the
+        steps a loss counts); the decision outputs are then flat over those steps, [n_decoded, ...].
         """
         cfg = self.cfg
         b, length = is_init.shape
@@ -137,11 +140,21 @@ class CompactVA(nn.Module):
         times = torch.tensor([length - 1], device=is_init.device) if last_only else None
         bufs = [replay(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset, times)
                 for k, c in enumerate(comps)]
+        if last_only and decode is not None:
+            raise ValueError("last_only and decode are exclusive")
         if last_only:
             ego_tok = ego_tok.view(b, length, -1)[:, -1]
             ego_buf, n_seen, length = ego_buf[:, -1:], n_seen[:, -1:], 1
             n = b
-        mem = self.memory.assemble([x.reshape(n, *x.shape[2:]) for x in bufs], n_seen.reshape(n))
+        flat_bufs = [x.reshape(n, *x.shape[2:]) for x in bufs]
+        seen = n_seen.reshape(n)
+        if decode is not None:
+            sel = decode.reshape(n)
+            flat_bufs, seen, ego_tok = [x[sel] for x in flat_bufs], seen[sel], ego_tok[sel]
+            if traj is not None:
+                traj = traj.reshape(n, -1)[sel]
+            n = int(sel.sum())
+        mem = self.memory.assemble(flat_bufs, seen)
         out: dict[str, torch.Tensor] = {"memory_tokens": mem}
         if self.latent is not None:
             lat = self.latent.prior_token(mem)
@@ -154,8 +167,9 @@ class CompactVA(nn.Module):
             seq.append(self.backbone.embed_traj(traj.reshape(n, -1)[:, :-1]))
         h = self.backbone(torch.cat(seq, dim=1))
         p = mem.shape[1] + 1  # intent position
-        out["accel_logits"] = self.backbone.accel_head(h[:, p]).view(b, length, -1)
-        out["value"] = self.backbone.value_head(h[:, p]).view(b, length)
+        shape = (n,) if decode is not None else (b, length)
+        out["accel_logits"] = self.backbone.accel_head(h[:, p]).view(*shape, -1)
+        out["value"] = self.backbone.value_head(h[:, p]).view(shape)
         if traj is not None:
             ht = h[:, p:]  # predicts tokens 0..2H-1
             out["traj_accel_logits"] = self.backbone.accel_head(ht[:, 0::2])
@@ -171,17 +185,21 @@ def _as_bl(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
     return x if batch_dims == 2 else x.unsqueeze(0)
 
 
-def compute_bc_loss(model: CompactVA, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: float = 0.0) -> dict[str, torch.Tensor]:
     """Behaviour-cloning loss L_traj + lambda_KL*KL(q||p) + lambda_commit*L_commit (+ lambda_post_rec*L_rec).
 
     `batch` is a TensorDict with batch dims [B, L] (or [L]) holding, per step:
       "ego", "objects", "grid" (observations as in docs/contracts.md), "is_init" [.., 1] bool (episode or
       slice start; optional, default: only step 0), "traj_tokens" [.., 2H] int64 (future [a1, k1, ...],
       from compact_agent.trajectory), optional "loss_mask" [..] bool (steps that count, e.g. False during a
-      burn-in), optional state entries (`mem_l0`, ... as in CompactVA.state_spec; default: empty memory at
+      burn-in), optional "loss_weight" [..] float >= 0 (per-step weights, e.g. key frames), optional state entries (`mem_l0`, ... as in CompactVA.state_spec; default: empty memory at
       step 0, so slices should start at episode starts or mask a burn-in of `history` steps).
+    `action_weight` adds that multiple of the action token's cross-entropy (a1, what the env executes) to
+    L_traj; 0 is the paper's loss.
     Returns a dict of scalars: loss, traj, kl, commit, post_rec, accel_acc (accuracy of the action token).
     """
+    if not action_weight >= 0:
+        raise ValueError(f"action_weight={action_weight!r}: expected >= 0")
     cfg = model.cfg
     nd = batch.batch_dims
     if nd not in (1, 2):
@@ -207,27 +225,46 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase) -> dict[str, torch.
                     else torch.zeros(b, length, *shape, dtype=dt, device=traj.device))
     mask = (_as_bl(batch.get("loss_mask"), nd).reshape(b, length).bool() if "loss_mask" in batch.keys()
             else torch.ones(b, length, dtype=torch.bool, device=traj.device)).reshape(-1)
+    w = mask.float()
+    if "loss_weight" in batch.keys():
+        lw = _as_bl(batch.get("loss_weight"), nd).reshape(-1).float()
+        if lw.shape != w.shape or not bool((torch.isfinite(lw) & (lw >= 0)).all()):
+            raise ValueError(f"loss_weight: expected {b * length} finite values >= 0 (one per step), "
+                             f"got shape {tuple(lw.shape)}")
+        w = w * lw
     denom = mask.sum().clamp_min(1)
+    wsum = w.sum().clamp_min(1e-8)
 
-    out = model.steps(obs, state, is_init, traj=traj)
-    flat = traj.reshape(b * length, -1)
+    # Only the steps that count are decoded (their memory still reads every frame of the slice).
+    # (A batch where nothing counts decodes everything at weight 0, so the loss is 0 but still a graph.)
+    sel = mask if bool(mask.any()) else torch.ones_like(mask)
+    out = model.steps(obs, state, is_init, traj=traj, decode=sel.view(b, length))
+    flat = traj.reshape(b * length, -1)[sel]
+    w = w[sel]
     ce_a = F.cross_entropy(out["traj_accel_logits"].transpose(1, 2), flat[:, 0::2], reduction="none").mean(1)
     ce_k = F.cross_entropy(out["traj_curv_logits"].transpose(1, 2), flat[:, 1::2], reduction="none").mean(1)
-    l_traj = (0.5 * (ce_a + ce_k) * mask).sum() / denom
-    acc = ((out["accel_logits"].reshape(-1, cfg.n_accel_bins).argmax(-1) == flat[:, 0]) & mask).sum() / denom
+    per_step = 0.5 * (ce_a + ce_k)
+    if action_weight:
+        ce_a1 = F.cross_entropy(out["accel_logits"].reshape(-1, cfg.n_accel_bins), flat[:, 0], reduction="none")
+        per_step = per_step + action_weight * ce_a1
+    l_traj = (per_step * w).sum() / wsum
+    acc = ((out["accel_logits"].argmax(-1) == flat[:, 0]) & mask[sel]).sum() / denom
     zero = l_traj.new_zeros(())
     kl = commit = post_rec = zero
     if model.latent is not None:
         post = model.latent.posterior_terms(out["memory_tokens"], flat, sample=model.training)
-        kl = (gaussian_kl(post["mu_q"], post["logvar_q"], out["mu_p"], out["logvar_p"]) * mask).sum() / denom
+        kl = (gaussian_kl(post["mu_q"], post["logvar_q"], out["mu_p"], out["logvar_p"]) * w).sum() / wsum
         if model.latent.vq is not None:
-            commit = ((out["vq_loss_p"] + post["vq_loss_q"]) * mask).sum() / denom
+            commit = ((out["vq_loss_p"] + post["vq_loss_q"]) * w).sum() / wsum
             if model.training:
-                model.latent.vq.track(out["code_p"][mask])
-        rec = model.latent.rec_head(post["z_q"]).view(b * length, cfg.horizon, -1)
+                vq = model.latent.vq
+                vq.track(out["code_p"])
+                vq.track(post["code_q"], posterior=True)
+                vq.restart_dead(post["z_cont_q"])
+        rec = model.latent.rec_head(post["z_q"]).view(flat.shape[0], cfg.horizon, -1)
         rec_a = F.cross_entropy(rec[..., : cfg.n_accel_bins].transpose(1, 2), flat[:, 0::2], reduction="none")
         rec_k = F.cross_entropy(rec[..., cfg.n_accel_bins:].transpose(1, 2), flat[:, 1::2], reduction="none")
-        post_rec = (0.5 * (rec_a.mean(1) + rec_k.mean(1)) * mask).sum() / denom
+        post_rec = (0.5 * (rec_a.mean(1) + rec_k.mean(1)) * w).sum() / wsum
     loss = l_traj + cfg.lambda_kl * kl + cfg.lambda_commit * commit + cfg.lambda_post_rec * post_rec
     return {"loss": loss, "traj": l_traj, "kl": kl, "commit": commit, "post_rec": post_rec, "accel_acc": acc}
 

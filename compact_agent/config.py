@@ -55,6 +55,9 @@ class CompactVAConfig:
     n_local: int = 4
     posterior_layers: int = 1
     util_alpha: float = 0.99
+    # Dead-code restart: during training a code whose EWMA usage (prior and posterior) falls below
+    # codebook_restart / codebook_size is moved onto a posterior sample; 0 disables (the paper is silent).
+    codebook_restart: float = 0.1
     # --- loss weights
     lambda_kl: float = 0.1
     lambda_commit: float = 0.25
@@ -118,6 +121,8 @@ class CompactVAConfig:
                              f"expected <= history={self.history}")
         if (2 * self.horizon) % self.n_local:
             raise ValueError(f"n_local={self.n_local}: must divide the 2*horizon={2 * self.horizon} tokens")
+        if not 0.0 <= self.codebook_restart < 1.0:
+            raise ValueError(f"codebook_restart={self.codebook_restart!r}: expected in [0, 1)")
         if not 0.0 < self.util_alpha < 1.0:
             raise ValueError(f"util_alpha={self.util_alpha}: expected in (0, 1)")
         if not self.dt > 0:

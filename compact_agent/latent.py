@@ -90,11 +90,13 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 class VectorQuantizer(nn.Module):
     """Shared K x d codebook, nearest-code lookup, straight-through gradients, EWMA utilisation."""
 
-    def __init__(self, n_codes: int, dim: int, alpha: float = 0.99) -> None:
+    def __init__(self, n_codes: int, dim: int, alpha: float = 0.99, restart: float = 0.0) -> None:
         super().__init__()
         self.codebook = nn.Parameter(torch.randn(n_codes, dim) * (1.0 / dim**0.5))
         self.alpha = alpha
-        self.register_buffer("usage", torch.full((n_codes,), 1.0 / n_codes))
+        self.restart = restart
+        self.register_buffer("usage", torch.full((n_codes,), 1.0 / n_codes))  # prior codes (what acting uses)
+        self.register_buffer("usage_q", torch.full((n_codes,), 1.0 / n_codes))  # posterior codes
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """z [N, d] -> (straight-through quantised z [N, d], code index [N], VQ loss per row [N]).
@@ -107,20 +109,45 @@ class VectorQuantizer(nn.Module):
         return z + (c - z).detach(), idx, loss
 
     @torch.no_grad()
-    def track(self, idx: torch.Tensor) -> None:
-        """Update the EWMA code frequencies with a batch of code indices."""
+    def track(self, idx: torch.Tensor, posterior: bool = False) -> None:
+        """Update the EWMA code frequencies (of the prior's codes, or the posterior's) with code indices."""
         if idx.numel() == 0:
             return
-        freq = torch.bincount(idx.flatten(), minlength=self.usage.numel()).to(self.usage.dtype) / idx.numel()
-        self.usage.mul_(self.alpha).add_((1 - self.alpha) * freq)
+        usage = self.usage_q if posterior else self.usage
+        freq = torch.bincount(idx.flatten(), minlength=usage.numel()).to(usage.dtype) / idx.numel()
+        usage.mul_(self.alpha).add_((1 - self.alpha) * freq)
+
+    @torch.no_grad()
+    def restart_dead(self, z: torch.Tensor) -> int:
+        """Move codes that neither prior nor posterior picks (EWMA usage < restart/K) onto random rows of z.
+
+        The standard cure for codebook collapse (dead-code re-initialisation, as in Jukebox / SoundStream):
+        a dead code gets no gradient from the nearest-code loss, so it stays dead unless it is moved to where
+        the encoder's outputs are. Returns the number of codes moved.
+        """
+        k = self.usage.numel()
+        if not self.restart or z.shape[0] == 0:
+            return 0
+        dead = torch.nonzero((self.usage < self.restart / k) & (self.usage_q < self.restart / k)).squeeze(1)
+        if dead.numel() == 0:
+            return 0
+        rows = torch.randint(0, z.shape[0], (dead.numel(),), device=z.device)
+        self.codebook[dead] = z[rows].detach().to(self.codebook.dtype)
+        self.usage[dead] = 1.0 / k
+        self.usage_q[dead] = 1.0 / k
+        return int(dead.numel())
 
     def utilisation(self) -> dict[str, float]:
-        """Active codes (EWMA frequency above 1/K), their fraction, and the usage perplexity."""
+        """Prior codes: active (EWMA frequency above 1/K), their fraction, usage perplexity; posterior: q_*."""
         k = self.usage.numel()
-        p = self.usage / self.usage.sum()
-        active = int((self.usage > 1.0 / k).sum())
-        perplexity = float(torch.exp(-(p * p.clamp_min(1e-12).log()).sum()))
-        return {"active_codes": active, "active_fraction": active / k, "perplexity": perplexity}
+        out: dict[str, float] = {}
+        for prefix, usage in (("", self.usage), ("q_", self.usage_q)):
+            p = usage / usage.sum()
+            active = int((usage > 1.0 / k).sum())
+            out[f"{prefix}active_codes"] = active
+            out[f"{prefix}perplexity"] = float(torch.exp(-(p * p.clamp_min(1e-12).log()).sum()))
+        out["active_fraction"] = out["active_codes"] / k
+        return out
 
 
 class IntentLatent(nn.Module):
@@ -131,7 +158,8 @@ class IntentLatent(nn.Module):
         self.kind = cfg.intent
         self.prior = Prior(cfg)
         self.posterior = Posterior(cfg)
-        self.vq = VectorQuantizer(cfg.codebook_size, cfg.d_latent, cfg.util_alpha) if self.kind == "vq" else None
+        self.vq = (VectorQuantizer(cfg.codebook_size, cfg.d_latent, cfg.util_alpha, cfg.codebook_restart)
+                   if self.kind == "vq" else None)
         self.to_token = nn.Linear(cfg.d_latent, cfg.d_model)  # the "re-projection" of z_skill
         # Auxiliary decoder of the future tokens from the posterior latent (lambda_post_rec, docs/model.md).
         self.rec_head = mlp(cfg.d_latent, 2 * cfg.d_model,
@@ -154,7 +182,7 @@ class IntentLatent(nn.Module):
         """Training-only terms: posterior mu/logvar, quantised z_q, its code and VQ loss."""
         mu, logvar = self.posterior(memory, traj)
         z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if sample else mu
-        out = {"mu_q": mu, "logvar_q": logvar}
+        out = {"mu_q": mu, "logvar_q": logvar, "z_cont_q": z}
         if self.vq is not None:
             z, idx, vq_loss = self.vq(z)
             out.update(code_q=idx, vq_loss_q=vq_loss)

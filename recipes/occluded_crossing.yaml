@@ -1,6 +1,8 @@
-# BC on expert rollouts, then PPO fine-tuning, on the dynamic-occlusion scenario.
-# Sized for the goal of issue 4, BC in <= 30 CPU-minutes: a CPU-sized model (d_model 32, 1 layer, 5 s /
-# 20-frame hierarchical memory with 74 tokens), ~0.75 CPU-s per BC step. Results: docs/training.md.
+# BC (+ DAgger) on expert rollouts, then PPO fine-tuning, on the dynamic-occlusion scenario.
+# Sized for the goal of issue 4, BC in <= 30 CPU-minutes: a CPU-sized model (d_model 32, 1 layer) with a
+# 10 s / 40-frame hierarchical memory (116 tokens): in OccludedCrossing the car seen on the approach is
+# hidden for a median 5 s and up to 7 s before it reappears, so the 5 s memory of session 1 lost it.
+# ~1 CPU-s per BC step. Results and what each setting is for: docs/training.md.
 name: occluded_crossing
 env: memdrive/OccludedCrossing-v0
 variant: compact
@@ -8,27 +10,38 @@ model:
   d_model: 32
   n_heads: 2
   n_layers: 1
-  levels: [[4, 4], [5, 2], [11, 1]]   # 5 s / 20 frames; 74 memory tokens (the default small config has 190)
+  history: 40
+  levels: [[4, 4], [6, 2], [30, 1]]   # 10 s / 40 frames; 116 memory tokens
 dataset:
   policy: expert
   episodes: 300
   seed: 0
   workers: 2
 bc:
-  steps: 2000
+  steps: 1200
   batch: 16
   lr: 1.0e-3
   weight_decay: 0.01
   warmup: 100
   lambda_kl: 0.1
   lambda_commit: 0.25
-  T: 20
+  T: 40
   H: 8
   grad_clip: 1.0
-  eval_every: 500
-  eval_episodes: 50
+  eval_every: 0
+  eval_episodes: 0    # the final evaluation compares BC alone and BC+PPO on 500 held-out seeds
+  action_weight: 1.0   # + CE of the executed action token
+  change_weight: 3.0   # key frames (the expert changes its action) weigh 4x: counters the copycat shortcut
+  start_frac: 0.5      # half the slices start at an episode start (all their steps have exact memory)
+dagger:
+  rounds: 2
+  episodes: 40
+  beta: 0.5
+  beta_decay: 0.5
+  steps: 250
+  seed: 50000
 ppo:
-  frames: 20480
+  frames: 8192
   frames_per_batch: 1024
   epochs: 4
   minibatch: 256

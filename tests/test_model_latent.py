@@ -106,3 +106,29 @@ def test_variants_without_intent_have_no_latent_terms(variant: str) -> None:
     assert model.latent is None
     out = compute_bc_loss(model, _batch(cfg))
     assert float(out["kl"]) == 0.0 and float(out["commit"]) == 0.0 and torch.equal(out["loss"], out["traj"])
+
+
+def test_dead_codes_restart_onto_encoder_outputs() -> None:
+    torch.manual_seed(0)
+    vq = VectorQuantizer(8, 4, alpha=0.5, restart=0.1)
+    z = torch.randn(32, 4) * 0.01 + 5.0  # every row sits far from the initial codes, near one point
+    for _ in range(8):
+        _, idx, _ = vq(z)
+        vq.track(idx)
+        vq.track(idx, posterior=True)
+    assert int((vq.usage > 1.0 / 8).sum()) == 1  # collapsed onto one code
+    live = int(vq.usage.argmax())
+    moved = vq.restart_dead(z)
+    assert moved == 7
+    dead = torch.arange(8) != live
+    assert torch.cdist(vq.codebook.detach()[dead], z).min(dim=1).values.max() < 1e-6  # each is a row of z
+    assert torch.allclose(vq.usage[dead], torch.tensor(1.0 / 8))
+    assert vq.restart_dead(z) == 0  # usage was reset: nothing is dead right after
+    off = VectorQuantizer(8, 4, alpha=0.5, restart=0.0)
+    off.usage.zero_()
+    assert off.restart_dead(z) == 0
+
+
+def test_codebook_restart_is_validated() -> None:
+    with pytest.raises(ValueError, match="codebook_restart"):
+        CompactVAConfig.small(codebook_restart=1.0)

@@ -44,6 +44,12 @@ class BCData:
     def _index(self) -> None:
         self.n = self.rows.shape[0]
         self.n_episodes = int(self.rows["episode"].max()) + 1 if self.n else 0
+        first = self.rows["step"] == 0
+        self.episode_starts = torch.nonzero(first).squeeze(1)
+        a = self.rows["future_tokens"][:, 0]
+        # Key frames: the expert changes its action here (the copycat shortcut "repeat the last action",
+        # which the ego's measured acceleration makes available, is wrong exactly on these steps).
+        self.changed = torch.zeros(self.n, dtype=torch.bool) if not self.n else (a != torch.cat([a[:1], a[:-1]])) & ~first
 
     def add(self, rows: TensorDict, source: str) -> None:
         """Append the rows of `source` once (their episode ids are renumbered after the existing ones)."""
@@ -55,9 +61,18 @@ class BCData:
         self.rows = torch.cat([self.rows, rows.to(self.rows.device)], 0)
         self._index()
 
-    def sample(self, batch: int, length: int, span: int, generator: torch.Generator | None = None) -> TensorDict:
-        """`batch` slices [batch, length] with `traj_tokens`, `is_init` (slice starts) and `loss_mask`."""
+    def sample(self, batch: int, length: int, span: int, generator: torch.Generator | None = None,
+               start_frac: float = 0.0, change_weight: float = 0.0) -> TensorDict:
+        """`batch` slices [batch, length] with `traj_tokens`, `is_init` (slice starts) and `loss_mask`.
+
+        `start_frac`: that fraction of slices (in expectation) starts at an episode start, where every step's
+        memory is exact; `change_weight` > 0 adds `loss_weight` = 1 + change_weight on key frames.
+        """
         start = torch.randint(0, self.n, (batch,), generator=generator)
+        if start_frac > 0 and len(self.episode_starts):
+            use = torch.rand(batch, generator=generator) < start_frac
+            pick = torch.randint(0, len(self.episode_starts), (batch,), generator=generator)
+            start = torch.where(use, self.episode_starts[pick], start)
         idx = start[:, None] + torch.arange(length)[None, :]
         safe = idx.clamp_max(self.n - 1)
         r = self.rows
@@ -71,6 +86,8 @@ class BCData:
         out["is_init"] = is_init
         out["loss_mask"] = same & (from_reset | (pos >= span - 1))
         out["traj_tokens"] = r["future_tokens"][safe]
+        if change_weight > 0:
+            out["loss_weight"] = 1.0 + change_weight * self.changed[safe].float()
         return out
 
 
@@ -210,8 +227,8 @@ def _fit(run: Run, data: BCData, opt: torch.optim.Optimizer, counter: str, total
     while step < total:
         for group in opt.param_groups:
             group["lr"] = lr_at(step, total, lr, warmup)
-        batch = data.sample(b.batch, length, span)
-        out = compute_bc_loss(model, batch)
+        batch = data.sample(b.batch, length, span, start_frac=b.start_frac, change_weight=b.change_weight)
+        out = compute_bc_loss(model, batch, action_weight=b.action_weight)
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), b.grad_clip)

@@ -51,6 +51,10 @@ class BCSpec:
     eval_every: int = 0  # 0: closed-loop evaluation only at the end of the phase
     eval_episodes: int = 10
     log_every: int = 10
+    # Departures from the paper's uniform loss, all off by default (docs/training.md, "BC weighting"):
+    action_weight: float = 0.0  # extra cross-entropy weight on the action token a1 (what the env executes)
+    change_weight: float = 0.0  # extra weight on steps whose expert action differs from the previous step's
+    start_frac: float = 0.0  # fraction of slices that start at an episode start (every step has exact memory)
 
 
 @dataclass
@@ -301,6 +305,9 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("bc.eval_every", b.eval_every, allow_zero=True)
     _positive("bc.eval_episodes", b.eval_episodes, allow_zero=True)
     _positive("bc.log_every", b.log_every)
+    _positive("bc.action_weight", b.action_weight, allow_zero=True)
+    _positive("bc.change_weight", b.change_weight, allow_zero=True)
+    _unit("bc.start_frac", b.start_frac)
 
     g = recipe.dagger
     _positive("dagger.rounds", g.rounds, allow_zero=True)
