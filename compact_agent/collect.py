@@ -363,6 +363,7 @@ def _build_dataset(cfg: RunConfig, staging: Path, out: Path, info_keys: list[str
         else:
             os.environ["MINARI_DATASETS_PATH"] = old
     built = build_root / cfg.dataset_id
+    compress_hdf5(built / "data" / "main_data.hdf5")
     collection = cfg.to_dict() | {
         "info_keys": info_keys,
         "python": sys.version.split()[0],
@@ -381,6 +382,39 @@ def _build_dataset(cfg: RunConfig, staging: Path, out: Path, info_keys: list[str
     os.replace(built, final)  # the dataset becomes visible here, complete
     shutil.rmtree(build_root, ignore_errors=True)
     return final
+
+
+def compress_hdf5(path: Path, level: int = 4) -> None:
+    """Rewrite an HDF5 file with gzip+shuffle on its array datasets (lossless; readers are unaffected).
+
+    Minari writes uncompressed arrays; the mostly-zero float32 grids then dominate (~170 MB per 300
+    OccludedCrossing episodes, ~8 MB compressed). The copy is written beside the file and renamed over it.
+    """
+    import h5py
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+    def copy(src: Any, dst: Any) -> None:
+        for k, v in src.attrs.items():
+            dst.attrs[k] = v
+        for name, obj in src.items():
+            if isinstance(obj, h5py.Group):
+                copy(obj, dst.create_group(name))
+                continue
+            big = obj.shape != () and obj.size >= 1024 and obj.dtype.kind in "biuf"
+            kw: dict[str, Any] = {"compression": "gzip", "compression_opts": level, "shuffle": True} if big else {}
+            d = dst.create_dataset(name, data=obj[()], dtype=obj.dtype, **kw)
+            for k, v in obj.attrs.items():
+                d.attrs[k] = v
+
+    try:
+        with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+            copy(src, dst)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _versions() -> dict[str, str]:

@@ -179,6 +179,13 @@ def test_dataset_round_trip_through_minari(tmp_path) -> None:
     assert decoded[1]["strings"]["scenario"] == "fake"
     coll = json.loads((path / "collection.json").read_text())
     assert coll["env_id"] == FAKE_ID and coll["episodes"] == 3 and "ego_heading" in coll["info_keys"]
+    import h5py
+
+    # The arrays were stored compressed (lossless: the replay above compared every value).
+    with h5py.File(path / "data" / "main_data.hdf5", "r") as f:
+        kinds = {}
+        f.visititems(lambda name, obj: kinds.setdefault(name, obj.compression) if isinstance(obj, h5py.Dataset) else None)
+    assert any(n.endswith("observations/grid") and c == "gzip" for n, c in kinds.items()), kinds
 
 
 def test_relative_output_path(tmp_path, monkeypatch) -> None:
@@ -303,4 +310,10 @@ def test_real_env_through_the_cli(tmp_path, capsys) -> None:
     cmd = np.asarray(CONTRACT_ACCEL_BINS)[ep.actions]
     assert np.mean(np.abs(dv - cmd) < 1e-6) > 0.9
     assert list(ds.storage.get_episode_metadata([2]))[0]["seed"] == 902
+    from compact_agent.data import episode_metadata
+
+    params = episode_metadata(path)[2]["scenario_params"]  # memdrive's scenario_params(), per episode
+    env = gym.make("memdrive/OccludedCrossing-v0")
+    env.reset(seed=902)
+    assert params == env.unwrapped.scenario_params() and isinstance(params["hidden_episode"], bool)
     assert main(["data", "check", str(tmp_path / "missing")]) == 2

@@ -165,3 +165,26 @@ def test_bad_action_raises() -> None:
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action 7"):
         env.step(7)
+
+
+@pytest.mark.parametrize("env_id", memdrive.ENV_IDS)
+def test_scenario_params_describe_the_drawn_episode(env_id: str) -> None:
+    env = gym.make(env_id)
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.unwrapped.scenario_params()
+    env.reset(seed=7)
+    p = env.unwrapped.scenario_params()
+    assert json.loads(json.dumps(p)) == p  # plain JSON
+    assert p["episode_seed"] == 7 and len(p["vehicles"]) == len(env.unwrapped.vehicles)
+    assert p["vehicles"][0]["kind"] == "ego"
+    env.step(env.action_space.sample())
+    assert env.unwrapped.scenario_params() == p  # the spawn, not the current state
+    env.reset(seed=8)
+    assert env.unwrapped.scenario_params() != p
+    env.reset(seed=7)
+    assert env.unwrapped.scenario_params() == p
+    if env_id == "memdrive/OccludedCrossing-v0":
+        assert p["hidden_episode"] == env.unwrapped.hidden_episode
+        assert len(p["occluders"]) == 2
+    if env_id == "memdrive/UnprotectedLeft-v0":
+        assert {v["behaviour"] for v in p["vehicles"][1:]} & {"yield", "keep"}

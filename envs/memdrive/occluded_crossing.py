@@ -90,6 +90,10 @@ class OccludedCrossingEnv(MemDriveEnv):
             side = int(rng.choice([1, 3]))
             self._add_cross(rng, side, ego_route, t_stop, None, -float(rng.uniform(2.0, 8.0)))
 
+    def _scenario_extra(self) -> dict[str, Any]:
+        """Whether this episode has the seen-then-hidden cross vehicle."""
+        return {"hidden_episode": bool(self.hidden_episode)}
+
     def _add_cross(self, rng: np.random.Generator, side: int, ego_route: int, t_stop: float,
                    dist_at_stop: float | None, ttc_at_stop: float | None) -> None:
         c = self.config

@@ -183,6 +183,7 @@ class MemDriveEnv(gym.Env):
         self.vehicles = []
         self.occluder_rects = np.zeros((0, 4))
         self._sample(rng)
+        self._spawn_params = self._describe_spawn()
         self._static_segs = P.diagonals(P.axis_rect_corners(self.occluder_rects)) if len(
             self.occluder_rects) else np.zeros((0, 2, 2))
         self._update_poses()
@@ -190,6 +191,30 @@ class MemDriveEnv(gym.Env):
         self._episode_ready = True
         self._last_visible = np.zeros(len(self.vehicles), dtype=bool)
         return self._observe(), self._info()
+
+    def scenario_params(self) -> dict[str, Any]:
+        """What this episode's seed drew (occluders, every vehicle at spawn, scenario extras), plain JSON types.
+
+        Datasets record it per episode (`compact-agent collect`), so episodes can be filtered by case, e.g.
+        OccludedCrossing's `hidden_episode` or the oncoming vehicles' `behaviour` in UnprotectedLeft.
+        """
+        if not getattr(self, "_episode_ready", False):
+            raise RuntimeError("scenario_params() before reset(): no episode has been drawn yet")
+        return {k: (list(v) if isinstance(v, list) else v) for k, v in self._spawn_params.items()}
+
+    def _scenario_extra(self) -> dict[str, Any]:
+        """Scenario-specific spawn facts for scenario_params (none by default)."""
+        return {}
+
+    def _describe_spawn(self) -> dict[str, Any]:
+        names = {idx: f"{side}:{turn}" for (side, turn), idx in self.map.index.items()}
+        vehicles = [{"route": names.get(v.route, str(v.route)),
+                     "s": round(float(v.s), 3), "v": round(float(v.v), 3), "v_desired": round(float(v.v_desired), 3),
+                     "kind": v.kind, "behaviour": v.behaviour, "length": float(v.length)}
+                    for v in self.vehicles]
+        return {"episode_seed": int(self.episode_seed),
+                "occluders": [[round(float(x), 3) for x in r] for r in self.occluder_rects],
+                "vehicles": vehicles, **self._scenario_extra()}
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Apply one longitudinal decision for `frames` physics frames."""
