@@ -99,8 +99,14 @@ def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path) -
     assert dagger_rows and dagger_rows[0]["rows"] > 0
     assert (out / "dagger" / "round_0.npz").is_file()
     ev = json.loads((out / "eval.json").read_text())
-    assert set(ev[ENV]) == {"final", "bc", "rule-memoryless"}
+    assert set(ev[ENV]) == {"final", "bc", "rule-memoryless", "paired"}
     assert 0.0 <= ev[ENV]["final"]["metrics"]["success_rate"] <= 1.0
+    paired = ev[ENV]["paired"]
+    assert set(paired) == {"final - bc", "final - rule-memoryless", "bc - rule-memoryless"}
+    row = paired["final - bc"]["success_rate"]
+    assert row["n_pairs"] == 1 and row["diff"] == pytest.approx(row["a"] - row["b"])
+    saved = json.loads((out / "eval" / ENV.replace("/", "_") / "bc.json").read_text())
+    assert len(saved["records"]) == 1  # every episode's record is kept for later comparisons
     # After the warm-up iteration the actor itself moves too (PPO updates reach the shared trunk).
     before, after = _weights(out / "checkpoints" / "bc"), _weights(out / "checkpoints" / "final")
     assert any(not torch.equal(before[k], after[k]) for k in before if not k.startswith("backbone.value_head."))

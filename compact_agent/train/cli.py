@@ -207,7 +207,7 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
 
 def evaluate_run(run_: Run) -> dict[str, Any]:
     """Closed-loop evaluation of BC, BC+PPO and the recipe's baselines on held-out seeds, per env."""
-    from compact_agent.evaluate import evaluate
+    from compact_agent.evaluate import compare, evaluate
 
     r = run_.recipe
     if r.eval.episodes == 0:
@@ -217,14 +217,24 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
         policies["bc"] = f"checkpoint:{run_.out / 'checkpoints' / 'bc'}"
     for name in r.eval.baselines:
         policies[name] = name
+    # Paired by seed: BC+PPO against BC alone, and each trained policy against each baseline.
+    trained = [p for p in ("final", "bc") if p in policies]
+    pairs = [("final", "bc")] if "bc" in policies else []
+    pairs += [(a, b) for a in trained for b in r.eval.baselines]
     results: dict[str, Any] = {}
     for env_id in r.env:
         results[env_id] = {}
+        full = {}
         for label, policy in policies.items():
+            # The full results (every episode's record) are kept so that any pair can be compared later.
+            path = run_.out / "eval" / env_id.replace("/", "_") / f"{label}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
             res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers,
-                           progress=run_.progress)
+                           json_path=path, progress=run_.progress)
+            full[label] = res
             results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
             run_.logger.log("eval", 0, {"env": env_id, "policy": label, **res["metrics"]})
+        results[env_id]["paired"] = {f"{a} - {b}": compare(full[a], full[b])["rows"] for a, b in pairs}
     (run_.out / "eval.json").write_text(json.dumps(results, indent=1))
     return results
 
@@ -238,6 +248,8 @@ def format_summary(summary: Mapping[str, Any], keys: Sequence[str] = ("success_r
         lines.append(f"\n{env_id}")
         lines.append(f"  {'policy':<18}" + "".join(f"{k:>16}" for k in keys))
         for label, res in per_policy.items():
+            if label == "paired":
+                continue
             vals = "".join(f"{_fmt(res['metrics'].get(k)):>16}" for k in keys)
             lines.append(f"  {label:<18}{vals}")
     return "\n".join(lines)
