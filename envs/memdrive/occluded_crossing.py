@@ -78,21 +78,29 @@ class OccludedCrossingEnv(MemDriveEnv):
         self.hidden_episode = bool(rng.random() < c["hidden_prob"])
         ego_route = self.ego.route
         main_side = int(rng.choice([1, 3]))
+        n0 = len(self.vehicles)
+        self.case = "none"
         if self.hidden_episode:
             # Seen far away on the approach, inside the hidden stretch when the ego is at the line.
             # 2.8-4.8 s from the conflict at the stop: far enough to be behind the wall, too close to go.
             self._add_cross(rng, main_side, ego_route, t_stop, None, float(rng.uniform(2.8, 4.8)))
+            self.case = "hidden" if len(self.vehicles) > n0 else "none"
         elif rng.random() < 0.5:
             # Control: also seen on the approach, but far enough that going at once is safe.
             self._add_cross(rng, main_side, ego_route, t_stop, None, float(rng.uniform(9.0, 14.0)))
+            self.case = "control" if len(self.vehicles) > n0 else "none"
         for _ in range(int(rng.integers(0, c["n_background_max"] + 1))):
             # Background: passes the crossing well before the ego reaches the line.
             side = int(rng.choice([1, 3]))
             self._add_cross(rng, side, ego_route, t_stop, None, -float(rng.uniform(2.0, 8.0)))
 
     def _scenario_extra(self) -> dict[str, Any]:
-        """Whether this episode has the seen-then-hidden cross vehicle."""
-        return {"hidden_episode": bool(self.hidden_episode)}
+        """Whether this episode drew the seen-then-hidden vehicle, and the case that was spawned.
+
+        `case`: "hidden" (seen on the approach, hidden at the line, too close to go), "control" (seen, far
+        enough to go at once) or "none" (no such vehicle; background traffic only).
+        """
+        return {"hidden_episode": bool(self.hidden_episode), "case": self.case}
 
     def _add_cross(self, rng: np.random.Generator, side: int, ego_route: int, t_stop: float,
                    dist_at_stop: float | None, ttc_at_stop: float | None) -> None:
