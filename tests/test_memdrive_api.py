@@ -185,6 +185,7 @@ def test_scenario_params_describe_the_drawn_episode(env_id: str) -> None:
     assert env.unwrapped.scenario_params() == p
     if env_id == "memdrive/OccludedCrossing-v0":
         assert p["hidden_episode"] == env.unwrapped.hidden_episode
+        assert p["case"] in ("hidden", "control", "none") and (p["case"] != "hidden" or p["hidden_episode"])
         assert len(p["occluders"]) == 2
     if env_id == "memdrive/UnprotectedLeft-v0":
         assert {v["behaviour"] for v in p["vehicles"][1:]} & {"yield", "keep"}
