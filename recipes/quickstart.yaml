@@ -1,6 +1,7 @@
-# The README's `make quickstart`: a small expert dataset, BC, a short PPO phase, evaluation.
-# Sized for <= 10 minutes on 2 CPU cores (measured in docs/training.md): a CPU-sized model with 2 s of
-# history (8 frames), far too little training for good driving. The full recipes are the per-scenario ones.
+# The README's `make quickstart`: a small expert dataset, BC, one DAgger round, a short PPO phase, evaluation.
+# Sized for <= 10 minutes on 2 CPU cores (measured in docs/training.md): a CPU-sized model with 6 s of
+# history (24 frames) and a few minutes of training, far too little for good driving (it reaches about the
+# memoryless rule's success). The full recipes are the per-scenario ones.
 name: quickstart
 env: memdrive/OccludedCrossing-v0
 variant: compact
@@ -8,12 +9,12 @@ model:
   d_model: 32
   n_heads: 2
   n_layers: 1
-  history: 8
-  levels: [[2, 16], [2, 4], [4, 1]]
+  history: 24                        # 6 s: long enough for most seen-then-hidden cars (docs/training.md)
+  levels: [[2, 4], [4, 2], [18, 1]]  # 68 memory tokens
   ego_history: 4
 dataset:
   policy: expert
-  episodes: 24
+  episodes: 60
   seed: 0
   workers: 2
 bc:
@@ -21,11 +22,20 @@ bc:
   batch: 16
   lr: 1.0e-3
   warmup: 20
-  T: 8
+  T: 24
   H: 8
   eval_every: 0
   eval_episodes: 0
   log_every: 10
+  action_weight: 1.0
+  change_weight: 3.0
+  start_frac: 0.5
+dagger:            # one round driven by the student alone: it is what gets the policy to leave the line
+  rounds: 1
+  beta: 0.0
+  episodes: 12
+  steps: 100
+  seed: 50000
 ppo:
   frames: 512
   frames_per_batch: 256
