@@ -98,7 +98,7 @@ def test_loss_with_no_counted_step_is_zero_and_backpropagates() -> None:
     batch = _batch(cfg)
     batch["loss_mask"] = torch.zeros(2, 6, dtype=torch.bool)
     out = compute_bc_loss(model, batch)
-    assert float(out["loss"]) == 0.0
+    assert float(out["loss"].detach()) == 0.0
     out["loss"].backward()
 
 
