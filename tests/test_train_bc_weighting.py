@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
+from test_model_latent import TINY, _batch  # the latent tests' tiny model and random batch
 
 from compact_agent.backbone import CompactVA, compute_bc_loss
 from compact_agent.config import CompactVAConfig
@@ -14,24 +15,12 @@ from compact_agent.train.recipe import parse_recipe
 
 torch.set_num_threads(1)
 
-TINY = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
-
-
-def _batch(cfg: CompactVAConfig, b: int = 2, length: int = 6, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    traj = torch.stack([torch.randint(0, cfg.n_accel_bins, (b, length, cfg.horizon), generator=g),
-                        torch.randint(0, cfg.n_curv_bins, (b, length, cfg.horizon), generator=g)], -1)
-    return TensorDict({"ego": torch.randn(b, length, 6, generator=g),
-                       "objects": torch.rand(b, length, 8, 7, generator=g),
-                       "grid": torch.rand(b, length, 2, 32, 32, generator=g),
-                       "traj_tokens": traj.flatten(-2)}, [b, length])
-
 
 @pytest.mark.parametrize("variant", ["compact", "dense", "noplan"])
 def test_decoding_only_selected_steps_matches_the_full_pass(variant: str) -> None:
     torch.manual_seed(0)
     model = CompactVA(CompactVAConfig.small(variant, **TINY)).eval()
-    batch = _batch(model.cfg)
+    batch = _batch(model.cfg, length=6)
     obs = {k: batch[k] for k in ("ego", "objects", "grid")}
     state = {k: v[:, None].expand(2, 6, *v.shape[1:]) for k, v in model.initial_state(2).items()}
     init = torch.zeros(2, 6, dtype=torch.bool)
@@ -71,7 +60,7 @@ def test_loss_weight_and_action_weight() -> None:
     torch.manual_seed(0)
     cfg = CompactVAConfig.small("compact", **TINY)
     model = CompactVA(cfg).eval()
-    batch = _batch(cfg)
+    batch = _batch(cfg, length=6)
     base = compute_bc_loss(model, batch)
     batch["loss_weight"] = torch.full((2, 6), 3.0)
     uniform = compute_bc_loss(model, batch)
@@ -95,7 +84,7 @@ def test_loss_weight_and_action_weight() -> None:
 def test_loss_with_no_counted_step_is_zero_and_backpropagates() -> None:
     cfg = CompactVAConfig.small("compact", **TINY)
     model = CompactVA(cfg).train()
-    batch = _batch(cfg)
+    batch = _batch(cfg, length=6)
     batch["loss_mask"] = torch.zeros(2, 6, dtype=torch.bool)
     out = compute_bc_loss(model, batch)
     assert float(out["loss"].detach()) == 0.0
