@@ -18,7 +18,7 @@ dataset:
   seed: 0
   workers: 2
 bc:
-  steps: 300
+  steps: 220
   batch: 16
   lr: 1.0e-3
   warmup: 20
@@ -34,7 +34,7 @@ dagger:            # one round driven by the student alone: it is what gets the 
   rounds: 1
   beta: 0.0
   episodes: 12
-  steps: 100
+  steps: 80
   seed: 50000
 ppo:
   frames: 512
