@@ -192,8 +192,9 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
       "ego", "objects", "grid" (observations as in docs/contracts.md), "is_init" [.., 1] bool (episode or
       slice start; optional, default: only step 0), "traj_tokens" [.., 2H] int64 (future [a1, k1, ...],
       from compact_agent.trajectory), optional "loss_mask" [..] bool (steps that count, e.g. False during a
-      burn-in), optional "loss_weight" [..] float >= 0 (per-step weights, e.g. key frames), optional state entries (`mem_l0`, ... as in CompactVA.state_spec; default: empty memory at
-      step 0, so slices should start at episode starts or mask a burn-in of `history` steps).
+      burn-in), optional "loss_weight" [..] float >= 0 (per-step weights, e.g. key frames), optional state
+      entries (`mem_l0`, ... as in CompactVA.state_spec; default: empty memory at step 0, so slices should
+      start at episode starts or mask a burn-in of `history` steps).
     `action_weight` adds that multiple of the action token's cross-entropy (a1, what the env executes) to
     L_traj; 0 is the paper's loss.
     Returns a dict of scalars: loss, traj, kl, commit, post_rec, accel_acc (accuracy of the action token).
@@ -227,10 +228,10 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
             else torch.ones(b, length, dtype=torch.bool, device=traj.device)).reshape(-1)
     w = mask.float()
     if "loss_weight" in batch.keys():
-        lw = _as_bl(batch.get("loss_weight"), nd).reshape(-1).float()
-        if lw.shape != w.shape or not bool((torch.isfinite(lw) & (lw >= 0)).all()):
-            raise ValueError(f"loss_weight: expected {b * length} finite values >= 0 (one per step), "
-                             f"got shape {tuple(lw.shape)}")
+        lw = _as_bl(batch.get("loss_weight"), nd).reshape(-1).float()  # the TensorDict fixes its shape
+        if not bool((torch.isfinite(lw) & (lw >= 0)).all()):
+            raise ValueError(f"loss_weight: expected finite values >= 0 (one per step), got min {float(lw.min())}, "
+                             f"max {float(lw.max())}")
         w = w * lw
     denom = mask.sum().clamp_min(1)
     wsum = w.sum().clamp_min(1e-8)

@@ -388,11 +388,12 @@ def compress_hdf5(path: Path, level: int = 4) -> None:
     """Rewrite an HDF5 file with gzip+shuffle on its array datasets (lossless; readers are unaffected).
 
     Minari writes uncompressed arrays; the mostly-zero float32 grids then dominate (~170 MB per 300
-    OccludedCrossing episodes, ~8 MB compressed). The copy is written beside the file and renamed over it.
+    OccludedCrossing episodes, ~8 MB compressed). The copy is written beside the file and renamed over it
+    (both HDF5 handles are closed before the rename: the context managers exit in reverse order).
     """
     import h5py
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    from compact_agent.evaluate import atomic_path
 
     def copy(src: Any, dst: Any) -> None:
         for k, v in src.attrs.items():
@@ -407,14 +408,8 @@ def compress_hdf5(path: Path, level: int = 4) -> None:
             for k, v in obj.attrs.items():
                 d.attrs[k] = v
 
-    try:
-        with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
-            copy(src, dst)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(path) as tmp, h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
+        copy(src, dst)
 
 
 def _versions() -> dict[str, str]:

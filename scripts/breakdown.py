@@ -15,7 +15,7 @@ from collections import defaultdict
 from typing import Any
 
 import gymnasium as gym
-import memdrive
+import memdrive  # noqa: F401  (registers the memdrive/* ids)
 from memdrive.metrics import wilson_interval
 
 OUTCOMES = ("success", "violation", "timeout", "collision")
@@ -55,7 +55,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", nargs="+", help="results JSON written by `compact-agent eval --json`")
     args = ap.parse_args()
-    assert memdrive.ENV_IDS  # registers the envs
     for path in args.results:
         with open(path) as fh:
             res = json.load(fh)

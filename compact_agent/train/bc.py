@@ -49,7 +49,7 @@ class BCData:
         a = self.rows["future_tokens"][:, 0]
         # Key frames: the expert changes its action here (the copycat shortcut "repeat the last action",
         # which the ego's measured acceleration makes available, is wrong exactly on these steps).
-        self.changed = torch.zeros(self.n, dtype=torch.bool) if not self.n else (a != torch.cat([a[:1], a[:-1]])) & ~first
+        self.changed = (a != torch.cat([a[:1], a[:-1]])) & ~first
 
     def add(self, rows: TensorDict, source: str) -> None:
         """Append the rows of `source` once (their episode ids are renumbered after the existing ones)."""

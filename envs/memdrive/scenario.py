@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -200,7 +201,7 @@ class MemDriveEnv(gym.Env):
         """
         if not getattr(self, "_episode_ready", False):
             raise RuntimeError("scenario_params() before reset(): no episode has been drawn yet")
-        return {k: (list(v) if isinstance(v, list) else v) for k, v in self._spawn_params.items()}
+        return copy.deepcopy(self._spawn_params)  # callers may edit theirs
 
     def _scenario_extra(self) -> dict[str, Any]:
         """Scenario-specific spawn facts for scenario_params (none by default)."""
