@@ -250,3 +250,74 @@ def test_train_checkpoint_resave_killed_after_any_rename_is_resumable(tmp_path: 
         cp.load(latest)
 
     assert _every_kill_point("train", tmp_path, check) == []
+
+
+# ------------------------------------------------------------------------------ kill during checkpoint rotation
+
+_FS_MUTATIONS = ("replace", "rename", "unlink", "rmdir", "remove")
+
+
+def _kill_rotation(out: Path, kill_after: int) -> int:
+    """Three periodic saves with keep=2, the third in a forked child that SIGKILLs itself right after its
+    `kill_after`-th file system mutation (rename, unlink, rmdir, atomic exchange): before, during and after
+    the rename of the pruned checkpoint and its delete. Return -SIGKILL, or 3 when the save finished first.
+    """
+    from test_train_checkpoint import _save_plain, _setup
+
+    import compact_agent.train.checkpoint as ck
+    from compact_agent import policy as cp
+
+    actor, _, opt = _setup()
+    for step in range(2):
+        ck.save_checkpoint(out, f"bc-{step:07d}", actor, {"step": step}, optimizers={"main": opt}, keep=2,
+                           save_actor=_save_plain)
+    pid = os.fork()
+    if pid == 0:
+        try:
+            calls = [0]
+
+            def killing(real: object) -> object:
+                def wrapped(*a: object, **kw: object) -> object:
+                    out_ = real(*a, **kw)  # type: ignore[operator]
+                    calls[0] += 1
+                    if calls[0] == kill_after:
+                        os.kill(os.getpid(), signal.SIGKILL)
+                    return out_
+                return wrapped
+
+            for name in _FS_MUTATIONS:
+                setattr(os, name, killing(getattr(os, name)))
+            cp._exchange = killing(cp._exchange)  # type: ignore[assignment]
+            ck.save_checkpoint(out, "bc-0000002", actor, {"step": 2}, optimizers={"main": opt}, keep=2,
+                               save_actor=_save_plain)
+        finally:
+            os._exit(3)
+    _, status = os.waitpid(pid, 0)
+    return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+
+
+def test_rotation_killed_at_every_fs_step_leaves_only_complete_checkpoints(tmp_path: Path) -> None:
+    from test_train_checkpoint import _save_plain, _setup
+
+    from compact_agent.train.checkpoint import list_checkpoints, read_metadata, save_checkpoint
+
+    tried = 0
+    for k in range(1, 60):
+        out = tmp_path / f"k{k}"
+        rc = _kill_rotation(out, k)
+        if rc == 3:
+            break
+        assert rc == -signal.SIGKILL, rc
+        tried += 1
+        root = out / "checkpoints"
+        # No visible name without its files: every non-hidden entry is a complete checkpoint.
+        visible = sorted(p.name for p in root.iterdir() if not p.name.startswith("."))
+        assert visible == [p.name for p in list_checkpoints(out)], (k, visible)
+        # The next save rotates without tripping over what the kill left, and cleans the leftovers.
+        actor, _, _ = _setup()
+        save_checkpoint(out, "bc-0000003", actor, {"step": 3}, keep=2, save_actor=_save_plain)
+        names = [p.name for p in list_checkpoints(out)]
+        assert names[-1] == "bc-0000003" and len(names) == 2, (k, names)
+        assert not [p.name for p in root.iterdir() if p.name.startswith(".")], k
+        assert read_metadata(out / "latest")["step"] == 3
+    assert tried >= 8, f"only {tried} kill points: the save made fewer file system steps than expected"

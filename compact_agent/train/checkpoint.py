@@ -146,16 +146,47 @@ def _point_latest(out: Path, target: Path) -> None:
     os.replace(tmp, link)
 
 
+_LEFTOVER = re.compile(r"\.(tmp|old|trash)-.*|\..+\.(tmp|old)-.*")
+
+
+def _complete(path: Path) -> bool:
+    """A checkpoint directory holding every file a load needs (a killed delete can leave less)."""
+    return all((path / f).is_file() for f in (METADATA, OPTIMIZER, "model.safetensors", "config.json"))
+
+
+def remove_dir(path: Path) -> None:
+    """Delete a directory so that no crash leaves a partial one under its name.
+
+    One atomic rename to a hidden `.trash-` sibling first, then the slow recursive delete: a kill during the
+    delete leaves only the hidden leftover, which `_prune` removes on the next save.
+    """
+    trash = path.parent / f".trash-{path.name}-{os.getpid()}-{time.monotonic_ns()}"
+    os.replace(path, trash)
+    shutil.rmtree(trash)
+
+
+def _saved_at(path: Path) -> float:
+    try:
+        return float(json.loads((path / METADATA).read_text()).get("saved_at", 0.0))
+    except (OSError, ValueError):
+        return 0.0
+
+
 def _prune(root: Path, keep: int, protect: Path) -> None:
-    # Only periodic checkpoints (`<phase>-<counter>`) rotate; named ones (`bc`, `final`) are kept.
-    periodic = sorted((p for p in root.iterdir() if p.is_dir() and _PERIODIC.fullmatch(p.name)),
-                      key=lambda p: json.loads((p / METADATA).read_text()).get("saved_at", 0.0))
+    # Leftovers of a killed writer or delete first: hidden names only, never a checkpoint's name.
+    for p in root.iterdir():
+        if _LEFTOVER.fullmatch(p.name) and not p.name.endswith(f"-{os.getpid()}"):
+            shutil.rmtree(p, ignore_errors=True)
+    # Only periodic checkpoints (`<phase>-<counter>`) rotate; named ones (`bc`, `final`) are kept. An
+    # incomplete one (from a version without the rename-first delete) is removed like an old one.
+    periodic = [p for p in root.iterdir() if p.is_dir() and not p.is_symlink() and _PERIODIC.fullmatch(p.name)]
+    for p in periodic:
+        if p != protect and not _complete(p):
+            remove_dir(p)
+    periodic = sorted((p for p in periodic if p.exists()), key=_saved_at)
     for p in periodic[:-keep] if keep > 0 else []:
         if p != protect:
-            shutil.rmtree(p)
-    for p in root.iterdir():  # temporaries left by a killed writer
-        if p.name.startswith((".tmp-", ".old-")) and not p.name.endswith(f"-{os.getpid()}"):
-            shutil.rmtree(p, ignore_errors=True)
+            remove_dir(p)
 
 
 def latest_checkpoint(out: str | Path) -> Path | None:
@@ -174,7 +205,7 @@ def list_checkpoints(out: str | Path) -> list[Path]:
     root = Path(out) / CHECKPOINTS
     if not root.is_dir():
         return []
-    return sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    return sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and _complete(p))
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
