@@ -15,7 +15,14 @@ from torch import nn
 from compact_agent.config import CompactVAConfig
 from compact_agent.frames import EgoHistoryEncoder, FrameTokenizer, mlp
 from compact_agent.latent import IntentLatent, gaussian_kl
-from compact_agent.memory import HierarchicalMemory, apply_rope, replay, rope_cos_sin, segment_starts
+from compact_agent.memory import (
+    HierarchicalMemory,
+    apply_rope,
+    replay,
+    replay_slots,
+    rope_rotation,
+    segment_starts,
+)
 
 OBS_KEYS: tuple[str, ...] = ("ego", "objects", "grid")
 
@@ -32,11 +39,24 @@ class CausalBlock(nn.Module):
         self.ln2 = nn.LayerNorm(d)
         self.mlp = mlp(d, mlp_ratio * d, d)
 
-    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-        """x [N, S, d] -> [N, S, d]."""
+    def forward(self, x: torch.Tensor, rot: torch.Tensor, tail: int | None = None) -> torch.Tensor:
+        """x [N, S, d], rot `rope_rotation` [S, hd/2, 2] -> [N, S, d].
+
+        `tail`: only the last `tail` positions are read after this block, so only they query, and only they
+        get the output projection and MLP (keys and values still come from every position) -> [N, tail, d].
+        """
         n, s, d = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(n, s, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)
-        a = F.scaled_dot_product_attention(apply_rope(q, cos, sin), apply_rope(k, cos, sin), v, is_causal=True)
+        qkv = self.qkv(self.ln1(x)).view(n, s, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+        qk, v = qkv.split([2, 1])  # split, not indexing: its backward concatenates instead of zero-filling
+        q, k = apply_rope(qk, rot).unbind(0)  # q and k in one multiply
+        if tail is None or tail >= s:
+            a = F.scaled_dot_product_attention(q, k, v[0], is_causal=True)
+        else:
+            # Causal for queries at positions s-tail..s-1 (SDPA's is_causal aligns a short query block to the
+            # first keys, not the last).
+            mask = torch.ones(tail, s, dtype=torch.bool, device=x.device).tril(s - tail)
+            a = F.scaled_dot_product_attention(q[:, :, s - tail:], k, v[0], attn_mask=mask)
+            x = x[:, s - tail:]
         x = x + self.out(a.transpose(1, 2).flatten(2))
         return x + self.mlp(self.ln2(x))
 
@@ -55,9 +75,7 @@ class Backbone(nn.Module):
         self.accel_head = nn.Linear(d, cfg.n_accel_bins)
         self.curv_head = nn.Linear(d, cfg.n_curv_bins)
         self.value_head = mlp(d, d, 1)
-        cos, sin = rope_cos_sin(positions, self.head_dim)
-        self.register_buffer("cos", cos, persistent=False)
-        self.register_buffer("sin", sin, persistent=False)
+        self.register_buffer("rot", rope_rotation(positions, self.head_dim), persistent=False)
 
     def embed_traj(self, traj: torch.Tensor) -> torch.Tensor:
         """Interleaved tokens [N, n] (even: accel, odd: curvature) -> [N, n, d], separate tables."""
@@ -69,13 +87,17 @@ class Backbone(nn.Module):
             out[:, 1::2] = self.curv_emb(traj[:, 1::2])
         return out
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Token sequence [N, S, d] at positions 0..S-1 of the fixed layout -> hidden states [N, S, d]."""
-        s = x.shape[1]
-        cos, sin = self.cos[:s], self.sin[:s]
-        for blk in self.blocks:
-            x = blk(x, cos, sin)
-        return self.ln_f(x)
+    def forward(self, x: torch.Tensor, tail: int | None = None) -> torch.Tensor:
+        """Token sequence [N, S, d] at positions 0..S-1 of the fixed layout -> hidden states [N, S, d].
+
+        `tail`: return only the last `tail` positions [N, tail, d] (the ones heads read); the last block then
+        computes only those (the same values as the full pass, which a causal model allows).
+        """
+        rot = self.rot[: x.shape[1]]
+        last = len(self.blocks) - 1
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, rot, tail if i == last else None)
+        return self.ln_f(x if tail is None else x[:, -tail:])
 
 
 class CompactVA(nn.Module):
@@ -111,7 +133,7 @@ class CompactVA(nn.Module):
     # ------------------------------------------------------------------ forward
     def steps(self, obs: dict[str, torch.Tensor], state: dict[str, torch.Tensor], is_init: torch.Tensor,
               traj: torch.Tensor | None = None, last_only: bool = False,
-              decode: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+              decode: torch.Tensor | None = None, next_state: bool = True) -> dict[str, torch.Tensor]:
         """Run B sequences of L steps. obs [B, L, ...]; state [B, L, ...] = state stored before each step;
         is_init [B, L] bool (re-load the stored state there; step 0 always loads it).
 
@@ -121,6 +143,8 @@ class CompactVA(nn.Module):
         "recompute the memory from the stored frames" for one decision.
         `decode` [B, L] bool: compress every frame but run the latent and backbone only where True (the
         steps a loss counts); the decision outputs are then flat over those steps, [n_decoded, ...].
+        `next_state=False` (with `decode`): leave out the `next_<name>` entries, so the memory is gathered
+        for the decoded steps only (what a loss needs; the outputs are the same).
         """
         cfg = self.cfg
         b, length = is_init.shape
@@ -137,24 +161,39 @@ class CompactVA(nn.Module):
         frame = self.tokenizer(obs["objects"].reshape(n, *obs["objects"].shape[2:]),
                                obs["grid"].reshape(n, *obs["grid"].shape[2:]))
         comps = self.memory.compress(frame, ego_tok if cfg.qformer_ego else None)
-        times = torch.tensor([length - 1], device=is_init.device) if last_only else None
-        bufs = [replay(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset, times)
-                for k, c in enumerate(comps)]
         if last_only and decode is not None:
             raise ValueError("last_only and decode are exclusive")
-        if last_only:
-            ego_tok = ego_tok.view(b, length, -1)[:, -1]
-            ego_buf, n_seen, length = ego_buf[:, -1:], n_seen[:, -1:], 1
-            n = b
-        flat_bufs = [x.reshape(n, *x.shape[2:]) for x in bufs]
-        seen = n_seen.reshape(n)
-        if decode is not None:
+        if not next_state and decode is None:
+            raise ValueError("next_state=False needs decode (the steps whose memory is gathered)")
+        if decode is not None and not next_state:
             sel = decode.reshape(n)
-            flat_bufs, seen, ego_tok = [x[sel] for x in flat_bufs], seen[sel], ego_tok[sel]
+            idx = torch.nonzero(sel).squeeze(1)
+            bsel, tsel = idx // length, idx % length
+            slots = [replay_slots(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset,
+                                  self.memory.slot_ages(k), bsel, tsel) for k, c in enumerate(comps)]
+            ego_tok = ego_tok[sel]
             if traj is not None:
                 traj = traj.reshape(n, -1)[sel]
-            n = int(sel.sum())
-        mem = self.memory.assemble(flat_bufs, seen)
+            n = int(idx.numel())
+            mem = self.memory.assemble_slots(slots, n_seen.reshape(-1)[sel])
+            bufs = []
+        else:
+            times = torch.tensor([length - 1], device=is_init.device) if last_only else None
+            bufs = [replay(state[f"mem_l{k}"], c.view(b, length, *c.shape[1:]), start, offset, times)
+                    for k, c in enumerate(comps)]
+            if last_only:
+                ego_tok = ego_tok.view(b, length, -1)[:, -1]
+                ego_buf, n_seen, length = ego_buf[:, -1:], n_seen[:, -1:], 1
+                n = b
+            flat_bufs = [x.reshape(n, *x.shape[2:]) for x in bufs]
+            seen = n_seen.reshape(n)
+            if decode is not None:
+                sel = decode.reshape(n)
+                flat_bufs, seen, ego_tok = [x[sel] for x in flat_bufs], seen[sel], ego_tok[sel]
+                if traj is not None:
+                    traj = traj.reshape(n, -1)[sel]
+                n = int(sel.sum())
+            mem = self.memory.assemble(flat_bufs, seen)
         out: dict[str, torch.Tensor] = {"memory_tokens": mem}
         if self.latent is not None:
             lat = self.latent.prior_token(mem)
@@ -165,19 +204,23 @@ class CompactVA(nn.Module):
         seq = [mem, ego_tok[:, None], intent[:, None]]
         if traj is not None:
             seq.append(self.backbone.embed_traj(traj.reshape(n, -1)[:, :-1]))
-        h = self.backbone(torch.cat(seq, dim=1))
+        x = torch.cat(seq, dim=1)
         p = mem.shape[1] + 1  # intent position
+        ht = self.backbone(x, tail=x.shape[1] - p)  # positions p.. predict tokens 0..2H-1 (p: the action)
         shape = (n,) if decode is not None else (b, length)
-        out["accel_logits"] = self.backbone.accel_head(h[:, p]).view(*shape, -1)
-        out["value"] = self.backbone.value_head(h[:, p]).view(shape)
+        h0 = ht[:, 0]
+        out["value"] = self.backbone.value_head(h0).view(shape)
         if traj is not None:
-            ht = h[:, p:]  # predicts tokens 0..2H-1
             out["traj_accel_logits"] = self.backbone.accel_head(ht[:, 0::2])
             out["traj_curv_logits"] = self.backbone.curv_head(ht[:, 1::2])
-        for k, x in enumerate(bufs):
-            out[f"next_mem_l{k}"] = x
-        out["next_mem_ego"] = ego_buf
-        out["next_mem_step"] = n_seen[..., None]
+            out["accel_logits"] = out["traj_accel_logits"][:, 0].view(*shape, -1)  # a1 is token 0
+        else:
+            out["accel_logits"] = self.backbone.accel_head(h0).view(*shape, -1)
+        if next_state:
+            for k, x in enumerate(bufs):
+                out[f"next_mem_l{k}"] = x
+            out["next_mem_ego"] = ego_buf
+            out["next_mem_step"] = n_seen[..., None]
         return out
 
 
@@ -222,8 +265,9 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
     spec = model.state_spec()
     state = {}
     for k, (shape, dt) in spec.items():
+        # Without stored states every step reads the empty memory: one zero state, expanded (not filled).
         state[k] = (_as_bl(batch.get(k), nd).to(dt) if k in batch.keys()
-                    else torch.zeros(b, length, *shape, dtype=dt, device=traj.device))
+                    else torch.zeros(b, 1, *shape, dtype=dt, device=traj.device).expand(b, length, *shape))
     mask = (_as_bl(batch.get("loss_mask"), nd).reshape(b, length).bool() if "loss_mask" in batch.keys()
             else torch.ones(b, length, dtype=torch.bool, device=traj.device)).reshape(-1)
     w = mask.float()
@@ -239,7 +283,7 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
     # Only the steps that count are decoded (their memory still reads every frame of the slice).
     # (A batch where nothing counts decodes everything at weight 0, so the loss is 0 but still a graph.)
     sel = mask if bool(mask.any()) else torch.ones_like(mask)
-    out = model.steps(obs, state, is_init, traj=traj, decode=sel.view(b, length))
+    out = model.steps(obs, state, is_init, traj=traj, decode=sel.view(b, length), next_state=False)
     flat = traj.reshape(b * length, -1)[sel]
     w = w[sel]
     ce_a = F.cross_entropy(out["traj_accel_logits"].transpose(1, 2), flat[:, 0::2], reduction="none").mean(1)

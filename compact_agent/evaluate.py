@@ -11,7 +11,6 @@ import argparse
 import contextlib
 import json
 import math
-import multiprocessing as mp
 import os
 import pickle
 import sys
@@ -266,12 +265,13 @@ def evaluate(
                     pickle.dumps(spec)
                 except (pickle.PicklingError, AttributeError, TypeError) as exc:
                     raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
-            ctx = mp.get_context("spawn")
+            from compact_agent.rollout import run_tasks
+
             init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos)
-            with ctx.Pool(workers) as pool:
-                for res in pool.imap_unordered(_run_task, [(init_args, task) for task in tasks]):
-                    results.append(res)
-                    bar.update(1)
+            for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
+                                    what="evaluation worker"):
+                results.append(res)
+                bar.update(1)
     finally:
         bar.close()
         runner.close()

@@ -32,10 +32,20 @@ def rope_cos_sin(pos: torch.Tensor, head_dim: int, base: float = 10000.0) -> tup
     return torch.cos(ang), torch.sin(ang)
 
 
-def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate pairs (x[2i], x[2i+1]) of x [B, h, N, hd] by the angles in cos/sin [N, hd/2]."""
-    x1, x2 = x[..., 0::2], x[..., 1::2]
-    return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
+def rope_rotation(pos: torch.Tensor, head_dim: int, base: float = 10000.0) -> torch.Tensor:
+    """Rotary table as unit complex numbers stored as real pairs: [..., N] -> [..., N, head_dim // 2, 2]."""
+    cos, sin = rope_cos_sin(pos, head_dim, base)
+    return torch.stack([cos, sin], dim=-1)
+
+
+def apply_rope(x: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+    """Rotate pairs (x[2i], x[2i+1]) of x [..., N, hd] by `rope_rotation` tables [N, hd/2, 2].
+
+    One complex multiply (x[2i] + i x[2i+1]) * (cos + i sin): the same arithmetic as the two-term rotation,
+    without its strided slices and stack (the largest elementwise cost of a training step).
+    """
+    xc = torch.view_as_complex(x.float().unflatten(-1, (-1, 2)))
+    return torch.view_as_real(xc * torch.view_as_complex(rot.float())).flatten(-2).type_as(x)
 
 
 def compressed_positions(n_cam: int, n_img: int, tokens: int, ratio: int, frame_index: int = 0) -> torch.Tensor:
@@ -62,20 +72,34 @@ class JointAttentionBlock(nn.Module):
         self.ln2 = nn.ModuleList(nn.LayerNorm(d) for _ in range(n_streams))
         self.mlp = nn.ModuleList(mlp(d, mlp_ratio * d, d) for _ in range(n_streams))
 
-    def forward(self, xs: list[torch.Tensor], ropes: list[tuple[torch.Tensor, torch.Tensor]]) -> list[torch.Tensor]:
-        """xs: per stream [N, n_i, d]; ropes: per stream (cos, sin) [n_i, hd/2]."""
-        qs, ks, vs, sizes = [], [], [], []
+    def forward(self, xs: list[torch.Tensor], rots: list[torch.Tensor],
+                queries_only: bool = False) -> list[torch.Tensor]:
+        """xs: per stream [N, n_i, d]; rots: per stream `rope_rotation` [n_i, hd/2, 2].
+
+        `queries_only`: return only stream 0 (a Q-former's last block: the context outputs are never read),
+        so the other streams project keys and values only and skip their output projection and MLP.
+        """
+        qs, ks, vs = [], [], []
         for i, x in enumerate(xs):
             n, t, d = x.shape
-            q, k, v = self.qkv[i](self.ln1[i](x)).view(n, t, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)
-            cos, sin = ropes[i]
-            qs.append(apply_rope(q, cos, sin))
-            ks.append(apply_rope(k, cos, sin))
-            vs.append(v)
-            sizes.append(t)
-        att = F.scaled_dot_product_attention(torch.cat(qs, 2), torch.cat(ks, 2), torch.cat(vs, 2))
+            hx = self.ln1[i](x)
+            if queries_only and i > 0:
+                lin = self.qkv[i]
+                kv = F.linear(hx, lin.weight[d:], lin.bias[d:]).view(n, t, 2, self.h, d // self.h)
+                kv = kv.permute(2, 0, 3, 1, 4)
+                ks.append(apply_rope(kv[0], rots[i]))
+                vs.append(kv[1])
+                continue
+            qkv = self.qkv[i](hx).view(n, t, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+            qk = apply_rope(qkv[:2], rots[i])  # q and k in one multiply
+            qs.append(qk[0])
+            ks.append(qk[1])
+            vs.append(qkv[2])
+        sizes = [q.shape[2] for q in qs]
+        q = qs[0] if len(qs) == 1 else torch.cat(qs, 2)
+        att = F.scaled_dot_product_attention(q, torch.cat(ks, 2), torch.cat(vs, 2))
         outs = []
-        for i, (x, a) in enumerate(zip(xs, att.split(sizes, dim=2), strict=True)):
+        for i, (x, a) in enumerate(zip(xs[: len(sizes)], att.split(sizes, dim=2), strict=True)):
             x = x + self.out[i](a.transpose(1, 2).flatten(2))
             outs.append(x + self.mlp[i](self.ln2[i](x)))
         return outs
@@ -92,18 +116,22 @@ class QFormer(nn.Module):
         self.blocks = nn.ModuleList(JointAttentionBlock(d, cfg.n_heads, cfg.mlp_ratio)
                                     for _ in range(cfg.qformer_layers))
         self.ln = nn.LayerNorm(d)
-        self.register_buffer("pos_q", compressed_positions(cfg.n_cam, cfg.n_img, tokens_out, ratio_out), False)
-        self.register_buffer("pos_in", compressed_positions(cfg.n_cam, cfg.n_img, tokens_in, ratio_in), False)
+        self.register_buffer("rot_q", rope_rotation(compressed_positions(cfg.n_cam, cfg.n_img, tokens_out, ratio_out),
+                                                    self.head_dim), persistent=False)
+        self.register_buffer("rot_in", rope_rotation(compressed_positions(cfg.n_cam, cfg.n_img, tokens_in, ratio_in),
+                                                     self.head_dim), persistent=False)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x [N, n_cam*tokens_in, d], cond [N, n_c, d] -> [N, n_cam*tokens_out, d]."""
         n = x.shape[0]
         # Conditioning tokens (time, ego history) carry no token-axis position: rotation angle 0.
-        pos_ctx = torch.cat([self.pos_in, torch.zeros(cond.shape[1], device=x.device)])
-        ropes = [rope_cos_sin(self.pos_q, self.head_dim), rope_cos_sin(pos_ctx, self.head_dim)]
+        unrotated = torch.zeros(cond.shape[1], *self.rot_in.shape[1:], device=x.device)
+        unrotated[..., 0] = 1.0
+        rots = [self.rot_q, torch.cat([self.rot_in, unrotated])]
         streams = [self.queries.expand(n, -1, -1), torch.cat([x, cond], dim=1)]
-        for blk in self.blocks:
-            streams = blk(streams, ropes)
+        last = len(self.blocks) - 1
+        for i, blk in enumerate(self.blocks):
+            streams = blk(streams, rots, queries_only=i == last)
         return self.ln(streams[0])
 
 
@@ -169,18 +197,26 @@ class HierarchicalMemory(nn.Module):
         """Memory tokens the backbone sees."""
         return int(self.positions.numel())
 
+    def slot_ages(self, k: int) -> torch.Tensor:
+        """Ages (frames ago) of the frames level k shows the backbone, oldest first."""
+        return torch.tensor(sorted(self.layout[k][0], reverse=True), device=self.entry_age.device)
+
     def assemble(self, buffers: list[torch.Tensor], n_seen: torch.Tensor) -> torch.Tensor:
-        """FIFOs [N, C_k, tok_k, d] and frames seen [N] -> chronological memory tokens [N, M, d].
+        """FIFOs [N, C_k, tok_k, d] and frames seen [N] -> chronological memory tokens [N, M, d]."""
+        return self.assemble_slots([buf[:, self.buffer_lengths[k] - 1 - self.slot_ages(k)]
+                                    for k, buf in enumerate(buffers)], n_seen)
+
+    def assemble_slots(self, slots: list[torch.Tensor], n_seen: torch.Tensor) -> torch.Tensor:
+        """Per level the frames it shows [N, n_ages_k, tok_k, d] (`slot_ages` order) -> memory tokens [N, M, d].
 
         Slots of frames before the episode start hold a learned empty token per level (no attention mask).
         """
         cfg = self.cfg
         out = []
         for k in reversed(range(len(self.layout))):
-            ages, m, _ = self.layout[k]
-            ages_t = torch.tensor(sorted(ages, reverse=True), device=n_seen.device)
-            buf = buffers[k]
-            x = buf[:, self.buffer_lengths[k] - 1 - ages_t]  # [N, n_ages, n_cam*m, d]
+            m = self.layout[k][1]
+            ages_t = self.slot_ages(k)
+            x = slots[k]
             n, a = x.shape[:2]
             x = x.view(n, a, cfg.n_cam, m, -1) + self.sensor[:, None, :] + self.age(ages_t)[:, None, None, :]
             valid = (ages_t[None, :] < n_seen[:, None])[:, :, None, None, None]
@@ -216,12 +252,25 @@ def replay(stored: torch.Tensor, new: torch.Tensor, start: torch.Tensor, offset:
     b, length, c = stored.shape[:3]
     dev = stored.device
     t = torch.arange(length, device=dev) if times is None else times.to(dev)
-    start, offset = start[:, t], offset[:, t]
+    bi = torch.arange(b, device=dev)[:, None].expand(b, len(t)).reshape(-1)
+    ti = t[None, :].expand(b, len(t)).reshape(-1)
     ages = torch.arange(c - 1, -1, -1, device=dev)  # age of FIFO slot i (slot C-1 is the newest)
-    n_new = (offset + 1)[..., None]  # entries pushed since the segment start, this step included
-    use_new = ages < n_new  # [B, L', C]
-    bi = torch.arange(b, device=dev)[:, None, None]
-    from_new = new[bi, (t[None, :, None] - ages).clamp(min=0)]
-    from_old = stored[bi, start[..., None], (c - 1 - (ages - n_new)).clamp(0, c - 1)]
-    mask = use_new.view(*use_new.shape, *([1] * (stored.dim() - 3)))
+    out = replay_slots(stored, new, start, offset, ages, bi, ti)
+    return out.view(b, len(t), *out.shape[1:])
+
+
+def replay_slots(stored: torch.Tensor, new: torch.Tensor, start: torch.Tensor, offset: torch.Tensor,
+                 ages: torch.Tensor, bi: torch.Tensor, ti: torch.Tensor) -> torch.Tensor:
+    """The FIFO entries of the given ages after steps (bi, ti) [n] only: [n, len(ages), *].
+
+    Same entries as `replay(...)[bi, ti][:, C - 1 - ages]`, without building the FIFOs of steps or slots
+    nobody reads (training decodes a subset of steps; the backbone reads a subset of each level's slots).
+    """
+    c = stored.shape[2]
+    n_new = (offset[bi, ti] + 1)[:, None]  # entries pushed since the segment start, this step included
+    ages = ages[None, :]
+    use_new = ages < n_new  # [n, A]
+    from_new = new[bi[:, None], (ti[:, None] - ages).clamp(min=0)]
+    from_old = stored[bi[:, None], start[bi, ti][:, None], (c - 1 - (ages - n_new)).clamp(0, c - 1)]
+    mask = use_new.view(*use_new.shape, *([1] * (from_new.dim() - 2)))
     return torch.where(mask, from_new, from_old)

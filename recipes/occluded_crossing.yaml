@@ -63,4 +63,4 @@ eval:
   baselines: [rule-history, rule-memoryless]
 seed: 0
 checkpoint_every: 250
-threads: 1  # the second core runs the env workers; see recipes/quickstart.yaml
+threads: 2  # BC/DAgger updates on both cores (x1.3 idle); eval workers run one torch thread each. Use 1 on a busy machine (spin-wait)

@@ -7,7 +7,7 @@ import torch
 
 from compact_agent.backbone import CompactVA
 from compact_agent.config import CompactVAConfig
-from compact_agent.memory import apply_rope, compressed_positions, push, replay, rope_cos_sin, segment_starts
+from compact_agent.memory import apply_rope, compressed_positions, push, replay, rope_rotation, segment_starts
 
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.
 torch.set_num_threads(1)
@@ -43,9 +43,8 @@ def test_rope_scores_depend_on_relative_position_only() -> None:
     q, k = torch.randn(1, 1, 1, 16), torch.randn(1, 1, 1, 16)
 
     def score(pq: float, pk: float) -> torch.Tensor:
-        cq, sq = rope_cos_sin(torch.tensor([pq]), 16)
-        ck, sk = rope_cos_sin(torch.tensor([pk]), 16)
-        return (apply_rope(q, cq, sq) * apply_rope(k, ck, sk)).sum()
+        return (apply_rope(q, rope_rotation(torch.tensor([pq]), 16))
+                * apply_rope(k, rope_rotation(torch.tensor([pk]), 16))).sum()
 
     assert torch.allclose(score(3.0, 80.0), score(1603.0, 1680.0), atol=1e-4)
     assert not torch.allclose(score(3.0, 80.0), score(3.0, 16.0), atol=1e-3)

@@ -1,4 +1,4 @@
-"""`compact-agent bench {env,efficiency,suite}`: each benchmark lives in its own module."""
+"""`compact-agent bench {env,efficiency,suite,ladder,train-speed}`: each benchmark lives in its own module."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ _BENCHES = {
     "env": ("compact_agent.bench.env_speed", "steps/s of memdrive envs vs highway-env intersection-v0"),
     "efficiency": ("compact_agent.bench.efficiency", "latency and peak memory: dense vs compact memory"),
     "suite": ("compact_agent.bench.suite", "behavioural benchmark of policies across the scenario suite"),
+    "ladder": ("compact_agent.bench.ladder", "train and evaluate the ablation ladder with one recipe (Table I)"),
+    "train-speed": ("compact_agent.bench.train_speed", "BC step time and GFLOP/s against the same core's matmul"),
 }
 
 

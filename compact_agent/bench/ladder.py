@@ -1,0 +1,321 @@
+"""`compact-agent bench ladder`: train every variant of the ablation ladder with one recipe, then evaluate.
+
+One cell = one training run of the recipe with only `variant` and `seed` changed (same dataset under
+`OUT/data`, same steps, same model width), followed by its held-out evaluation on seeds SEED..SEED+N-1.
+Baselines (rule policies, the expert) are evaluated once on the same seeds. Cells are written atomically to
+`OUT/cells/<variant>-s<seed>.json`; a killed sweep loses at most the cell in progress, whose training resumes
+from its own checkpoints (`OUT/runs/<variant>-s<seed>`). `OUT/ladder.json` fixes the settings: `--resume`
+with other settings is refused, so cells trained differently are never mixed in one table.
+
+The summary (`OUT/summary.json`, `OUT/summary.md`) follows the paper's Table I: per training seed and pooled
+(mean +- std over training seeds), each rate with its Wilson interval and counts, and paired differences by
+episode seed `REF - X` for every other variant X (per training seed, bootstrap intervals).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from memdrive.metrics import aggregate, paired_difference
+
+from compact_agent.bench.suite import PAIRED_METRICS, _diff_cell, _pct, load_cell
+from compact_agent.checks import require_int
+from compact_agent.evaluate import EXPERT, atomic_path, evaluate, write_json
+
+LADDER_VERSION = 1
+# Table I columns: metric key, header (rates in %, errors in m / s).
+COLUMNS: tuple[tuple[str, str], ...] = (
+    ("go_sr", "Go SR"), ("stop_sr", "Stop SR"), ("roll_through_rate", "roll-through"),
+    ("stop_pos_err_m", "stop pos err (m)"), ("stop_dur_err_s", "stop dur err (s)"),
+    ("success_rate", "success"), ("collision_rate", "collision"), ("violation_rate", "violation"),
+    ("timeout_rate", "timeout"),
+)
+MEANS = ("stop_pos_err_m", "stop_dur_err_s")
+
+
+def cell_name(variant: str, train_seed: int) -> str:
+    """The name of a training cell (its run directory and cell file)."""
+    return f"{variant}-s{train_seed}"
+
+
+def cell_recipe(recipe_data: Mapping[str, Any], variant: str, train_seed: int, out: Path) -> Any:
+    """The recipe of one cell: the ladder's recipe with only variant, seed, the shared dataset root and no
+    in-run evaluation (the ladder evaluates every cell on the same seeds itself)."""
+    from compact_agent.train.recipe import parse_recipe
+
+    data = json.loads(json.dumps(recipe_data))
+    data["variant"], data["seed"] = variant, train_seed
+    data.setdefault("dataset", {})["root"] = str(out / "data")
+    data.setdefault("eval", {})["episodes"] = 0
+    return parse_recipe(data)
+
+
+def _settings(recipe_data: Mapping[str, Any], episodes: int, seed: int) -> dict[str, Any]:
+    base = {k: v for k, v in recipe_data.items() if k not in ("variant", "seed")}
+    return {"version": LADDER_VERSION, "recipe": base, "episodes": episodes, "seed": seed}
+
+
+def check_settings(out: Path, settings: Mapping[str, Any], resume: bool) -> None:
+    """Write `OUT/ladder.json`, or refuse a run whose settings differ from the ones already there."""
+    from compact_agent.train.cli import _diff
+
+    path = out / "ladder.json"
+    if path.is_file():
+        if not resume:
+            raise ValueError(f"--out {str(out)!r} already holds a ladder; pass --resume to continue it")
+        stored = json.loads(path.read_text())
+        diff = _diff(stored, json.loads(json.dumps(settings)))
+        if diff:
+            raise ValueError(f"--resume: the ladder in {out} was run with other settings at {diff}; "
+                             "cells trained differently cannot share a table (use another --out)")
+        return
+    write_json(path, dict(settings))
+
+
+def decision_latency_ms(model: Any, reps: int = 30) -> float:
+    """Median wall time of one streaming decision (batch 1, full memory) of `model`, in ms."""
+    import torch
+
+    from compact_agent.backbone import decision_cost_inputs
+
+    _, inputs = decision_cost_inputs(model.cfg)
+    model.eval()
+    times = []
+    with torch.no_grad():
+        for i in range(reps + 3):
+            t0 = time.perf_counter()
+            model.steps(inputs["obs"], inputs["state"], inputs["is_init"])
+            if i >= 3:
+                times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _cost(run_dir: Path, wall: float, cpu: float) -> dict[str, Any]:
+    from compact_agent.policy import load_model
+    from compact_agent.train.bc import codebook_stats
+
+    model = load_model(run_dir / "checkpoints" / "final")
+    cfg = model.cfg
+    cost = {"train_wall_s": wall, "train_cpu_s": cpu, "memory_tokens": model.memory.n_tokens,
+            "parameters": sum(p.numel() for p in model.parameters()),
+            "history_frames": cfg.span, "history_s": cfg.span * cfg.dt,
+            "decision_latency_ms": decision_latency_ms(model)}
+    cost.update(codebook_stats(model))
+    return cost
+
+
+def _cpu_s() -> float:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Sequence[int], episodes: int,
+               seed: int, out: str | Path, workers: int = 1, resume: bool = False,
+               baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
+               overrides: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
+    """Train and evaluate every (variant, training seed) cell; return the summary."""
+    from compact_agent.train.cli import train
+    from compact_agent.train.recipe import VARIANTS, load_recipe
+
+    require_int("episodes", episodes, 1)
+    require_int("seed", seed, 0)
+    require_int("workers", workers, 1)
+    if not variants:
+        raise ValueError("--variants: expected at least one variant")
+    for v in variants:
+        if v not in VARIANTS:
+            raise ValueError(f"--variants: unknown variant {v!r}; expected some of {list(VARIANTS)}")
+    for s in train_seeds:
+        require_int("train seed", s, 0)
+    if len(set(variants)) != len(variants) or len(set(train_seeds)) != len(train_seeds):
+        raise ValueError("--variants / --train-seeds: a value is given more than once")
+    ref = reference or ("compact" if "compact" in variants else variants[0])
+    if ref not in variants:
+        raise ValueError(f"--reference {ref!r}: expected one of the --variants {list(variants)}")
+    recipe = load_recipe(recipe_path, overrides)
+    if len(recipe.env) != 1:
+        raise ValueError(f"recipe env: the ladder evaluates one scenario per recipe, got {recipe.env}")
+    env_id = recipe.env[0]
+    recipe_data = recipe.to_dict()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = _settings(recipe_data, episodes, seed)
+    check_settings(out, settings, resume)
+    eval_settings = {"version": 1, "env": env_id, "episodes": episodes, "seed": seed}
+
+    def cell_eval(path: Path, label: str, policy: str, extra: Mapping[str, Any]) -> dict[str, Any]:
+        # Settings name the cell, not its absolute path: a moved OUT directory keeps its cells.
+        cell = load_cell(path, {**eval_settings, "policy": label}) if path.is_file() else None
+        if cell is not None:
+            return cell
+        res = evaluate(env_id, policy, episodes=episodes, seed=seed, workers=workers, expert=None,
+                       progress=progress)
+        cell = {"suite": {**eval_settings, "policy": label}, **res, **extra}
+        write_json(path, cell)
+        return cell
+
+    base_cells = {}
+    for name in dict.fromkeys([EXPERT, *baselines]):
+        _log(progress, f"baseline {name}")
+        base_cells[name] = cell_eval(out / "cells" / f"baseline-{name}.json", name, name, {})
+    cells: dict[str, dict[int, dict[str, Any]]] = {v: {} for v in variants}
+    for v in variants:
+        for s in train_seeds:
+            name = cell_name(v, s)
+            path = out / "cells" / f"{name}.json"
+            run_dir = out / "runs" / name
+            policy = f"checkpoint:{run_dir / 'checkpoints' / 'final'}"
+            cell = load_cell(path, {**eval_settings, "policy": f"cell:{name}"}) if path.is_file() else None
+            if cell is None:
+                _log(progress, f"cell {name}: training in {run_dir}")
+                t0, c0 = time.perf_counter(), _cpu_s()
+                train(cell_recipe(recipe_data, v, s, out), run_dir, resume=True, progress=progress)
+                wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
+                cost = _cost(run_dir, wall, cpu)
+                cost["resumed"] = (run_dir / "metrics.jsonl").is_file() and _was_resumed(run_dir)
+                cell = cell_eval(path, f"cell:{name}", policy, {"variant": v, "train_seed": s, "cost": cost})
+            _log(progress, f"cell {name}: success {_pct(cell['metrics']['success_rate'])}%")
+            cells[v][s] = cell
+    summary = summarise(cells, base_cells, ref, env_id, episodes, seed)
+    summary["settings"] = settings
+    write_json(out / "summary.json", summary)
+    with atomic_path(out / "summary.md") as tmp:
+        tmp.write_text(format_summary(summary) + "\n")
+    return summary
+
+
+def _was_resumed(run_dir: Path) -> bool:
+    from compact_agent.train.logging import read_metrics
+
+    return bool(read_metrics(run_dir, "resume"))
+
+
+def _log(enabled: bool, msg: str) -> None:
+    if enabled:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def summarise(cells: Mapping[str, Mapping[int, Mapping[str, Any]]], base_cells: Mapping[str, Mapping[str, Any]],
+              reference: str, env_id: str, episodes: int, seed: int) -> dict[str, Any]:
+    """Per cell metrics (counts, intervals), pooled mean/std over training seeds, paired REF - X by seed."""
+    expert = base_cells[EXPERT]["records"] if EXPERT in base_cells else None
+    per_seed = {v: {str(s): {**aggregate(c["records"], expert), "cost": c.get("cost", {})}
+                    for s, c in row.items()} for v, row in cells.items()}
+    baselines = {n: aggregate(c["records"], expert) for n, c in base_cells.items()}
+    pooled: dict[str, dict[str, Any]] = {}
+    for v, row in per_seed.items():
+        pooled[v] = {}
+        for m, _ in COLUMNS:
+            vals = [a["metrics"][m] for a in row.values() if a["metrics"][m] is not None]
+            pooled[v][m] = {"mean": statistics.fmean(vals) if vals else None,
+                            "std": statistics.stdev(vals) if len(vals) > 1 else None, "n_seeds": len(vals)}
+        costs = [a["cost"] for a in row.values() if a["cost"]]
+        pooled[v]["cost"] = {k: costs[0][k] for k in ("memory_tokens", "parameters", "history_frames", "history_s")
+                             if costs and k in costs[0]}
+        if costs:
+            pooled[v]["cost"]["decision_latency_ms"] = statistics.median(c["decision_latency_ms"] for c in costs)
+            pooled[v]["cost"]["train_wall_s"] = statistics.fmean(c["train_wall_s"] for c in costs)
+    paired: dict[str, dict[str, Any]] = {}
+    for v, row in cells.items():
+        if v == reference:
+            continue
+        paired[v] = {}
+        for s, c in row.items():
+            if s in cells[reference]:
+                ref_recs = cells[reference][s]["records"]
+                paired[v][str(s)] = {m: paired_difference(ref_recs, c["records"], m, expert) for m in PAIRED_METRICS}
+    return {"env": env_id, "episodes": episodes, "seed": seed, "seeds": [seed, seed + episodes - 1],
+            "reference": reference, "variants": list(cells), "per_seed": per_seed, "pooled": pooled,
+            "baselines": baselines, "paired": paired, "paired_direction": f"{reference} - variant, by episode seed"}
+
+
+def _value(agg: Mapping[str, Any], m: str) -> str:
+    value, ci, (num, den) = agg["metrics"][m], agg["ci95"][m], agg["counts"][m]
+    if value is None:
+        return f"- (0/{den})"
+    if m in MEANS:
+        return f"{value:.2f} [{ci[0]:.2f}, {ci[1]:.2f}] (n={num})" if ci else f"{value:.2f} (n={num})"
+    return f"{_pct(value)} [{_pct(ci[0])}, {_pct(ci[1])}] ({num}/{den})"
+
+
+def _pooled(p: Mapping[str, Any], m: str) -> str:
+    if p["mean"] is None:
+        return "-"
+    scale, fmt = (1, "{:.2f}") if m in MEANS else (100, "{:.1f}")
+    s = fmt.format(scale * p["mean"])
+    return s + (f" +- {fmt.format(scale * p['std'])}" if p["std"] is not None else "")
+
+
+def format_summary(summary: Mapping[str, Any]) -> str:
+    """Markdown: Table I per training seed, pooled over seeds, baselines, and the paired differences."""
+    heads = [h for _, h in COLUMNS]
+    lines = [f"### {summary['env']}", "",
+             f"Held-out seeds {summary['seeds'][0]}..{summary['seeds'][1]} ({summary['episodes']} episodes per cell, "
+             "the same seeds for every cell). Rates in %, [Wilson 95% CI], (count/population); errors with "
+             "bootstrap 95% CI.", "",
+             "| variant | train seed | history (s / frames) | memory tokens | " + " | ".join(heads) + " |",
+             "|---|---|---|---|" + "---|" * len(heads)]
+    for v, row in summary["per_seed"].items():
+        for s, agg in row.items():
+            c = agg["cost"]
+            hist = f"{c['history_s']:g} / {c['history_frames']}" if c else "-"
+            lines.append(f"| {v} | {s} | {hist} | {c.get('memory_tokens', '-')} | "
+                         + " | ".join(_value(agg, m) for m, _ in COLUMNS) + " |")
+    for name, agg in summary["baselines"].items():
+        lines.append(f"| {name} | - | - | - | " + " | ".join(_value(agg, m) for m, _ in COLUMNS) + " |")
+    lines += ["", "Pooled over training seeds (mean +- std, as the paper reports):", "",
+              "| variant | seeds | memory tokens | parameters | decision latency (ms) | " + " | ".join(heads) + " |",
+              "|---|---|---|---|---|" + "---|" * len(heads)]
+    for v, p in summary["pooled"].items():
+        c = p["cost"]
+        lat = f"{c['decision_latency_ms']:.1f}" if "decision_latency_ms" in c else "-"
+        lines.append(f"| {v} | {p['go_sr']['n_seeds']} | {c.get('memory_tokens', '-')} | {c.get('parameters', '-')} | "
+                     f"{lat} | " + " | ".join(_pooled(p[m], m) for m, _ in COLUMNS) + " |")
+    if summary["paired"]:
+        dheads = [m for m in PAIRED_METRICS]
+        lines += ["", f"Paired by episode seed, {summary['paired_direction']} (rates in points, bootstrap 95% CI):",
+                  "", "| variant | train seed | " + " | ".join(dheads) + " |", "|---|---|" + "---|" * len(dheads)]
+        for v, row in summary["paired"].items():
+            for s, rows in row.items():
+                lines.append(f"| {v} | {s} | " + " | ".join(_diff_cell(rows[m], m) for m in PAIRED_METRICS) + " |")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `compact-agent bench ladder`."""
+    from compact_agent.train.recipe import VARIANTS
+
+    parser.add_argument("recipe", help="training recipe (YAML); only variant and seed change between cells")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), metavar="V", help="variants to train")
+    parser.add_argument("--train-seeds", nargs="+", type=int, default=[0], metavar="S", help="training seeds")
+    parser.add_argument("--episodes", type=int, default=500, help="held-out episodes per cell (default 500)")
+    parser.add_argument("--seed", type=int, default=100_000, help="first held-out episode seed (default 100000)")
+    parser.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
+    parser.add_argument("--baselines", nargs="*", default=["rule-history", "rule-memoryless"],
+                        help="reference policies evaluated once on the same seeds (the expert always is)")
+    parser.add_argument("--reference", default=None, help="variant the others are paired against (default compact)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="recipe override for every cell (e.g. ppo.frames=0)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="runs, cells, summary.json and summary.md")
+    parser.add_argument("--json", metavar="PATH", help="also write the summary JSON here")
+    parser.add_argument("--resume", action="store_true", help="continue the ladder in DIR (same settings)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress output")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `compact-agent bench ladder` and print the Markdown summary."""
+    summary = run_ladder(args.recipe, args.variants, args.train_seeds, args.episodes, args.seed, args.out,
+                         workers=args.workers, resume=args.resume, baselines=args.baselines,
+                         reference=args.reference, overrides=args.set, progress=not args.no_progress)
+    if args.json:
+        write_json(args.json, summary)
+    print(format_summary(summary))
+    return 0

@@ -1,0 +1,157 @@
+"""`compact-agent bench train-speed`: BC step time and achieved GFLOP/s against the same core's matmul.
+
+The BC step is the real one (`compute_bc_loss`, backward, gradient clipping, AdamW) on the model a recipe
+describes, over a synthetic batch of the recipe's shape: `bc.batch` slices of `2 * bc.T` steps, half of
+them starting at an episode start (every step counts) and half mid-episode (only steps with a full memory
+count), as `BCData.sample` with `start_frac=0.5` draws them. FLOPs are counted once per configuration with
+`torch.utils.flop_counter` (which does not count CPU attention, so SDPA's forward and backward are added
+with torch's own attention formulas, causal attention counted as full). The reference is a 2048 x 2048
+fp32 matmul timed in the same process with the same thread count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+DEFAULT_RECIPE = "occluded_crossing"
+
+
+def matmul_gflops(threads: int, n: int = 2048, reps: int = 5) -> float:
+    """GFLOP/s of an n x n fp32 matmul with `threads` intra-op threads (median of `reps`)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times) / 1e9
+
+
+def synthetic_batch(cfg: Any, batch: int, length: int, seed: int = 0) -> Any:
+    """A BC batch of the recipe's shape with random observations and valid trajectory tokens."""
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.arange(length)[None, :]
+    from_reset = (torch.arange(batch) % 2 == 0)[:, None]
+    return TensorDict({
+        "ego": torch.randn(batch, length, cfg.ego_dim, generator=g),
+        "objects": torch.rand(batch, length, cfg.n_objects, cfg.object_dim, generator=g),
+        "grid": (torch.rand(batch, length, *cfg.grid_shape, generator=g) > 0.7).float(),
+        "is_init": (pos == 0).expand(batch, length).clone(),
+        "loss_mask": from_reset | (pos >= cfg.span - 1),
+        "traj_tokens": torch.stack([torch.randint(0, cfg.n_accel_bins, (batch, length, cfg.horizon), generator=g),
+                                    torch.randint(0, cfg.n_curv_bins, (batch, length, cfg.horizon), generator=g)],
+                                   -1).flatten(-2),
+    }, batch_size=[batch, length])
+
+
+def _attention_flops() -> dict[Any, Any]:
+    from torch.utils.flop_counter import sdpa_backward_flop_count, sdpa_flop_count
+
+    def fwd(q: Any, k: Any, v: Any, *args: Any, out_shape: Any = None, **kwargs: Any) -> int:
+        return sdpa_flop_count(q, k, v)
+
+    def bwd(grad: Any, q: Any, k: Any, v: Any, *args: Any, out_shape: Any = None, **kwargs: Any) -> int:
+        return sdpa_backward_flop_count(grad, q, k, v)
+
+    aten = torch.ops.aten
+    return {aten._scaled_dot_product_flash_attention_for_cpu.default: fwd,
+            aten._scaled_dot_product_flash_attention_for_cpu_backward.default: bwd}
+
+
+def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: int = 2,
+                    action_weight: float = 1.0) -> dict[str, float]:
+    """Median wall time of one BC update and its FLOPs (counted once)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from compact_agent.backbone import compute_bc_loss
+    from compact_agent.train.bc import make_optimizer
+
+    torch.set_num_threads(threads)
+    model.train()
+    opt = make_optimizer(model, 1e-4, 0.01)
+
+    def step() -> None:
+        out = compute_bc_loss(model, batch, action_weight=action_weight)
+        opt.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+
+    with FlopCounterMode(display=False, custom_mapping=_attention_flops()) as fc:
+        step()
+    flops = fc.get_total_flops()
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    sec = statistics.median(times)
+    return {"step_s": sec, "gflop": flops / 1e9, "gflops": flops / sec / 1e9}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI flags."""
+    p.add_argument("--recipe", default=DEFAULT_RECIPE, help="recipe file or shipped recipe name (model, bc.batch, bc.T)")
+    p.add_argument("--variant", default=None, help="override the recipe's variant")
+    p.add_argument("--steps", type=int, default=8, help="timed BC steps per thread count (median reported)")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="write the figures here")
+
+
+def _recipe_path(name: str) -> Path:
+    path = Path(name)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        return path
+    return Path(__file__).resolve().parents[2] / "recipes" / f"{name}.yaml"
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print BC step time, GFLOP/s and the ratio to matmul GFLOP/s for each thread count."""
+    from compact_agent.checks import require_int
+    from compact_agent.policy import get_model
+    from compact_agent.train.cli import build_actor
+    from compact_agent.train.recipe import load_recipe, model_config
+
+    require_int("--steps", args.steps, 1)
+    for t in args.threads:
+        require_int("--threads", t, 1)
+    overrides = [f"variant={args.variant}"] if args.variant else []
+    recipe = load_recipe(_recipe_path(args.recipe), overrides)
+    cfg = model_config(recipe)
+    torch.manual_seed(args.seed)
+    model = get_model(build_actor(recipe))
+    batch = synthetic_batch(cfg, recipe.bc.batch, 2 * recipe.bc.T, args.seed)
+    n_params = sum(p.numel() for p in model.parameters())
+    print(f"recipe {recipe.name} variant {recipe.variant}: {n_params} parameters, batch {recipe.bc.batch} x "
+          f"{2 * recipe.bc.T} steps, {int(batch['loss_mask'].sum())} counted")
+    rows = []
+    for t in args.threads:
+        mm = matmul_gflops(t)
+        fig = bc_step_figures(model, batch, t, args.steps, action_weight=recipe.bc.action_weight)
+        row = {"threads": t, **fig, "matmul_gflops": mm, "fraction_of_matmul": fig["gflops"] / mm}
+        rows.append(row)
+        print(f"threads {t}: BC step {fig['step_s'] * 1e3:7.1f} ms  {fig['gflop']:.2f} GFLOP  "
+              f"{fig['gflops']:6.1f} GFLOP/s  matmul {mm:6.1f} GFLOP/s  ratio {row['fraction_of_matmul']:.1%}")
+    if len(rows) > 1:
+        print(f"speed-up {rows[0]['threads']} -> {rows[-1]['threads']} threads: "
+              f"x{rows[0]['step_s'] / rows[-1]['step_s']:.2f}")
+    result = {"recipe": recipe.name, "variant": recipe.variant, "parameters": n_params,
+              "batch": [recipe.bc.batch, 2 * recipe.bc.T], "rows": rows, "torch": torch.__version__}
+    if args.json:
+        from compact_agent.evaluate import write_json
+
+        write_json(args.json, result)
+    return 0

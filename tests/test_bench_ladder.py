@@ -1,0 +1,88 @@
+"""`compact-agent bench ladder`: cells (train + held-out eval), resume, refusal of mixed settings, tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+from test_train_e2e import tiny_recipe
+
+from compact_agent.bench.ladder import cell_recipe, format_summary, run_ladder
+from compact_agent.cli import main as cli_main
+
+
+@pytest.fixture(scope="module")
+def ladder(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    tmp = tmp_path_factory.mktemp("ladder")
+    rec = tiny_recipe(tmp / "unused", bc={"steps": 2}, ppo={"frames": 0})
+    recipe = tmp / "tiny.yaml"
+    recipe.write_text(yaml.safe_dump(rec))
+    out = tmp / "lad"
+    summary = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out,
+                         baselines=["rule-memoryless"], progress=False)
+    return recipe, out, summary
+
+
+def test_cells_train_only_variant_and_seed_on_shared_data(ladder: tuple[Path, Path, dict]) -> None:
+    recipe, out, summary = ladder
+    assert sorted(p.name for p in (out / "cells").iterdir()) == [
+        "baseline-expert.json", "baseline-rule-memoryless.json", "compact-s0.json", "short-s0.json"]
+    runs = {v: json.loads((out / "runs" / f"{v}-s0" / "recipe.json").read_text()) for v in ("short", "compact")}
+    a, b = runs["short"], runs["compact"]
+    assert a["variant"] == "short" and b["variant"] == "compact"
+    assert {k: v for k, v in a.items() if k != "variant"} == {k: v for k, v in b.items() if k != "variant"}
+    assert a["dataset"]["root"] == str(out / "data") and a["eval"]["episodes"] == 0
+    cell = json.loads((out / "cells" / "compact-s0.json").read_text())
+    assert [r["seed"] for r in cell["records"]] == [500, 501, 502]
+    cost = cell["cost"]
+    assert cost["memory_tokens"] > 0 and cost["parameters"] > 0 and cost["decision_latency_ms"] > 0
+    assert cost["train_wall_s"] > 0 and "codebook_active" in " ".join(cost)
+    assert json.loads((out / "cells" / "short-s0.json").read_text())["cost"]["history_frames"] == 4
+
+
+def test_summary_tables(ladder: tuple[Path, Path, dict]) -> None:
+    _, out, summary = ladder
+    assert summary["reference"] == "compact" and set(summary["paired"]) == {"short"}
+    pair = summary["paired"]["short"]["0"]["success_rate"]
+    assert pair["n_pairs"] == 3
+    md = (out / "summary.md").read_text()
+    assert md.strip() == format_summary(summary)
+    assert "| short | 0 | 1 / 4 |" in md and "| rule-memoryless |" in md and "compact - variant" in md
+    pooled = summary["pooled"]["compact"]["success_rate"]
+    assert pooled["n_seeds"] == 1 and pooled["std"] is None
+
+
+def test_resume_keeps_cells_and_refuses_other_settings(ladder: tuple[Path, Path, dict]) -> None:
+    recipe, out, summary = ladder
+    before = (out / "cells" / "compact-s0.json").stat().st_mtime_ns
+    again = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out,
+                       baselines=["rule-memoryless"], resume=True, progress=False)
+    assert (out / "cells" / "compact-s0.json").stat().st_mtime_ns == before  # kept, not recomputed
+    assert again["per_seed"]["compact"]["0"]["metrics"] == summary["per_seed"]["compact"]["0"]["metrics"]
+    with pytest.raises(ValueError, match="--resume"):
+        run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, progress=False)
+    with pytest.raises(ValueError, match=r"other settings at \['episodes'\]"):
+        run_ladder(recipe, ["compact"], [0], episodes=4, seed=500, out=out, resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"recipe.bc.steps"):
+        run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, resume=True,
+                   overrides=["bc.steps=3"], progress=False)
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path: Path, ladder: tuple[Path, Path, dict]) -> None:
+    recipe = ladder[0]
+    assert cli_main(["bench", "ladder", str(recipe), "--variants", "bogus", "--out", str(tmp_path / "x")]) == 2
+    with pytest.raises(ValueError, match="more than once"):
+        run_ladder(recipe, ["short", "short"], [0], 1, 0, tmp_path / "y", progress=False)
+    with pytest.raises(ValueError, match="--reference"):
+        run_ladder(recipe, ["short"], [0], 1, 0, tmp_path / "z", reference="dense", progress=False)
+
+
+def test_cell_recipe_changes_only_variant_seed_data_and_eval(tmp_path: Path) -> None:
+    from compact_agent.train.recipe import parse_recipe
+
+    base = parse_recipe(tiny_recipe(tmp_path)).to_dict()
+    cell = cell_recipe(base, "dense", 3, tmp_path).to_dict()
+    changed = {k for k in base if base[k] != cell[k]}
+    assert changed == {"variant", "seed", "dataset", "eval"}
