@@ -13,6 +13,7 @@ _EXPORTS = {
     "CompactVA": "compact_agent.backbone",
     "compute_bc_loss": "compact_agent.backbone",
     "make_actor": "compact_agent.policy",
+    "CompactVAActor": "compact_agent.policy",
     "make_critic": "compact_agent.policy",
     "make_env_transforms": "compact_agent.policy",
     "wrap_env": "compact_agent.policy",
@@ -31,3 +32,8 @@ def __getattr__(name: str) -> Any:
 
         return getattr(importlib.import_module(_EXPORTS[name]), name)
     raise AttributeError(f"module 'compact_agent' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    """The module's names plus the lazily imported public API (so `dir()` and completion show them)."""
+    return sorted(set(globals()) | set(_EXPORTS))

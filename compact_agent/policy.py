@@ -38,6 +38,10 @@ WEIGHTS_FILE = "model.safetensors"
 _ALLOWED_EXTRA = {"metadata.json", "optimizer.safetensors"}
 
 
+def _under_vmap(x: torch.Tensor) -> bool:
+    return bool(torch._C._functorch.is_batchedtensor(x))
+
+
 class CompactVAModule(TensorDictModuleBase):
     """TensorDict module around CompactVA with LSTMModule-style in/out keys and a primer."""
 
@@ -49,8 +53,10 @@ class CompactVAModule(TensorDictModuleBase):
         self.role = role
         self.state_keys = list(model.state_spec())
         self.in_keys = [*OBS_KEYS, *self.state_keys, "is_init"]
+        # The actor writes no "state_value": torchrl's GAE (default arguments) stacks the root and "next"
+        # entries of a batch, and a value present at the root only (written during collection) breaks it.
         if role == "actor":
-            self.out_keys = ["logits", "state_value", *[("next", k) for k in self.state_keys]]
+            self.out_keys = ["logits", *[("next", k) for k in self.state_keys]]
         else:
             self.out_keys = ["state_value"]
 
@@ -71,7 +77,8 @@ class CompactVAModule(TensorDictModuleBase):
                 raise ValueError(f"observation {k!r}: shape {tuple(x.shape[td.batch_dims:])}, expected {shape}")
             if not x.is_floating_point():
                 raise ValueError(f"observation {k!r}: dtype {x.dtype}, expected a floating dtype")
-            if not torch.isfinite(x).all():
+            # Under torch.vmap (torchrl's GAE default) a data-dependent check cannot run; the unbatched call checks.
+            if not _under_vmap(x) and not torch.isfinite(x).all():
                 raise ValueError(f"observation {k!r}: contains NaN or inf")
             out[k] = x.float()
         return out
@@ -108,13 +115,15 @@ class CompactVAModule(TensorDictModuleBase):
             state[k] = to2(td.get(k))
         init2 = is_init.reshape(shape2)
         if not recurrent:
-            # A real reset: the primer already wrote zeros; zeroing again keeps hand-made inputs honest.
-            state = {k: torch.where(init2.view(*shape2, *([1] * (v.dim() - 2))), torch.zeros_like(v), v)
-                     for k, v in state.items()}
+            # Each step reads the state it is given: at a real reset the primer wrote the empty memory
+            # (mem_step 0 marks every slot empty whatever the buffers hold). Not zeroing at `is_init` matters
+            # for torchrl's GAE, which marks the "next" entry of an episode's first step `is_init` too although
+            # its stored state already holds that first frame.
             init2 = torch.zeros_like(init2)
         out = self.model.steps({k: to2(v) for k, v in obs.items()}, state, init2)
-        td.set("state_value", out["value"].reshape(*batch, 1))
-        if self.role == "actor":
+        if self.role == "critic":
+            td.set("state_value", out["value"].reshape(*batch, 1))
+        else:
             td.set("logits", out["accel_logits"].reshape(*batch, -1))
             for k in self.state_keys:
                 v = out[f"next_{k}"]
@@ -167,15 +176,23 @@ def config_for_env(env: Any, variant: str | None = None, config: CompactVAConfig
                        grid_shape=tuple(shapes["grid"]))
 
 
-def actor_from_model(model: CompactVA) -> ProbabilisticActor:
+class CompactVAActor(ProbabilisticActor):
+    """ProbabilisticActor with the recurrent module's primer where torchrl users look for it (as LSTMModule)."""
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Primer registering the memory state entries (zeros at reset) in the env specs."""
+        return get_module(self).make_tensordict_primer()
+
+
+def actor_from_model(model: CompactVA) -> CompactVAActor:
     """ProbabilisticActor (Categorical over the accel bins) around a CompactVA network."""
     module = CompactVAModule(model, role="actor")
-    return ProbabilisticActor(module, in_keys=["logits"], out_keys=["action"],
-                              distribution_class=torch.distributions.Categorical, return_log_prob=True,
-                              spec=Categorical(model.cfg.n_accel_bins))
+    return CompactVAActor(module, in_keys=["logits"], out_keys=["action"],
+                          distribution_class=torch.distributions.Categorical, return_log_prob=True,
+                          spec=Categorical(model.cfg.n_accel_bins))
 
 
-def make_actor(env: Any, variant: str | None = None, config: CompactVAConfig | None = None) -> ProbabilisticActor:
+def make_actor(env: Any, variant: str | None = None, config: CompactVAConfig | None = None) -> CompactVAActor:
     """A COMPACT-VA actor for `env` (variant default: config's, or 'compact'); obs shapes from the env."""
     return actor_from_model(CompactVA(config_for_env(env, variant, config)))
 
@@ -307,7 +324,7 @@ def load_model(path: str | os.PathLike[str]) -> CompactVA:
     return model.eval()
 
 
-def load(path: str | os.PathLike[str]) -> ProbabilisticActor:
+def load(path: str | os.PathLike[str]) -> CompactVAActor:
     """Load an actor saved by `save`."""
     return actor_from_model(load_model(path))
 

@@ -46,12 +46,13 @@ def test_save_load_identical_outputs(variant: str, tmp_path) -> None:
     assert get_model(loaded).cfg == get_model(actor).cfg
     sd_a, sd_b = get_model(actor).state_dict(), get_model(loaded).state_dict()
     assert sd_a.keys() == sd_b.keys() and all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
-    td = roll.exclude("logits", "state_value", "action", "action_log_prob")
+    td = roll.exclude("logits", "action", "action_log_prob")
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for t in range(td.shape[0]):  # sequential mode, from the stored states
             out = loaded(td[t].clone())
             assert torch.equal(out["logits"], roll["logits"][t])
-            assert torch.equal(out["state_value"], roll["state_value"][t])
+            assert torch.equal(ca.make_critic(loaded)(td[t].clone())["state_value"],
+                               ca.make_critic(actor)(td[t].clone())["state_value"])
     stepper = ca.load_stepper(path, FakeMemdriveEnv())
     acts = []
     for t in range(12):

@@ -96,7 +96,14 @@ def recompute(actor, data):
     td = data.clone()
     with torch.no_grad(), set_recurrent_mode(True):
         dist = actor.get_dist(td)
+        ca.make_critic(actor)(td)
         return td["logits"], td["state_value"], dist.log_prob(data["action"])
+
+
+def streamed_values(actor, data):
+    """Values in sequential mode, each step from its stored state: what streaming the episode gives."""
+    with torch.no_grad():
+        return ca.make_critic(actor)(data.clone())["state_value"]
 
 
 def test_check_env_specs_with_primer() -> None:
@@ -140,7 +147,7 @@ def test_streaming_equals_recurrent_on_whole_episodes(n_envs: int) -> None:
     assert data["next", "done"].reshape(n_envs, -1)[:, :-1].any(-1).all()
     logits, value, logp = recompute(actor, data)
     assert torch.allclose(logits, data["logits"], atol=1e-5)
-    assert torch.allclose(value, data["state_value"], atol=1e-5)
+    assert torch.allclose(value, streamed_values(actor, data), atol=1e-5)
     assert torch.allclose(logp, data["action_log_prob"], atol=1e-5)
 
 
@@ -156,7 +163,7 @@ def test_streaming_equals_recurrent_on_slice_sampler_slices() -> None:
     assert (sample["mem_step"][:, 0] > 0).any()  # slices start mid-episode, with a non-empty memory
     logits, value, logp = recompute(actor, sample)
     assert torch.allclose(logits, sample["logits"], atol=1e-5)
-    assert torch.allclose(value, sample["state_value"], atol=1e-5)
+    assert torch.allclose(value, streamed_values(actor, sample), atol=1e-5)
     assert torch.allclose(logp, sample["action_log_prob"], atol=1e-5)
     # The trap: resetting the memory at slice starts instead of re-loading the stored state is detectable.
     zeroed = sample.clone()
@@ -243,13 +250,13 @@ def test_streaming_equals_recurrent_on_memdrive() -> None:
     data = collect(env, actor, 30)
     logits, value, logp = recompute(actor, data)
     assert torch.allclose(logits, data["logits"], atol=1e-5)
-    assert torch.allclose(value, data["state_value"], atol=1e-5)
+    assert torch.allclose(value, streamed_values(actor, data), atol=1e-5)
     assert torch.allclose(logp, data["action_log_prob"], atol=1e-5)
     sl = data[10:30].clone()  # a slice starting mid-episode, from its stored memory
     assert int(sl["mem_step"][0]) > 0
     logits, value, _ = recompute(actor, sl)
     assert torch.allclose(logits, sl["logits"], atol=1e-5)
-    assert torch.allclose(value, sl["state_value"], atol=1e-5)
+    assert torch.allclose(value, streamed_values(actor, sl), atol=1e-5)
 
 
 def test_deterministic_actor_and_stepper_agree() -> None:
@@ -294,3 +301,23 @@ def test_make_actor_reads_the_env_layout() -> None:
     assert get_model(ca.make_actor(FakeMemdriveEnv())).cfg.variant == "compact"  # a gymnasium env works too
     with pytest.raises(ValueError, match="variant"):
         ca.make_actor(base, "bogus")
+
+
+def test_gae_with_default_arguments_on_a_collector_batch() -> None:
+    """torchrl's GAE(gamma, lmbda, value_network=critic) as its docs write it: no shifted, vmap on."""
+    env, actor, critic = make_setup()
+    data = collect(env, actor, 50)
+    assert "state_value" not in data.keys()  # the actor leaves values to the critic
+    default = data.clone()
+    with torch.no_grad():
+        GAE(gamma=0.9, lmbda=0.9, value_network=critic)(default)
+    ref = data.clone()
+    with torch.no_grad(), set_recurrent_mode(True):
+        GAE(gamma=0.9, lmbda=0.9, value_network=critic, shifted=True, shifted_budget=8)(ref)
+    assert torch.allclose(default["advantage"], ref["advantage"], atol=1e-5)
+
+
+def test_primer_reachable_on_the_actor_and_public_names_listed() -> None:
+    env, actor, _ = make_setup()
+    assert isinstance(actor.make_tensordict_primer(), type(get_module(actor).make_tensordict_primer()))
+    assert {"make_actor", "make_critic", "load", "CompactVAConfig"} <= set(dir(ca))
