@@ -1,7 +1,7 @@
 """Closed-loop evaluation of any policy on any memdrive env: `compact-agent eval`.
 
 Episode i runs with seed `seed + i`, so two evaluations with the same `--seed` see the same scenarios and
-can be compared pair by pair. The results JSON follows DESIGN.md section 4; `--trace` writes every step's
+can be compared pair by pair. The results JSON follows docs/contracts.md; `--trace` writes every step's
 info dict as a JSON line so that anyone can recompute the metrics with `memdrive.metrics`.
 """
 
@@ -64,16 +64,24 @@ def resolve_policy(name: PolicySpec, env: gym.Env) -> Policy:
             path = Path(name[len(prefix) :])
             if not str(path) or str(path) == ".":
                 raise ValueError(f"policy {name!r}: expected a path after {prefix!r}")
+            if prefix == "sb3:" and not path.exists() and path.suffix != ".zip" and path.with_name(path.name + ".zip").is_file():
+                path = path.with_name(path.name + ".zip")  # as SB3's own `load` accepts the name without .zip
             if not path.exists():
                 raise FileNotFoundError(f"policy {name!r}: {path} does not exist")
             if prefix == "checkpoint:":
                 # Imported here so that evaluating rule policies never pays for importing torch.
                 from compact_agent.policy import load_stepper
 
-                return load_stepper(path, env)
-            from compact_agent.sb3 import load_sb3_policy
+                return load_stepper(checkpoint_dir(path), env)
+            try:
+                from compact_agent.sb3 import load_sb3_policy
 
-            return load_sb3_policy(path, env)
+                return load_sb3_policy(path, env)
+            except ModuleNotFoundError as exc:  # sb3-contrib is imported only for a RecurrentPPO zip
+                if exc.name and exc.name.split(".")[0] in ("stable_baselines3", "sb3_contrib"):
+                    raise ValueError(f"policy {name!r}: needs {exc.name.split('.')[0]}, which is not installed; "
+                                     "install the extra: pip install 'compact-agent[sb3]'") from None
+                raise
     import memdrive
 
     make_policy = getattr(memdrive, "make_policy", None)
@@ -81,7 +89,23 @@ def resolve_policy(name: PolicySpec, env: gym.Env) -> Policy:
         raise ValueError(
             f"policy {name!r}: memdrive.make_policy is not available; expected 'checkpoint:PATH' or 'sb3:PATH'"
         )
+    if name in getattr(memdrive, "POLICY_NAMES", ()) and name != "random":
+        from memdrive.scenario import MemDriveEnv
+
+        if not isinstance(env.unwrapped, MemDriveEnv):
+            raise ValueError(f"policy {name!r} is a privileged memdrive policy; env {env.spec.id if env.spec else env!r} "
+                             f"is not a memdrive scenario (expected one of {list(memdrive.ENV_IDS)})")
     return make_policy(name, env)
+
+
+def checkpoint_dir(path: Path) -> Path:
+    """A model checkpoint directory, or a training run directory resolved to the checkpoint its `latest` names."""
+    if (path / "config.json").is_file() or not (path / "latest").is_symlink():
+        return path
+    from compact_agent.train.checkpoint import latest_checkpoint
+
+    latest = latest_checkpoint(path)
+    return latest if latest is not None else path
 
 
 def _policy_label(spec: PolicySpec) -> str:
@@ -253,12 +277,17 @@ def evaluate(
     # Built in this process first, so that a bad env id or policy name fails here with its own message.
     runner = _Runner(env_id, env_kwargs, specs, config, keep_infos)
     results: list[tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]] = []
-    bar = tqdm(total=len(tasks), desc=f"eval {_policy_label(policy_name)}", disable=not progress, file=sys.stderr)
+    # The bar counts episodes of the policy; the expert's reference episodes on the same seeds fill it too
+    # (each task is 1/len(specs) of an episode), so `--episodes 20` shows 20, not 40.
+    desc = f"eval {_policy_label(policy_name)}" + (" (+ expert reference)" if len(specs) > 1 else "")
+    bar = tqdm(total=episodes, desc=desc, disable=not progress, file=sys.stderr,
+               bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
+    step = 1 / len(specs)
     try:
         if workers == 1:
             for task in tasks:
                 results.append(runner.run(task))
-                bar.update(1)
+                bar.update(step)
         else:
             for role, spec in specs.items():
                 try:
@@ -271,7 +300,7 @@ def evaluate(
             for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
                                     what="evaluation worker"):
                 results.append(res)
-                bar.update(1)
+                bar.update(step)
     finally:
         bar.close()
         runner.close()
@@ -442,7 +471,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     print(format_table(results))
-    print(f"({results['elapsed_s']:.1f} s; the {len(METRICS)} DESIGN metrics, then extras)")
+    print(f"({results['elapsed_s']:.1f} s; the {len(METRICS)} behavioural metrics of docs/metrics.md, then extras)")
     if against is not None:
         print()
         print(format_compare(compare(results, against)))

@@ -203,3 +203,21 @@ def test_memdrive_extractor_trains_with_ppo(tmp_path: Path) -> None:
     model.save(tmp_path / "ext.zip")
     res = ev.evaluate(FAKE_ID, f"sb3:{tmp_path / 'ext.zip'}", episodes=1, seed=0, expert=None, progress=False)
     assert res["records"][0]["steps"] > 0
+
+
+def test_sb3_path_without_zip_suffix_as_sb3_load_accepts(saved_models: dict[str, Path]) -> None:
+    bare = str(saved_models["DQN"])[: -len(".zip")]
+    res = ev.evaluate(FAKE_ID, f"sb3:{bare}", episodes=1, seed=0, expert=None, progress=False)
+    assert res["records"][0]["steps"] >= 1
+
+
+def test_sb3_policy_without_sb3_installed_names_the_extra(saved_models: dict[str, Path],
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    for mod in [m for m in sys.modules if m.split(".")[0] == "stable_baselines3"]:
+        monkeypatch.setitem(sys.modules, mod, None)  # what a missing package looks like to import
+    monkeypatch.delitem(sys.modules, "compact_agent.sb3")
+    with pytest.raises(ValueError, match=r"compact-agent\[sb3\]") as info:
+        ev.resolve_policy(f"sb3:{saved_models['PPO']}", gym.make(FAKE_ID))
+    assert "\n" not in str(info.value)

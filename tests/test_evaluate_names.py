@@ -1,0 +1,48 @@
+"""Policy names as users of gymnasium, torchrl and SB3 write them: run directories, non-memdrive envs,
+the progress bar's count (regressions of the ecosystem report)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import memdrive
+import numpy as np
+import pytest
+import torch
+
+from compact_agent import evaluate as ev
+from compact_agent.cli import main as cli_main
+
+ENV = memdrive.ENV_IDS[1]
+
+
+def test_checkpoint_of_a_run_directory_resolves_to_its_latest(tmp_path: Path) -> None:
+    import compact_agent as ca
+    from compact_agent.train.checkpoint import save_checkpoint
+
+    env = gym.make(ENV)
+    torch.manual_seed(0)
+    cfg = ca.CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
+                                   levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    actor = ca.make_actor(env, config=cfg)
+    run = tmp_path / "run"
+    save_checkpoint(run, "bc-0000001", actor, {"phase": "bc"}, np_rng=np.random.default_rng(0))
+    a = ev.evaluate(ENV, f"checkpoint:{run}", episodes=1, seed=3, expert=None, progress=False)
+    b = ev.evaluate(ENV, f"checkpoint:{run / 'checkpoints' / 'bc-0000001'}", episodes=1, seed=3, expert=None,
+                    progress=False)
+    assert a["records"] == b["records"]
+
+
+def test_privileged_policy_on_a_non_memdrive_env_is_a_one_line_error(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(ValueError, match="not a memdrive scenario"):
+        ev.resolve_policy("expert", gym.make("CartPole-v1"))
+    assert cli_main(["eval", "--env", "CartPole-v1", "--policy", "expert", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "memdrive" in err
+
+
+def test_progress_bar_counts_the_policy_episodes(capsys: pytest.CaptureFixture) -> None:
+    ev.evaluate(ENV, "rule-memoryless", episodes=3, seed=0, progress=True)  # + the expert on the same seeds
+    err = capsys.readouterr().err
+    assert "3/3" in err and "/6" not in err and "expert reference" in err
