@@ -7,7 +7,16 @@ nav:
   - Metrics: metrics.md
   - Data: data.md
   - Model: model.md
+  - torchrl loop: torchrl.md
   - Training: training.md
   - Benchmarks: benchmarks.md
   - Suite benchmark: benchmarks_suite.md
   - Reliability: reliability.md
+# `make docs` builds with --strict: every warning below fails the build (a page left out of nav, a link to
+# a missing page or anchor, a link mkdocs cannot check).
+validation:
+  omitted_files: warn
+  not_found: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn

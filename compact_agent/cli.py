@@ -13,6 +13,8 @@ _COMMANDS: list[tuple[str, str, str]] = [
     ("collect", "compact_agent.collect", "roll out a policy and write a Minari dataset"),
     ("data", "compact_agent.data_cli", "inspect and check datasets (`data check PATH`)"),
     ("train", "compact_agent.train.cli", "run a YAML training recipe (BC, DAgger, PPO)"),
+    ("recipes", "compact_agent.train.recipes_cli", "list the shipped training recipes, or print one (`recipes NAME`)"),
+    ("checkpoint", "compact_agent.checkpoint_cli", "verify checkpoints by sha256 without loading (`checkpoint check DIR`)"),
     ("eval", "compact_agent.evaluate", "closed-loop evaluation of a policy on a memdrive env"),
     ("bench", "compact_agent.bench.cli", "benchmarks: `bench env`, `bench efficiency`, `bench suite`"),
     ("render", "compact_agent.render", "render episodes of a policy to a GIF"),
@@ -63,6 +65,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, FileNotFoundError, ValueError) as exc:
         print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a full disk, a read-only directory: the writers leave the previous files intact
+        print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"compact-agent {args.command}: interrupted", file=sys.stderr)
         return 130

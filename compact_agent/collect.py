@@ -4,8 +4,12 @@ Layout under `--out DIR` (a Minari datasets root: `MINARI_DATASETS_PATH=DIR mina
 
     DIR/<dataset-id>/data/...            the Minari dataset (appears only when complete, by one rename)
     DIR/<dataset-id>/collection.json     how it was collected (env, policy, seeds, info keys, versions)
+    DIR/<namespace>/namespace_metadata.json   Minari's namespace metadata, at every level of a nested id
     DIR/.staging-<name>/episode_*.npz    finished episodes of an unfinished run (tmp + rename each)
     DIR/.staging-<name>/run.json         the run's configuration, checked by `--resume`
+
+The default id is `<env namespace>/<scenario>/<policy>-v0` (memdrive/occluded-crossing/expert-v0), nested like
+Minari's own `D4RL/door/human-v2`; `<name>` of the staging directory is the id with `/` spelled `__`.
 
 Episode i is played with seed `seed + i`, so a resumed run replays exactly the missing episodes.
 """
@@ -42,6 +46,11 @@ STAGING_PREFIX = ".staging-"
 BUILD_PREFIX = ".build-"
 COLLECTION_FILE = "collection.json"
 FORMAT_VERSION = 1
+NAMESPACE_METADATA_FILE = "namespace_metadata.json"  # minari.namespace.NAMESPACE_METADATA_FILENAME
+# Minari 0.5's id grammar (minari.dataset.minari_dataset.DATASET_ID_RE, minari.namespace.NAMESPACE_REGEX),
+# with the version required: Minari's parse_dataset_id fails on an id without one.
+NAMESPACE_RE = re.compile(r"[-_\w][-_\w/]*[-_\w]+")
+DATASET_ID_RE = re.compile(rf"(?:(?P<namespace>{NAMESPACE_RE.pattern})/)?(?P<name>[-_\w]+?)-v(?P<version>\d+)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,7 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
     parser.add_argument("--out", required=True, help="datasets root directory (like MINARI_DATASETS_PATH)")
     parser.add_argument(
-        "--dataset-id", default=None, help="Minari dataset id (default <scenario>-<policy>-v0)"
+        "--dataset-id",
+        default=None,
+        help="Minari dataset id, namespaces may nest (default <env namespace>/<scenario>/<policy>-v0, e.g. "
+        "memdrive/occluded-crossing/expert-v0)",
     )
     parser.add_argument(
         "--resume", action="store_true", help="continue an interrupted run from its staging dir"
@@ -86,24 +98,75 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _kebab(text: str) -> str:
+    """`OccludedCrossing` -> `occluded-crossing`, `rule_history` -> `rule-history` (lower case, digits, -)."""
+    text = re.sub(r"([a-z0-9])([A-Z])", r"\1-\2", text)
+    text = re.sub(r"([A-Z]+)([A-Z][a-z])", r"\1-\2", text)  # an acronym before a word: HTTPServer
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+
+
+def _split_env_id(env_id: str) -> tuple[list[str], str]:
+    """(namespace parts, name without version) of a gymnasium id, without any `module:` prefix."""
+    *namespace, name = env_id.split(":")[-1].split("/")
+    return [p for p in namespace if p], re.sub(r"-v\d+$", "", name)
+
+
 def scenario_name(env_id: str) -> str:
-    """Short lower-case scenario name of a gymnasium id: memdrive/OccludedCrossing-v0 -> occludedcrossing."""
-    name = env_id.split(":")[-1].split("/")[-1]
-    name = re.sub(r"-v\d+$", "", name)
-    return re.sub(r"[^a-z0-9]+", "", name.lower()) or "env"
+    """Short lower-case scenario name of a gymnasium id: memdrive/OccludedCrossing-v0 -> occluded-crossing."""
+    return _kebab(_split_env_id(env_id)[1]) or "env"
+
+
+def _policy_name(policy: str) -> str:
+    # `checkpoint:runs/x/checkpoints/final` -> final, `module:make_expert` -> make-expert.
+    tail = re.split(r"[\\/]", policy.split(":")[-1].rstrip("/\\"))[-1]
+    return _kebab(tail) or "policy"
 
 
 def default_dataset_id(env_id: str, policy: str) -> str:
-    """Default Minari id `<scenario>-<policy>-v0`."""
+    """Default Minari id `<env namespace>/<scenario>/<policy>-v0`, e.g. memdrive/occluded-crossing/expert-v0.
+
+    Nested like Minari's own ids (`D4RL/door/human-v2`); an env without a namespace gives `<scenario>/<policy>-v0`.
+    """
+    namespace_parts, _ = _split_env_id(env_id)
+    namespace = "/".join([*(_kebab(p) or "env" for p in namespace_parts), scenario_name(env_id)])
+    if not NAMESPACE_RE.fullmatch(namespace):  # Minari wants 2+ characters: a one-letter env name alone
+        namespace = f"gym/{namespace}"
+    return f"{namespace}/{_policy_name(policy)}-v0"
+
+
+def legacy_dataset_id(env_id: str, policy: str) -> str:
+    """The flat default id of earlier versions, `<scenario>-<policy>-v0` (occludedcrossing-expert-v0)."""
+    name = re.sub(r"[^a-z0-9]+", "", _split_env_id(env_id)[1].lower()) or "env"
     pol = re.sub(r"[^a-z0-9]+", "", policy.split(":")[-1].lower()) or "policy"
-    return f"{scenario_name(env_id)}-{pol}-v0"
+    return f"{name}-{pol}-v0"
 
 
-def _check_dataset_id(dataset_id: str) -> None:
-    if not re.fullmatch(r"([A-Za-z0-9_]+/)?[A-Za-z0-9_.\-]+-v\d+", dataset_id):
+def parse_dataset_id(dataset_id: str) -> tuple[str | None, str, int]:
+    """(namespace or None, name, version) of a Minari id like `memdrive/occluded-crossing/expert-v0`.
+
+    Accepts what Minari accepts, nested namespaces included, except empty namespace levels (`a//b`), which
+    Minari would store under `a/b` and then fail to list.
+    """
+    match = DATASET_ID_RE.fullmatch(dataset_id) if isinstance(dataset_id, str) else None
+    namespace = match["namespace"] if match else None
+    if match is None or (namespace is not None and "" in namespace.split("/")):
         raise ValueError(
-            f"--dataset-id must look like '[namespace/]name-vN' (letters, digits, _ . -), got {dataset_id!r}"
+            "--dataset-id must look like '[namespace/[sub-namespace/...]]name-vN' (Minari's ids: letters, digits, "
+            f"_ and -, each namespace 2+ characters, e.g. memdrive/occluded-crossing/expert-v0), got {dataset_id!r}"
         )
+    return namespace, match["name"], int(match["version"])
+
+
+def namespace_levels(dataset_id: str) -> list[str]:
+    """Every namespace above a dataset, outermost first: memdrive/oc/expert-v0 -> [memdrive, memdrive/oc]."""
+    namespace = parse_dataset_id(dataset_id)[0]
+    parts = namespace.split("/") if namespace else []
+    return ["/".join(parts[: i + 1]) for i in range(len(parts))]
+
+
+def staging_dir(out: str | os.PathLike, dataset_id: str) -> Path:
+    """Where an unfinished collection of `dataset_id` under the datasets root `out` keeps its episodes."""
+    return Path(out) / f"{STAGING_PREFIX}{dataset_id.replace('/', '__')}"
 
 
 def make_policy(name: str, env: gym.Env) -> Any:
@@ -372,13 +435,16 @@ def _build_dataset(cfg: RunConfig, staging: Path, out: Path, info_keys: list[str
     (built / COLLECTION_FILE).write_text(json.dumps(collection, indent=2))
     final = out / cfg.dataset_id
     final.parent.mkdir(parents=True, exist_ok=True)
-    namespace_meta = built.parent / "namespace_metadata.json"
-    if (
-        "/" in cfg.dataset_id
-        and namespace_meta.exists()
-        and not (final.parent / namespace_meta.name).exists()
-    ):
-        shutil.copy2(namespace_meta, final.parent / namespace_meta.name)
+    # Minari wrote a namespace_metadata.json at every namespace level of the build root (create_namespace);
+    # copy the ones the datasets root lacks, so `minari.list_local_namespaces()` sees each level there too.
+    # Existing ones are kept: they may carry a description.
+    for level in namespace_levels(cfg.dataset_id):
+        src, dst = build_root / level / NAMESPACE_METADATA_FILE, out / level / NAMESPACE_METADATA_FILE
+        if not dst.exists():
+            if src.exists():
+                shutil.copy2(src, dst)
+            else:
+                dst.write_text("{}")  # what Minari writes for a namespace created without a description
     os.replace(built, final)  # the dataset becomes visible here, complete
     shutil.rmtree(build_root, ignore_errors=True)
     return final
@@ -440,17 +506,21 @@ def collect(
     require_int("workers", workers, 1)
     require_int("seed", seed, 0)
     dataset_id = dataset_id or default_dataset_id(env_id, policy)
-    _check_dataset_id(dataset_id)
+    parse_dataset_id(dataset_id)
     out = Path(out).absolute()  # Minari resolves data paths against its own root: a relative one doubles
     final = out / dataset_id
     if final.exists():
         raise ValueError(f"dataset {final} already exists; choose another --dataset-id or --out")
+    for level in namespace_levels(dataset_id):
+        if (out / level / "data").exists() or (out / level).is_file():
+            raise ValueError(f"--dataset-id {dataset_id!r}: its namespace {level!r} is a dataset or a file at "
+                             f"{out / level}; expected a namespace directory (choose another --dataset-id)")
     cfg = RunConfig(env_id, policy, episodes, seed, dataset_id)
     # Fail on a bad env id or policy name before anything is written.
     probe = make_env(env_id)
     make_policy(policy, probe)
     probe.close()
-    staging = out / f"{STAGING_PREFIX}{dataset_id.replace('/', '__')}"
+    staging = staging_dir(out, dataset_id)
     run_file = staging / "run.json"
     if staging.exists():
         if not resume:

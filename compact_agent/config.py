@@ -10,7 +10,7 @@ from typing import Any
 
 VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont")
 RAW_VARIANTS: tuple[str, ...] = ("short", "sparse", "dense")
-# What each variant's Q-former is conditioned on and which intent latent it uses (DESIGN.md section 6).
+# What each variant's Q-former is conditioned on and which intent latent it uses (docs/contracts.md, "Variants").
 _QFORMER_EGO = {"naive": False, "noplan": True, "compact": True, "compact-cont": True}
 _INTENT = {"compact": "vq", "compact-cont": "continuous"}
 

@@ -1,6 +1,6 @@
 """Minari datasets -> torchrl replay buffers of steps, with history/future windows and cached trajectory tokens.
 
-We read Minari ourselves: torchrl 0.14.1's `MinariExperienceReplay` returns all-zero data (FACTS.md).
+We read Minari ourselves: torchrl 0.14.1's `MinariExperienceReplay` returns all-zero data (checked against `minari.load_dataset` in tests/test_data.py).
 
 Storage layout: one row per environment step t of every episode (the final observation, which has no
 action, contributes only its pose to the future of earlier rows). Row keys:

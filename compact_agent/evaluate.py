@@ -217,6 +217,61 @@ def _run_task(
     return _WORKER.run(task)
 
 
+def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: str, tasks: Sequence[tuple[str, int, int]],
+                batch: int, config: MetricsConfig, keep_infos: bool,
+                on_done: Callable[[], None] | None = None) -> list[tuple[str, int, dict[str, Any], Any]]:
+    """Episodes of a `checkpoint:` policy on `batch` envs in lockstep, one batched forward per step.
+
+    Each env runs its episodes exactly as `run_episode` does (reset with the episode's seed, the action
+    space seeded, the memory emptied), so every per-seed record equals the one-env path's.
+    """
+    from compact_agent.policy import BatchStepper, load_model
+
+    envs = [make_env(env_id, env_kwargs) for _ in range(min(batch, len(tasks)))]
+    try:
+        model = load_model(checkpoint_dir(Path(checkpoint[len("checkpoint:"):])))
+        resolve_policy(checkpoint, envs[0])  # the same layout checks as the one-env path
+        stepper = BatchStepper(model, len(envs))
+        queue = list(tasks)
+        live: dict[int, dict[str, Any]] = {}  # slot -> episode in progress
+        results = []
+
+        def start(slot: int) -> None:
+            role, index, seed = queue.pop(0)
+            obs, _ = envs[slot].reset(seed=seed)
+            envs[slot].action_space.seed(seed)
+            stepper.reset(slot)
+            live[slot] = {"task": (role, index, seed), "obs": obs, "infos": [], "return": 0.0}
+
+        for slot in range(len(envs)):
+            start(slot)
+        while live:
+            slots = sorted(live)
+            actions = stepper.act(slots, [live[s]["obs"] for s in slots])
+            for slot, action in zip(slots, actions, strict=True):
+                ep = live[slot]
+                env = envs[slot]
+                obs, reward, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
+                ep["obs"], ep["return"] = obs, ep["return"] + float(reward)
+                ep["infos"].append({k: jsonable(v, k) for k, v in info.items()})
+                if terminated or truncated:
+                    role, index, seed = ep["task"]
+                    outcome = {"return": ep["return"], "terminated": bool(terminated), "truncated": bool(truncated)}
+                    record = {"episode": index, **episode_record(ep["infos"], config), **outcome}
+                    if record["seed"] != seed:
+                        raise ValueError(f"env reported info['seed']={record['seed']} after reset(seed={seed})")
+                    results.append((role, index, record, ep["infos"] if keep_infos else None))
+                    del live[slot]
+                    if on_done is not None:
+                        on_done()
+                    if queue:
+                        start(slot)
+        return results
+    finally:
+        for env in envs:
+            env.close()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]:
     """Yield a temporary path beside `path`; on success it replaces `path` (readers never see half a file)."""
@@ -242,8 +297,10 @@ def _write_atomic(path: Path, write: Callable[[Any], None]) -> None:
 
 
 def write_json(path: str | os.PathLike, data: Any) -> None:
-    """Write `data` as JSON atomically (temporary file in the same folder, then os.replace)."""
-    _write_atomic(Path(path), lambda f: json.dump(data, f, indent=1, allow_nan=False))
+    """Write `data` as JSON atomically (synced temporary file in the same folder, then os.replace)."""
+    from compact_agent.io import write_json as _write
+
+    _write(path, data)
 
 
 def evaluate(
@@ -258,15 +315,22 @@ def evaluate(
     expert: PolicySpec | None = EXPERT,
     config: MetricsConfig = DEFAULT_CONFIG,
     progress: bool = True,
+    batch: int = 1,
 ) -> dict[str, Any]:
     """Evaluate a policy for `episodes` episodes (episode i uses seed `seed + i`); return the results dict.
 
     The expert is also run on the same seeds (unless it is the policy itself, or `expert` is None) so that
-    the stop duration error can be paired by seed.
+    the stop duration error can be paired by seed. `batch` > 1 runs a `checkpoint:` policy on that many envs
+    in lockstep with one batched forward per step (same per-seed results, several times faster); the other
+    roles then use `workers` as usual.
     """
     require_int("episodes", episodes, 1)
     require_int("workers", workers, 1)
     require_int("seed", seed, 0)
+    require_int("batch", batch, 1)
+    batched = batch > 1 and isinstance(policy_name, str) and policy_name.startswith("checkpoint:")
+    if batch > 1 and not batched:
+        raise ValueError(f"batch={batch}: batched evaluation is for 'checkpoint:PATH' policies, got {policy_name!r}")
     specs: dict[str, PolicySpec] = {"policy": policy_name}
     expert_is_policy = expert is not None and policy_name == expert
     if expert is not None and not expert_is_policy:
@@ -284,7 +348,13 @@ def evaluate(
                bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
     step = 1 / len(specs)
     try:
-        if workers == 1:
+        if batched:
+            results += run_batched(env_id, env_kwargs, str(policy_name), [t for t in tasks if t[0] == "policy"],
+                                   batch, config, keep_infos, on_done=lambda: bar.update(step))
+            tasks = [t for t in tasks if t[0] != "policy"]
+        if not tasks:
+            pass
+        elif workers == 1:
             for task in tasks:
                 results.append(runner.run(task))
                 bar.update(step)
@@ -434,6 +504,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i (default 0)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--batch", type=int, default=1,
+                        help="checkpoint: policies only: envs stepped together with one batched forward (default 1)")
     parser.add_argument("--json", metavar="PATH", help="write the results JSON here")
     parser.add_argument("--trace", metavar="PATH", help="write every step's info dict as JSON lines here")
     parser.add_argument(
@@ -469,6 +541,7 @@ def run(args: argparse.Namespace) -> int:
         json_path=args.json,
         expert=None if args.expert.lower() == "none" else args.expert,
         progress=not args.no_progress,
+        batch=args.batch,
     )
     print(format_table(results))
     print(f"({results['elapsed_s']:.1f} s; the {len(METRICS)} behavioural metrics of docs/metrics.md, then extras)")

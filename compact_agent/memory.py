@@ -1,6 +1,6 @@
 """Hierarchical FIFO memory: per-level Q-former compressors (MMDiT joint attention), scaled RoPE, buffers.
 
-Design (DESIGN.md section 3, docs/model.md):
+Design (docs/model.md, "Data flow"):
 
 * Cascade, computed on arrival. A new frame is compressed by every level at once: level 1 reads the frame's
   tokens, level k+1 reads level k's output for that same frame (the paper's cascade). Compression therefore

@@ -31,11 +31,12 @@ from torchrl.modules import ProbabilisticActor, recurrent_mode
 
 from compact_agent.backbone import OBS_KEYS, CompactVA
 from compact_agent.config import VARIANTS, CompactVAConfig
+from compact_agent.io import CHECKSUMS, verify_checksums, write_checksums
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 # Files a checkpoint directory may also hold (written by the trainers); never read by `load`.
-_ALLOWED_EXTRA = {"metadata.json", "optimizer.safetensors"}
+_ALLOWED_EXTRA = {"metadata.json", "optimizer.safetensors", CHECKSUMS}
 
 
 def _under_vmap(x: torch.Tensor) -> bool:
@@ -267,7 +268,7 @@ def replace_dir(tmp: Path, dest: Path) -> None:
 
 
 def save(actor: Any, path: str | os.PathLike[str]) -> Path:
-    """Write `config.json` + `model.safetensors` to directory `path` atomically.
+    """Write `config.json` + `model.safetensors` (+ their sha256 in `checksums.json`) to `path` atomically.
 
     The files go to a temporary sibling directory first; a new `path` is then created by one rename, an
     existing one is swapped with the temporary directory in one atomic exchange, so a crash at any point
@@ -283,6 +284,7 @@ def save(actor: Any, path: str | os.PathLike[str]) -> Path:
         (tmp / CONFIG_FILE).write_text(model.cfg.to_json())
         tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
         save_file(tensors, str(tmp / WEIGHTS_FILE))
+        write_checksums(tmp, [CONFIG_FILE, WEIGHTS_FILE])  # verified by every load
         replace_dir(tmp, dest)
     finally:
         if tmp.exists():
@@ -304,6 +306,7 @@ def load_model(path: str | os.PathLike[str]) -> CompactVA:
         raise ValueError(f"{d}: unexpected files {sorted(extra)}; refusing to load anything but "
                          f"{CONFIG_FILE}, {WEIGHTS_FILE} (+ {sorted(_ALLOWED_EXTRA)})")
     cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
+    verify_checksums(d)  # flipped bytes inside the tensor data would otherwise load silently
     try:
         cfg = CompactVAConfig.from_json(cfg_path.read_text())
     except json.JSONDecodeError as exc:
@@ -346,22 +349,7 @@ class Stepper:
 
     def act(self, obs: dict[str, np.ndarray]) -> int:
         """One decision from a numpy observation dict (argmax unless deterministic=False)."""
-        if not isinstance(obs, dict):
-            raise ValueError(f"obs: expected a dict with keys {OBS_KEYS}, got {type(obs).__name__}")
-        cfg = self.model.cfg
-        expected = {"ego": (cfg.ego_dim,), "objects": (cfg.n_objects, cfg.object_dim), "grid": cfg.grid_shape}
-        x = {}
-        for k, shape in expected.items():
-            if k not in obs:
-                raise ValueError(f"obs: missing {k!r}; expected keys {list(expected)}")
-            a = np.asarray(obs[k])
-            if a.shape != tuple(shape):
-                raise ValueError(f"obs[{k!r}]: shape {a.shape}, expected {tuple(shape)}")
-            if not np.issubdtype(a.dtype, np.floating):
-                raise ValueError(f"obs[{k!r}]: dtype {a.dtype}, expected float")
-            if not np.isfinite(a).all():
-                raise ValueError(f"obs[{k!r}]: contains NaN or inf")
-            x[k] = torch.as_tensor(a, dtype=torch.float32).view(1, 1, *shape)
+        x = {k: v[None, None] for k, v in obs_tensors(obs, self.model.cfg).items()}
         with torch.no_grad():
             out = self.model.steps(x, self.state, torch.zeros(1, 1, dtype=torch.bool))
         self.state = {k: out[f"next_{k}"] for k in self.state}
@@ -369,6 +357,61 @@ class Stepper:
         if self.deterministic:
             return int(logits.argmax())
         return int(torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen))
+
+
+def obs_tensors(obs: Any, cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
+    """Check a numpy observation dict against the config's layout; return float32 tensors (no batch dims)."""
+    if not isinstance(obs, dict):
+        raise ValueError(f"obs: expected a dict with keys {OBS_KEYS}, got {type(obs).__name__}")
+    expected = {"ego": (cfg.ego_dim,), "objects": (cfg.n_objects, cfg.object_dim), "grid": cfg.grid_shape}
+    x = {}
+    for k, shape in expected.items():
+        if k not in obs:
+            raise ValueError(f"obs: missing {k!r}; expected keys {list(expected)}")
+        a = np.asarray(obs[k])
+        if a.shape != tuple(shape):
+            raise ValueError(f"obs[{k!r}]: shape {a.shape}, expected {tuple(shape)}")
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"obs[{k!r}]: dtype {a.dtype}, expected float")
+        if not np.isfinite(a).all():
+            raise ValueError(f"obs[{k!r}]: contains NaN or inf")
+        x[k] = torch.as_tensor(a, dtype=torch.float32)
+    return x
+
+
+class BatchStepper:
+    """N episodes at once (deterministic): one batched forward per step over the slots that act.
+
+    Each slot carries its own memory; slot i's decisions are those a `Stepper` would take on its episode
+    (the model treats batch rows independently).
+    """
+
+    def __init__(self, model: CompactVA, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"n={n!r}: expected >= 1 slots")
+        self.model = model.eval()
+        self.n = n
+        self.state = self.model.initial_state(n, 1)
+
+    def reset(self, slot: int) -> None:
+        """Forget slot `slot`'s episode (empty memory)."""
+        for k, v in self.model.initial_state(1, 1).items():
+            self.state[k][slot] = v[0]
+
+    def act(self, slots: list[int], obs: list[dict[str, np.ndarray]]) -> list[int]:
+        """One argmax decision for each slot in `slots`, from its observation."""
+        if len(slots) != len(obs) or not slots:
+            raise ValueError(f"act: {len(slots)} slots and {len(obs)} observations; expected the same, >= 1")
+        cfg = self.model.cfg
+        rows = [obs_tensors(o, cfg) for o in obs]
+        x = {k: torch.stack([r[k] for r in rows])[:, None] for k in OBS_KEYS}
+        idx = torch.as_tensor(slots)
+        state = {k: v[idx] for k, v in self.state.items()}
+        with torch.no_grad():
+            out = self.model.steps(x, state, torch.zeros(len(slots), 1, dtype=torch.bool))
+        for k in self.state:
+            self.state[k][idx] = out[f"next_{k}"]
+        return [int(a) for a in out["accel_logits"][:, 0].argmax(-1)]
 
 
 def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True) -> Stepper:

@@ -1,6 +1,6 @@
 """`python -m compact_agent.quickstart` (what `make quickstart` runs): a small version of the whole pipeline.
 
-1. collect a small expert dataset (`recipes/quickstart.yaml`),
+1. collect a small expert dataset (the shipped `quickstart` recipe, `recipes/quickstart.yaml` in the repository),
 2. train COMPACT-VA on it: BC, then a short PPO phase,
 3. train the `short` variant (1 s of history, no memory) the same way on the same data,
 4. evaluate both, and rule-memoryless, on held-out seeds; print the table and the wall time of each phase,
@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-DEFAULT_RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "quickstart.yaml"
+# A shipped recipe's name (resolved from the package data, so it works from a wheel) or a file.
+DEFAULT_RECIPE = "quickstart"
 REFERENCE_POLICIES = ("expert", "rule-history", "rule-memoryless")
 COLUMNS = ("success_rate", "go_sr", "stop_sr", "collision_rate", "violation_rate", "timeout_rate")
 
@@ -85,12 +86,13 @@ def reference(out: Path, episodes: int, seed: int, gif: bool, workers: int) -> i
     return 0
 
 
-def quickstart(recipe_path: Path, out: Path, overrides: list[str], gif: bool, progress: bool) -> dict[str, Any]:
-    """Train compact and short with the recipe on shared data, evaluate, print the table; return results."""
+def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bool, progress: bool) -> dict[str, Any]:
+    """Train compact and short with the recipe (file or shipped name) on shared data, evaluate; return results."""
     from compact_agent.evaluate import evaluate
     from compact_agent.train.cli import train
-    from compact_agent.train.recipe import load_recipe
+    from compact_agent.train.recipe import load_recipe, resolve_recipe
 
+    recipe_path = resolve_recipe(recipe_name)
     t_start = time.perf_counter()
     runs: dict[str, Path] = {}
     summaries: dict[str, dict[str, Any]] = {}
@@ -147,7 +149,8 @@ def quickstart(recipe_path: Path, out: Path, overrides: list[str], gif: bool, pr
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `python -m compact_agent.quickstart`."""
     parser = argparse.ArgumentParser(prog="python -m compact_agent.quickstart", description=__doc__.splitlines()[0])
-    parser.add_argument("--recipe", default=str(DEFAULT_RECIPE), help="recipe (default recipes/quickstart.yaml)")
+    parser.add_argument("--recipe", default=DEFAULT_RECIPE,
+                        help="recipe file or shipped recipe name (default: the shipped quickstart)")
     parser.add_argument("--out", default="runs/quickstart", help="output directory (default runs/quickstart)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a recipe value (repeatable)")
@@ -161,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.reference:
             return reference(Path(args.out), args.episodes, args.seed, not args.no_gif, workers=1)
-        quickstart(Path(args.recipe), Path(args.out), args.overrides, not args.no_gif, not args.no_progress)
+        quickstart(args.recipe, Path(args.out), args.overrides, not args.no_gif, not args.no_progress)
     except (ValueError, FileNotFoundError) as exc:
         print(f"quickstart: error: {exc}", file=sys.stderr)
         return 2

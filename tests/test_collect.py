@@ -19,7 +19,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from compact_agent.collect import collect, default_dataset_id, scenario_name
+from compact_agent.collect import (
+    collect,
+    default_dataset_id,
+    legacy_dataset_id,
+    namespace_levels,
+    parse_dataset_id,
+    scenario_name,
+)
 
 ACCEL_BINS = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
 FAKE_ID = "test_collect:FakeDrive-v0"
@@ -130,8 +137,128 @@ def _minari_tmp(tmp_path, monkeypatch):
 
 
 def test_names() -> None:
-    assert scenario_name("memdrive/OccludedCrossing-v0") == "occludedcrossing"
-    assert default_dataset_id("memdrive/AllWayStop-v0", "expert") == "allwaystop-expert-v0"
+    assert scenario_name("memdrive/OccludedCrossing-v0") == "occluded-crossing"
+    # Nested like Minari's `D4RL/door/human-v2`: <env namespace>/<scenario>/<policy>-v0.
+    assert default_dataset_id("memdrive/OccludedCrossing-v0", "expert") == "memdrive/occluded-crossing/expert-v0"
+    assert default_dataset_id("memdrive/AllWayStop-v0", "rule-history") == "memdrive/all-way-stop/rule-history-v0"
+    assert default_dataset_id(FAKE_ID, POLICY) == "fake-drive/fake-expert-v0"  # no env namespace: one level
+    assert default_dataset_id("ALE/Pong-v5", "checkpoint:runs/x/checkpoints/final") == "ale/pong/final-v0"
+    assert default_dataset_id("X-v0", "expert") == "gym/x/expert-v0"  # Minari refuses a 1-letter namespace
+    assert legacy_dataset_id("memdrive/AllWayStop-v0", "expert") == "allwaystop-expert-v0"  # the old default
+
+
+# (id, accepted): Minari 0.5's grammar, checked against minari's own parser below.
+IDS = [
+    ("memdrive/occluded-crossing/expert-v0", True), ("D4RL/door/human-v2", True), ("ns/name-v0", True),
+    ("memdrive-crash-v0", True), ("x-v0", True), ("a/b/c/d_e-v12", True), ("memdrive/o/expert-v0", True),
+    ("ab/name-v0", True), ("name-v0-v1", True), ("ns/-v0", False), ("a/name-v0", False), ("/name-v0", False),
+    ("ns/name-v0/", False), ("foo.bar-v0", False), ("ns/../x-v0", False), ("no version", False), ("name", False),
+    ("ns/name", False), ("ns name-v0", False), ("", False), ("-v0", False),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("dataset_id", "accepted"), IDS)
+def test_dataset_ids_follow_minari(dataset_id: str, accepted: bool) -> None:
+    from minari.dataset.minari_dataset import parse_dataset_id as minari_parse
+
+    try:
+        theirs = minari_parse(dataset_id)
+    except (ValueError, TypeError):  # TypeError: no version (Minari's int(None))
+        theirs = None
+    assert (theirs is not None) == accepted, theirs
+    if accepted:
+        assert parse_dataset_id(dataset_id) == theirs
+    else:
+        with pytest.raises(ValueError, match=r"--dataset-id must look like.*got"):
+            parse_dataset_id(dataset_id)
+
+
+def test_empty_namespace_level_is_refused() -> None:
+    # Minari's regex lets `a//b` through but stores it under a/b, where its listing then fails the id check.
+    with pytest.raises(ValueError, match="dataset-id"):
+        parse_dataset_id("memdrive//oc/expert-v0")
+    assert namespace_levels("memdrive/occluded-crossing/expert-v0") == ["memdrive", "memdrive/occluded-crossing"]
+    assert namespace_levels("memdrive-crash-v0") == []
+
+
+def _minari_cli(*args: str) -> str:
+    from minari.cli import app
+    from typer.testing import CliRunner
+
+    result = CliRunner().invoke(app, list(args), env={"COLUMNS": "250"})
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+def test_nested_dataset_id_through_minari(tmp_path) -> None:
+    """The issue's `--dataset-id memdrive/occluded-crossing/expert-v0` was refused; Minari reads it now."""
+    import minari
+    from minari.namespace import get_namespace_metadata, list_local_namespaces
+
+    from compact_agent.cli import main
+
+    out = tmp_path / "datasets"
+    nested = "memdrive/occluded-crossing/expert-v0"
+    rc = main(["collect", "--env", FAKE_ID, "--policy", POLICY, "--episodes", "2", "--seed", "7", "--out", str(out),
+               "--dataset-id", nested, "--no-progress"])  # fmt: skip
+    assert rc == 0
+    path = out / "memdrive" / "occluded-crossing" / "expert-v0"
+    assert (path / "data" / "main_data.hdf5").is_file() and (path / "collection.json").is_file()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # staging and build dirs are gone
+    # The same episodes as a flat id of the same seeds.
+    flat = collect(FAKE_ID, POLICY, 2, 7, tmp_path / "flat", dataset_id="ns/name-v0", progress=False)
+    os.environ["MINARI_DATASETS_PATH"] = str(out)  # reset per test by the autouse fixture
+    ds = minari.load_dataset(nested)
+    assert ds.spec.dataset_id == nested and ds.total_episodes == 2
+    ref = minari.MinariDataset(flat / "data")
+    for a, b in zip(ds.iterate_episodes(), ref.iterate_episodes(), strict=True):
+        for key in ("ego", "objects", "grid"):
+            np.testing.assert_array_equal(a.observations[key], b.observations[key])
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        np.testing.assert_array_equal(a.infos["ego_x"], b.infos["ego_x"])
+    assert [m["seed"] for m in ds.storage.get_episode_metadata(range(2))] == [7, 8]
+    # Every namespace level has its metadata, as Minari's create_namespace writes it.
+    assert list_local_namespaces() == ["memdrive", "memdrive/occluded-crossing"]
+    assert get_namespace_metadata("memdrive") == {} and get_namespace_metadata("memdrive/occluded-crossing") == {}
+    # A second dataset in the same namespaces, and a flat one beside them: all listed, metadata kept.
+    (out / "memdrive" / "namespace_metadata.json").write_text(json.dumps({"description": "memdrive data"}))
+    collect(FAKE_ID, POLICY, 1, 0, out, dataset_id="memdrive/occluded-crossing/rule-history-v0", progress=False)
+    collect(FAKE_ID, POLICY, 1, 0, out, dataset_id="memdrive-crash-v0", progress=False)
+    assert get_namespace_metadata("memdrive") == {"description": "memdrive data"}
+    assert set(minari.list_local_datasets()) == {nested, "memdrive/occluded-crossing/rule-history-v0",
+                                                 "memdrive-crash-v0"}
+    listing = _minari_cli("list", "local")
+    assert "expert-v0" in listing and "rule-history-v0" in listing and "memdrive-crash-v0" in listing
+    assert "Total Episodes" in _minari_cli("show", nested)
+    assert main(["data", "check", nested]) == 0  # `compact-agent data check` by the nested id
+
+
+def test_default_id_is_nested_and_loads(tmp_path) -> None:
+    import minari
+    from minari.namespace import list_local_namespaces
+
+    out = tmp_path / "datasets"
+    path = collect(FAKE_ID, POLICY, 1, 0, out, progress=False)
+    assert path == out / "fake-drive" / "fake-expert-v0"
+    os.environ["MINARI_DATASETS_PATH"] = str(out)
+    assert minari.load_dataset("fake-drive/fake-expert-v0").total_episodes == 1
+    assert list_local_namespaces() == ["fake-drive"]
+    assert json.loads((path / "collection.json").read_text())["dataset_id"] == "fake-drive/fake-expert-v0"
+
+
+def test_nested_id_bad_input(tmp_path) -> None:
+    collect(FAKE_ID, POLICY, 1, 0, tmp_path, dataset_id="ns/name-v0", progress=False)
+    # A namespace level that is a dataset, or a file, cannot also be a namespace.
+    with pytest.raises(ValueError, match=r"namespace 'ns/name-v0' is a dataset or a file"):
+        collect(FAKE_ID, POLICY, 1, 0, tmp_path, dataset_id="ns/name-v0/sub-v0", progress=False)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ValueError, match=r"namespace 'afile' is a dataset or a file"):
+        collect(FAKE_ID, POLICY, 1, 0, tmp_path, dataset_id="afile/sub-v0", progress=False)
+    for bad in ("a/name-v0", "ns//name-v0", "ns/name.x-v0", "ns/name"):
+        with pytest.raises(ValueError, match="dataset-id"):
+            collect(FAKE_ID, POLICY, 1, 0, tmp_path, dataset_id=bad, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "ns"]  # nothing else written
 
 
 def test_dataset_round_trip_through_minari(tmp_path) -> None:
@@ -286,10 +413,13 @@ def test_real_env_through_the_cli(tmp_path, capsys) -> None:
     rc = main(["collect", "--env", "memdrive/OccludedCrossing-v0", "--policy", "expert", "--episodes", "3",
                "--seed", "900", "--out", str(out), "--no-progress"])  # fmt: skip
     assert rc == 0
-    path = out / "occludedcrossing-expert-v0"
+    path = out / "memdrive" / "occluded-crossing" / "expert-v0"  # the default id, nested like Minari's
     assert main(["data", "check", str(path)]) == 0
     assert "OK" in capsys.readouterr().out
-    ds = minari.MinariDataset(path / "data")
+    os.environ["MINARI_DATASETS_PATH"] = str(out)  # reset per test by the autouse fixture
+    assert "memdrive/occluded-crossing/expert-v0" in minari.list_local_datasets()
+    assert main(["data", "check", "memdrive/occluded-crossing/expert-v0"]) == 0  # by Minari id too
+    ds = minari.load_dataset("memdrive/occluded-crossing/expert-v0")
     assert ds.total_episodes == 3
     ep = next(ds.iterate_episodes())
     t = len(ep.rewards)

@@ -46,3 +46,19 @@ def test_progress_bar_counts_the_policy_episodes(capsys: pytest.CaptureFixture) 
     ev.evaluate(ENV, "rule-memoryless", episodes=3, seed=0, progress=True)  # + the expert on the same seeds
     err = capsys.readouterr().err
     assert "3/3" in err and "/6" not in err and "expert reference" in err
+
+
+def test_batched_evaluation_equals_the_one_env_path_per_seed(tmp_path: Path) -> None:
+    import compact_agent as ca
+
+    torch.manual_seed(1)
+    cfg = ca.CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
+                                   levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    path = ca.save(ca.make_actor(gym.make(ENV), config=cfg), tmp_path / "ck")
+    one = ev.evaluate(ENV, f"checkpoint:{path}", episodes=6, seed=40, expert=None, progress=False)
+    many = ev.evaluate(ENV, f"checkpoint:{path}", episodes=6, seed=40, expert=None, progress=False, batch=4)
+    strip = [{k: v for k, v in r.items()} for r in one["records"]]
+    assert many["records"] == strip and many["metrics"] == one["metrics"]
+    assert len({r["steps"] for r in one["records"]}) > 1  # episodes of different lengths: slots refill
+    with pytest.raises(ValueError, match="checkpoint:PATH"):
+        ev.evaluate(ENV, "rule-history", episodes=1, seed=0, batch=2, progress=False)

@@ -1,4 +1,4 @@
-"""Behavioural metrics on hand-made info traces (memdrive.metrics, DESIGN.md section 5)."""
+"""Behavioural metrics on hand-made info traces (memdrive.metrics, docs/metrics.md)."""
 
 from __future__ import annotations
 

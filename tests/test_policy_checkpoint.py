@@ -41,7 +41,7 @@ def test_save_load_identical_outputs(variant: str, tmp_path) -> None:
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         roll = env.rollout(12, actor, break_when_any_done=False)
     path = ca.save(actor, tmp_path / "ckpt")
-    assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors"]
+    assert sorted(p.name for p in path.iterdir()) == ["checksums.json", "config.json", "model.safetensors"]
     loaded = ca.load(path)
     assert get_model(loaded).cfg == get_model(actor).cfg
     sd_a, sd_b = get_model(actor).state_dict(), get_model(loaded).state_dict()

@@ -129,8 +129,12 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _copy_ck(src: Path, tmp_path: Path) -> Path:
+    """A copy without `checksums.json`: these tests edit files by hand to reach the checks behind the
+    checksum (a checkpoint written by an older version has no manifest; tests/test_checkpoint_integrity.py
+    covers the checksum itself)."""
     dst = tmp_path / "ck"
     shutil.copytree(src, dst)
+    (dst / "checksums.json").unlink(missing_ok=True)
     return dst
 
 

@@ -165,6 +165,27 @@ def test_sigkill_eval_mid_run_leaves_no_results_and_rerun_completes(tmp_path: Pa
 _RENAMES = ("replace", "rename")  # os functions that publish a file system change; plus policy._exchange
 
 
+def _sigkill_after(kill_after: int, os_functions: tuple[str, ...]) -> None:
+    """In a forked child: SIGKILL this process right after the `kill_after`-th call of the named os functions
+    or of compact_agent.policy's atomic exchange."""
+    from compact_agent import policy as cp
+
+    calls = [0]
+
+    def killing(real: object) -> object:
+        def wrapped(*a: object, **kw: object) -> object:
+            out = real(*a, **kw)  # type: ignore[operator]
+            calls[0] += 1
+            if calls[0] == kill_after:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return out
+        return wrapped
+
+    for name in os_functions:
+        setattr(os, name, killing(getattr(os, name)))
+    cp._exchange = killing(cp._exchange)  # type: ignore[assignment]
+
+
 def _inject(mode: str, dest: Path, kill_after: int) -> int:
     """Save once, then save again over it in a forked child that SIGKILLs itself right after its
     `kill_after`-th rename (os.replace, os.rename or compact_agent.policy's atomic exchange); return the
@@ -195,21 +216,7 @@ def _inject(mode: str, dest: Path, kill_after: int) -> int:
     pid = os.fork()
     if pid == 0:  # child: never returns into pytest
         try:
-            calls = [0]
-
-            def killing(real: object) -> object:
-                def wrapped(*a: object, **kw: object) -> object:
-                    out = real(*a, **kw)  # type: ignore[operator]
-                    calls[0] += 1
-                    if calls[0] == kill_after:
-                        os.kill(os.getpid(), signal.SIGKILL)
-                    return out
-                return wrapped
-
-            for name in _RENAMES:
-                setattr(os, name, killing(getattr(os, name)))
-            if hasattr(cp, "_exchange"):
-                cp._exchange = killing(cp._exchange)  # type: ignore[assignment]
+            _sigkill_after(kill_after, _RENAMES)
             save()
         finally:
             os._exit(3)
@@ -265,7 +272,6 @@ def _kill_rotation(out: Path, kill_after: int) -> int:
     from test_train_checkpoint import _save_plain, _setup
 
     import compact_agent.train.checkpoint as ck
-    from compact_agent import policy as cp
 
     actor, _, opt = _setup()
     for step in range(2):
@@ -274,20 +280,7 @@ def _kill_rotation(out: Path, kill_after: int) -> int:
     pid = os.fork()
     if pid == 0:
         try:
-            calls = [0]
-
-            def killing(real: object) -> object:
-                def wrapped(*a: object, **kw: object) -> object:
-                    out_ = real(*a, **kw)  # type: ignore[operator]
-                    calls[0] += 1
-                    if calls[0] == kill_after:
-                        os.kill(os.getpid(), signal.SIGKILL)
-                    return out_
-                return wrapped
-
-            for name in _FS_MUTATIONS:
-                setattr(os, name, killing(getattr(os, name)))
-            cp._exchange = killing(cp._exchange)  # type: ignore[assignment]
+            _sigkill_after(kill_after, _FS_MUTATIONS)
             ck.save_checkpoint(out, "bc-0000002", actor, {"step": 2}, optimizers={"main": opt}, keep=2,
                                save_actor=_save_plain)
         finally:
@@ -321,3 +314,54 @@ def test_rotation_killed_at_every_fs_step_leaves_only_complete_checkpoints(tmp_p
         assert not [p.name for p in root.iterdir() if p.name.startswith(".")], k
         assert read_metadata(out / "latest")["step"] == 3
     assert tried >= 8, f"only {tried} kill points: the save made fewer file system steps than expected"
+
+
+# ------------------------------------------------------------------------------ random SIGKILL of training
+
+@pytest.mark.slow
+def test_training_killed_at_random_points_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
+    """20 trials: `compact-agent train` (BC, a DAgger round, PPO) SIGKILLed after a random delay, resumed
+    to the end; every checkpoint loads and BC+DAgger ends with the weights of an uninterrupted run."""
+    import random
+
+    import torch
+    import yaml
+    from safetensors.torch import load_file
+    from test_train_e2e import _check_all_checkpoints_load, _spawn, tiny_recipe
+
+    from compact_agent.collect import collect, default_dataset_id
+    from compact_agent.train.cli import train
+    from compact_agent.train.recipe import load_recipe
+
+    env_id = "memdrive/OccludedCrossing-v0"
+    root = tmp_path / "data"
+    collect(env_id, "expert", 2, 0, root, workers=1, dataset_id=default_dataset_id(env_id, "expert"), progress=False)
+    rec = tiny_recipe(root, bc={"steps": 8}, ppo={"frames": 48}, eval={"episodes": 0},
+                      dagger={"rounds": 1, "episodes": 1, "steps": 4, "beta": 0.0})
+    recipe_file = tmp_path / "tiny.yaml"
+    recipe_file.write_text(yaml.safe_dump(rec))
+    ref = tmp_path / "ref"
+    train(load_recipe(recipe_file), ref, progress=False)
+    ref_bc = load_file(str(ref / "checkpoints" / "bc" / "model.safetensors"))
+    rng = random.Random(0)
+    outcomes = []
+    for trial in range(20):
+        out = tmp_path / f"t{trial}"
+        proc = _spawn(recipe_file, out, resume=False)
+        delay = rng.uniform(3.0, 14.0)
+        try:
+            proc.wait(timeout=delay)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+        phase = os.readlink(out / "latest").split("/")[-1] if (out / "latest").is_symlink() else "none"
+        summary = train(load_recipe(recipe_file), out, resume=True, progress=False)
+        assert summary["counters"]["bc_step"] == 8 and summary["counters"]["ppo_frames"] == 48, trial
+        _check_all_checkpoints_load(out)
+        got = load_file(str(out / "checkpoints" / "bc" / "model.safetensors"))
+        same = all(torch.equal(got[k], ref_bc[k]) for k in ref_bc)
+        outcomes.append((trial, round(delay, 1), phase, proc.returncode, same))
+    killed = [o for o in outcomes if o[3] == -signal.SIGKILL]
+    print("trial, delay s, latest checkpoint at the kill, rc, BC+DAgger weights equal the reference:", outcomes)
+    assert len(killed) >= 10, outcomes
+    assert all(o[4] for o in outcomes), [o for o in outcomes if not o[4]]

@@ -198,3 +198,55 @@ def test_cli_eval_on_the_trained_checkpoint(tmp_path: Path, data_root: Path) -> 
                      "--episodes", "1", "--seed", "2000", "--json", str(res)]) == 0
     assert json.loads(res.read_text())["episodes"] == 1
     assert cli_main(["train", str(recipe_file), "--out", str(tmp_path / "x"), "--set", "bc.nope=1"]) == 2
+
+
+class _Logger:
+    """Records what `ensure_datasets` logs."""
+
+    def __init__(self) -> None:
+        self.records: list[tuple[str, dict]] = []
+
+    def log(self, phase: str, step: int, values: dict) -> None:
+        """Keep the record."""
+        self.records.append((phase, dict(values)))
+
+
+def test_datasets_live_under_nested_minari_ids(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run stores each dataset at <root>/<dataset id>, the id now nested: memdrive/occluded-crossing/expert-v0."""
+    import minari
+    from minari.namespace import list_local_namespaces
+
+    from compact_agent.train.cli import Run, dataset_path, ensure_datasets
+
+    root = tmp_path / "root"
+    recipe = parse_recipe(tiny_recipe(root))
+    path = dataset_path(recipe, tmp_path / "run", ENV)
+    assert path == root / "memdrive" / "occluded-crossing" / "expert-v0"
+    logger = _Logger()
+    run = Run(recipe=recipe, out=tmp_path / "run", logger=logger, np_rng=None, state=None, progress=False)
+    assert ensure_datasets(run) == {ENV: str(path)}
+    assert [phase for phase, _ in logger.records] == ["collect"]
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    assert minari.load_dataset("memdrive/occluded-crossing/expert-v0").total_episodes == 2
+    assert list(minari.list_local_datasets()) == ["memdrive/occluded-crossing/expert-v0"]
+    assert list_local_namespaces() == ["memdrive", "memdrive/occluded-crossing"]
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]  # no staging left over
+    ensure_datasets(run)  # present: not collected again
+    assert len(logger.records) == 1
+    # Without dataset.root the run's own <out>/data is the root.
+    bare = parse_recipe({k: v for k, v in tiny_recipe(root).items() if k != "dataset"})
+    assert dataset_path(bare, tmp_path / "run", ENV) == tmp_path / "run" / "data" / "memdrive/occluded-crossing/expert-v0"
+
+
+def test_dataset_collected_under_the_old_flat_id_is_reused(tmp_path: Path) -> None:
+    from compact_agent.collect import STAGING_PREFIX
+    from compact_agent.train.cli import dataset_path
+
+    recipe = parse_recipe(tiny_recipe(tmp_path))
+    (tmp_path / "occludedcrossing-expert-v0" / "data").mkdir(parents=True)  # a run started before nested ids
+    assert dataset_path(recipe, tmp_path / "run", ENV) == tmp_path / "occludedcrossing-expert-v0"
+    other = tmp_path / "other"
+    (other / f"{STAGING_PREFIX}occludedcrossing-expert-v0").mkdir(parents=True)  # ... or its interrupted collection
+    assert dataset_path(parse_recipe(tiny_recipe(other)), tmp_path / "run", ENV) == other / "occludedcrossing-expert-v0"
+    (tmp_path / "memdrive" / "occluded-crossing" / "expert-v0").mkdir(parents=True)  # the nested one wins when both
+    assert dataset_path(recipe, tmp_path / "run", ENV) == tmp_path / "memdrive" / "occluded-crossing" / "expert-v0"

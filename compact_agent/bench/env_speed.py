@@ -90,5 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(results, indent=2))
+        from compact_agent.io import atomic_write_text
+
+        atomic_write_text(path, json.dumps(results, indent=2))
     return 0

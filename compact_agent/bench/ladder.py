@@ -120,8 +120,10 @@ def _cpu_s() -> float:
 def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Sequence[int], episodes: int,
                seed: int, out: str | Path, workers: int = 1, resume: bool = False,
                baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
-               overrides: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
-    """Train and evaluate every (variant, training seed) cell; return the summary."""
+               overrides: Sequence[str] = (), progress: bool = True, batch: int = 1) -> dict[str, Any]:
+    """Train and evaluate every (variant, training seed) cell; return the summary.
+
+    `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results)."""
     from compact_agent.train.cli import train
     from compact_agent.train.recipe import VARIANTS, load_recipe
 
@@ -157,7 +159,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         if cell is not None:
             return cell
         res = evaluate(env_id, policy, episodes=episodes, seed=seed, workers=workers, expert=None,
-                       progress=progress)
+                       progress=progress, batch=batch if policy.startswith("checkpoint:") else 1)
         cell = {"suite": {**eval_settings, "policy": label}, **res, **extra}
         write_json(path, cell)
         return cell
@@ -299,6 +301,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=500, help="held-out episodes per cell (default 500)")
     parser.add_argument("--seed", type=int, default=100_000, help="first held-out episode seed (default 100000)")
     parser.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
+    parser.add_argument("--batch", type=int, default=1, help="envs in lockstep when evaluating trained cells")
     parser.add_argument("--baselines", nargs="*", default=["rule-history", "rule-memoryless"],
                         help="reference policies evaluated once on the same seeds (the expert always is)")
     parser.add_argument("--reference", default=None, help="variant the others are paired against (default compact)")
@@ -314,7 +317,8 @@ def run(args: argparse.Namespace) -> int:
     """Run `compact-agent bench ladder` and print the Markdown summary."""
     summary = run_ladder(args.recipe, args.variants, args.train_seeds, args.episodes, args.seed, args.out,
                          workers=args.workers, resume=args.resume, baselines=args.baselines,
-                         reference=args.reference, overrides=args.set, progress=not args.no_progress)
+                         reference=args.reference, overrides=args.set, progress=not args.no_progress,
+                         batch=args.batch)
     if args.json:
         write_json(args.json, summary)
     print(format_summary(summary))

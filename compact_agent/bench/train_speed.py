@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -111,25 +110,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, help="write the figures here")
 
 
-def _recipe_path(name: str) -> Path:
-    path = Path(name)
-    if path.suffix in (".yaml", ".yml") or path.exists():
-        return path
-    return Path(__file__).resolve().parents[2] / "recipes" / f"{name}.yaml"
-
-
 def run(args: argparse.Namespace) -> int:
     """Print BC step time, GFLOP/s and the ratio to matmul GFLOP/s for each thread count."""
     from compact_agent.checks import require_int
     from compact_agent.policy import get_model
     from compact_agent.train.cli import build_actor
-    from compact_agent.train.recipe import load_recipe, model_config
+    from compact_agent.train.recipe import load_recipe, model_config, resolve_recipe
 
     require_int("--steps", args.steps, 1)
     for t in args.threads:
         require_int("--threads", t, 1)
     overrides = [f"variant={args.variant}"] if args.variant else []
-    recipe = load_recipe(_recipe_path(args.recipe), overrides)
+    recipe = load_recipe(resolve_recipe(args.recipe), overrides)
     cfg = model_config(recipe)
     torch.manual_seed(args.seed)
     model = get_model(build_actor(recipe))

@@ -1,4 +1,4 @@
-"""Training checkpoints (DESIGN.md section 4): one directory per save, written atomically, never unpickled.
+"""Training checkpoints (docs/contracts.md, "Checkpoints"): one directory per save, written atomically, never unpickled.
 
 Layout of `<out>/checkpoints/<phase>-<counter>/`:
 
@@ -31,6 +31,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from compact_agent.io import CHECKSUMS, sha256_file, verify_checksums
 from compact_agent.policy import replace_dir
 
 CHECKPOINTS = "checkpoints"
@@ -105,6 +106,25 @@ def save_checkpoint(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
+    try:
+        _write_checkpoint_files(tmp, actor, metadata, optimizers, np_rng, save_actor)
+        # Re-saving a tag (after a resume, or `final` twice) swaps atomically: `latest` never dangles.
+        replace_dir(tmp, final)
+    except BaseException:
+        # A full disk or a read-only directory: the previous checkpoint and `latest` stay as they were.
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if tmp.exists():
+        shutil.rmtree(tmp)  # the previous version of the tag
+    _point_latest(Path(out), final)
+    _prune(root, keep, protect=final)
+    return final
+
+
+def _write_checkpoint_files(tmp: Path, actor: torch.nn.Module, metadata: Mapping[str, Any],
+                            optimizers: Mapping[str, torch.optim.Optimizer] | None,
+                            np_rng: np.random.Generator | None,
+                            save_actor: Callable[[torch.nn.Module, Path], None]) -> None:
     save_actor(actor, tmp)
     js_rng, tensor_rng = rng_state(np_rng)
     tensors, layout = _flatten_optimizers(optimizers or {})
@@ -114,17 +134,12 @@ def save_checkpoint(
     meta.setdefault("git_commit", git_commit())
     meta["saved_at"] = time.time()
     meta["rng"] = js_rng
+    # sha256 of every file (weights, config, optimizer): `load_training_state` and `checkpoint check` verify.
+    meta["files"] = {f.name: sha256_file(f) for f in sorted(tmp.iterdir()) if f.name != CHECKSUMS}
     (tmp / METADATA).write_text(json.dumps(meta, indent=1, default=_json_default))
     for f in tmp.iterdir():  # a checkpoint must survive a power cut, not only a killed process
         with open(f, "rb") as fh:
             os.fsync(fh.fileno())
-    # Re-saving a tag (after a resume, or `final` twice) swaps atomically: `latest` never dangles.
-    replace_dir(tmp, final)
-    if tmp.exists():
-        shutil.rmtree(tmp)  # the previous version of the tag
-    _point_latest(Path(out), final)
-    _prune(root, keep, protect=final)
-    return final
 
 
 def _json_default(obj: Any) -> Any:
@@ -261,6 +276,7 @@ def load_training_state(
     f = path / OPTIMIZER
     if not f.is_file():
         raise FileNotFoundError(f"{f} does not exist: {path} is not a training checkpoint")
+    verify_checkpoint(path)
     with safe_open(str(f), framework="pt") as fh:
         layout = json.loads((fh.metadata() or {}).get("layout", "{}"))
     tensors = load_file(str(f))
@@ -274,11 +290,36 @@ def load_training_state(
     return meta
 
 
+def verify_checkpoint(path: str | Path) -> list[str]:
+    """Check every file of a checkpoint directory against its recorded sha256 without loading it.
+
+    Uses `metadata.json` "files" (training checkpoints) and `checksums.json` (any saved model); raises
+    ValueError naming the first file that does not match; returns the names that were verified.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: checkpoint directory not found")
+    verified: set[str] = set()
+    if (path / CHECKSUMS).is_file():
+        verify_checksums(path)
+        verified |= set(json.loads((path / CHECKSUMS).read_text()))
+    if (path / METADATA).is_file():
+        files = read_metadata(path).get("files")
+        if files:
+            verify_checksums(path, files)
+            verified |= set(files)
+    if not verified:
+        raise ValueError(f"{path}: no recorded checksums (neither {CHECKSUMS} nor metadata.json 'files'); "
+                         "it was written by a version that recorded none")
+    return sorted(verified)
+
+
 def load_actor_weights(model: torch.nn.Module, path: str | Path) -> None:
     """Load `model.safetensors` of a checkpoint into the network it was saved from (strict key match)."""
     f = Path(path) / "model.safetensors"
     if not f.is_file():
         raise FileNotFoundError(f"{f} does not exist: {path} is not a model checkpoint")
+    verify_checksums(Path(path))
     model.load_state_dict(load_file(str(f)))
 
 

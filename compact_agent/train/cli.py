@@ -1,4 +1,4 @@
-"""`compact-agent train RECIPE.yaml`: dataset (collected if missing) -> BC -> DAgger -> PPO -> evaluation."""
+"""`compact-agent train RECIPE` (a file or a shipped name): dataset (collected if missing) -> BC -> DAgger -> PPO -> evaluation."""
 
 from __future__ import annotations
 
@@ -12,12 +12,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from compact_agent.io import atomic_write_text
+
 # Only light imports at module level: `compact-agent --help` builds every subcommand's parser.
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `compact-agent train`."""
-    parser.add_argument("recipe", help="YAML recipe (see recipes/ and docs/training.md)")
+    parser.add_argument("recipe", help="YAML recipe file, or the name of a shipped recipe (`compact-agent recipes` "
+                                       "lists them; docs/training.md)")
     parser.add_argument("--out", default=None, help="run directory (default: runs/<recipe name>)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a recipe value, e.g. --set bc.lr=1e-3 (repeatable)")
@@ -29,14 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `compact-agent train`."""
-    from compact_agent.train.recipe import load_recipe
+    from compact_agent.train.recipe import load_recipe, resolve_recipe
 
-    recipe = load_recipe(args.recipe, args.overrides)  # every key and value checked before any work
+    recipe = load_recipe(resolve_recipe(args.recipe), args.overrides)  # every key and value checked before any work
     out = Path(args.out) if args.out else Path("runs") / recipe.name
     summary = train(recipe, out, resume=args.resume, progress=not args.no_progress)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(summary, indent=1))
+        atomic_write_text(args.json, json.dumps(summary, indent=1))
     print(format_summary(summary))
     return 0
 
@@ -92,27 +95,42 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [prefix.rstrip(".")] if a != b else []
 
 
-def dataset_path(recipe: Any, out: Path, env_id: str) -> Path:
-    """Where the dataset of `env_id` lives: `<dataset.root or out/data>/<scenario>-<policy>-v0`."""
-    from compact_agent.collect import default_dataset_id
+def dataset_root(recipe: Any, out: Path) -> Path:
+    """The Minari datasets root of a run: `dataset.root`, or `<out>/data`."""
+    return Path(recipe.dataset.root) if recipe.dataset.root is not None else out / "data"
 
-    root = Path(recipe.dataset.root) if recipe.dataset.root is not None else out / "data"
-    return root / default_dataset_id(env_id, recipe.dataset.policy)
+
+def dataset_path(recipe: Any, out: Path, env_id: str) -> Path:
+    """Where the dataset of `env_id` lives: `<dataset root>/<env namespace>/<scenario>/<policy>-v0`.
+
+    A dataset already collected there under the flat id of earlier versions (`<scenario>-<policy>-v0`) is
+    used instead, so that runs started before the nested ids resume on the same data.
+    """
+    from compact_agent.collect import default_dataset_id, legacy_dataset_id, staging_dir
+
+    root = dataset_root(recipe, out)
+    path = root / default_dataset_id(env_id, recipe.dataset.policy)
+    legacy_id = legacy_dataset_id(env_id, recipe.dataset.policy)
+    if not path.exists() and ((root / legacy_id / "data").exists() or staging_dir(root, legacy_id).exists()):
+        return root / legacy_id
+    return path
 
 
 def ensure_datasets(run: Run) -> dict[str, str]:
     """Collect each env's expert dataset unless it already exists (resuming an interrupted collection)."""
-    from compact_agent.collect import STAGING_PREFIX, collect
+    from compact_agent.collect import collect, staging_dir
 
     d = run.recipe.dataset
+    root = dataset_root(run.recipe, run.out)
     paths = {}
     for env_id in run.recipe.env:
         path = dataset_path(run.recipe, run.out, env_id)
         if not path.exists():
-            staging = path.parent / f"{STAGING_PREFIX}{path.name}"
+            # The id is the path under the root: nested (memdrive/occluded-crossing/expert-v0) or flat.
+            dataset_id = path.relative_to(root).as_posix()
             t0 = time.perf_counter()
-            collect(env_id, d.policy, d.episodes, d.seed, path.parent, workers=d.workers,
-                    resume=staging.exists(), dataset_id=path.name, progress=run.progress)
+            collect(env_id, d.policy, d.episodes, d.seed, root, workers=d.workers,
+                    resume=staging_dir(root, dataset_id).exists(), dataset_id=dataset_id, progress=run.progress)
             run.logger.log("collect", 0, {"env": env_id, "episodes": d.episodes,
                                           "wall_s": time.perf_counter() - t0})
         paths[env_id] = str(path)
@@ -153,7 +171,7 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
     elif latest is not None or recipe_file.is_file():
         raise ValueError(f"--out {str(out)!r} already holds a run; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
-    recipe_file.write_text(json.dumps(recipe.to_dict(), indent=1))
+    atomic_write_text(recipe_file, json.dumps(recipe.to_dict(), indent=1))  # a torn one would break --resume
 
     if recipe.threads:
         torch.set_num_threads(recipe.threads)
@@ -201,7 +219,7 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
             run_.save("final", "done")
         summary = {"out": str(out), "recipe": recipe.to_dict(), "counters": state.to_dict(),
                    "checkpoint": str(out / "checkpoints" / "final"), "metrics": run_.metrics}
-        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
 
 
@@ -235,7 +253,7 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
             results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
             run_.logger.log("eval", 0, {"env": env_id, "policy": label, **res["metrics"]})
         results[env_id]["paired"] = {f"{a} - {b}": compare(full[a], full[b])["rows"] for a, b in pairs}
-    (run_.out / "eval.json").write_text(json.dumps(results, indent=1))
+    atomic_write_text(run_.out / "eval.json", json.dumps(results, indent=1))
     return results
 
 

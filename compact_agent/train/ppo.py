@@ -7,7 +7,7 @@ One iteration, top to bottom:
 2. GAE in recurrent mode: the critic recomputes every value from the stored frames, re-loading the memory
    stored where `is_init` is set; `shifted=True` with `shifted_budget` = truncations in the batch + 1 (the
    last step's next entry) gives exact next values (the stale collection-time `state_value` is dropped
-   first, FACTS.md);
+   first, when an older actor wrote one);
 3. the batch is cut into contiguous slices of `slice_len` steps (each slice re-loads the memory stored at
    its first step, so no burn-in is needed) and `epochs` passes of `ClipPPOLoss` run over shuffled
    minibatches of slices, plus an optional KL(pi || pi_BC) penalty to the frozen BC policy;

@@ -1,4 +1,4 @@
-"""Behavioural metrics of DESIGN.md section 5, computed from the per-step info dicts alone.
+"""Behavioural metrics of docs/metrics.md, computed from the per-step info dicts alone.
 
 `episode_record(infos)` turns one episode's info log into a flat, JSON-ready record; `aggregate(records)`
 turns records into rates (Wilson 95% intervals) and means (seeded bootstrap intervals), each with counts;
@@ -28,7 +28,7 @@ REQUIRED_KEYS: tuple[str, ...] = (
     "seed",
 )
 
-# Metrics of DESIGN.md section 4, in table order, then the extras reported beside them.
+# The results-JSON metrics of docs/contracts.md, in table order, then the extras reported beside them.
 METRICS: tuple[str, ...] = (
     "go_sr",
     "stop_sr",
@@ -50,7 +50,7 @@ _Z95 = 1.959963984540054  # two-sided 95% standard normal quantile
 
 @dataclass(frozen=True)
 class MetricsConfig:
-    """Thresholds of the behavioural metrics (defaults are DESIGN.md section 5)."""
+    """Thresholds of the behavioural metrics (defaults as in docs/metrics.md)."""
 
     v_stop: float = 0.5  # m/s: below this the ego counts as stopped
     v_stop_strict: float = 0.1  # m/s: the CARLA/nuPlan threshold, reported beside the main one

@@ -31,7 +31,8 @@ class OccludedCrossingEnv(MemDriveEnv):
         "cross_speed_max": (float, 1.0, 15.0, 12.0),
     }
 
-    def _extra_keys(self) -> tuple[str, ...]:
+    @classmethod
+    def _extra_keys(cls) -> tuple[str, ...]:
         return ("occluders",)
 
     def _validate_extra(self, key: str, value: Any) -> Any:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -27,8 +28,8 @@ ACCEL_BINS: tuple[float, ...] = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
 INFO_KEYS = ("time", "ego_speed", "line_offset", "stop_required", "right_of_way", "crashed", "violation",
              "arrived", "background_crash", "seed", "ego_x", "ego_y", "ego_heading", "scenario")
 
-V_STOP = 0.5  # registration speed of a full stop (DESIGN sec 5)
-STOP_ZONE = (-3.0, 0.5)  # front bumper relative to the line (DESIGN sec 5)
+V_STOP = 0.5  # registration speed of a full stop (docs/metrics.md)
+STOP_ZONE = (-3.0, 0.5)  # front bumper relative to the line (docs/metrics.md, stop zone)
 ROAD_HALF = LANE_WIDTH  # roads occupy |x| <= 4 and |y| <= 4
 
 # Reward terms (documented in docs/scenarios.md).
@@ -65,6 +66,41 @@ def _check_number(key: str, value: Any, typ: type, lo: float, hi: float) -> Any:
     return typ(value)
 
 
+def _same_value(a: Any, b: Any) -> bool:
+    """Do two spellings of one config value agree (12 and 12.0 do; occluder lists compare element-wise)?"""
+    if a is b:
+        return True
+    if isinstance(a, (list, tuple, np.ndarray)) or isinstance(b, (list, tuple, np.ndarray)):
+        try:
+            return bool(np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)))
+        except (TypeError, ValueError):
+            return False
+    # bool and str are told apart from numbers: True == 1 and "3" != 3 would hide a type error.
+    if isinstance(a, (bool, str)) != isinstance(b, (bool, str)) or isinstance(a, bool) != isinstance(b, bool):
+        return False
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError):
+        return False
+
+
+def _merge_config(config: Any, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """One dict from highway-env's `config={...}` and memdrive's keyword arguments (a key in both must agree)."""
+    if config is None:
+        return dict(kwargs)
+    if not isinstance(config, Mapping):
+        raise ValueError(f"config={config!r}: expected a dict of config keys (see default_config()) or None")
+    if "render_mode" in config:
+        # gym.make handles render_mode itself (render wrappers, metadata checks): inside config it would be bypassed.
+        raise ValueError(f"config['render_mode']={config['render_mode']!r}: render_mode is not a config key; "
+                         f"expected it as gym.make(id, render_mode=...) or the constructor's render_mode")
+    for key in sorted(config.keys() & kwargs.keys()):
+        if not _same_value(config[key], kwargs[key]):
+            raise ValueError(f"config key {key!r} given twice with different values: config[{key!r}]="
+                             f"{config[key]!r} and keyword argument {key}={kwargs[key]!r}; give it once")
+    return {**config, **kwargs}
+
+
 def rect_on_road(rect: tuple[float, float, float, float]) -> bool:
     """Does an axis-aligned rectangle (x0, y0, x1, y1) overlap either road strip (|x|<=4 or |y|<=4)?"""
     x0, y0, x1, y1 = rect
@@ -80,26 +116,54 @@ class MemDriveEnv(gym.Env):
     stop_required = True
     STOP_APPROACHES: tuple[int, ...] = (0, 1, 2, 3)  # approaches with a stop sign (for rendering)
 
-    def __init__(self, render_mode: str | None = None, action_type: str = "discrete", **config: Any) -> None:
+    def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None,
+                 **kwargs: Any) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
-        if action_type not in ACTION_TYPES:
-            raise ValueError(f"config action_type={action_type!r}: expected one of {ACTION_TYPES}")
         self.render_mode = render_mode
-        self.action_type = action_type
-        self.config = self._validate(dict(config))
-        sim, pol = self.config["simulation_frequency"], self.config["policy_frequency"]
-        if sim % pol != 0:
-            raise ValueError(f"config simulation_frequency={sim} must be a multiple of policy_frequency={pol}")
-        self.frames = sim // pol
-        self.dt = 1.0 / sim
         self.map = RoadMap.shared()
-        if action_type == "discrete":
+        self.vehicles: list[Vehicle] = []
+        self.occluder_rects = np.zeros((0, 4))
+        self._static_segs = np.zeros((0, 2, 2))
+        self.episode_seed = 0
+        self._episode_ready = False
+        self._pending_config: dict[str, Any] | None = None
+        self._apply_config(self._validate(_merge_config(config, kwargs)))
+
+    # ---------------------------------------------------------------- config
+    @classmethod
+    def default_config(cls) -> dict[str, Any]:
+        """Every config key with its default, as a fresh dict (highway-env's `Env.default_config()`)."""
+        out: dict[str, Any] = {key: default for key, (_, _, _, default) in {**COMMON_SPEC, **cls.SPEC}.items()}
+        out["action_type"] = ACTION_TYPES[0]
+        out.update({key: None for key in cls._extra_keys()})  # None: drawn per episode
+        return out
+
+    def configure(self, config: Mapping[str, Any] | None) -> None:
+        """Update some config keys (highway-env's `env.configure`); they take effect at the next `reset()`.
+
+        Validated now, exactly like the constructor's kwargs, over the config already set (keys not given
+        keep their value); an invalid update raises and changes nothing. The running episode keeps the
+        config it was drawn with: `env.config` is the config in force, updated at the next `reset()`.
+        """
+        update = _merge_config(config, {})
+        if not update:
+            return
+        base = self._pending_config if self._pending_config is not None else self.config
+        self._pending_config = self._validate({**base, **update})
+
+    def _apply_config(self, config: dict[str, Any]) -> None:
+        # Everything derived from the config is rebuilt here, so a configure()d change reaches all of it.
+        self.config = config
+        self.action_type = config["action_type"]
+        self.frames = config["simulation_frequency"] // config["policy_frequency"]
+        self.dt = 1.0 / config["simulation_frequency"]
+        if self.action_type == "discrete":
             self.action_space: spaces.Space = spaces.Discrete(len(ACCEL_BINS))
         else:
             self.action_space = spaces.Box(-6.0, 3.0, (1,), dtype=np.float32)
         big = 1000.0
-        r = self.config["sensor_range"] + 20.0
+        r = config["sensor_range"] + 20.0
         self.observation_space = spaces.Dict({
             "ego": spaces.Box(np.array([0, -10, -1, -1, -big, 0], np.float32),
                               np.array([V_MAX, 10, 1, 1, big, 1], np.float32), dtype=np.float32),
@@ -108,29 +172,31 @@ class MemDriveEnv(gym.Env):
                                   dtype=np.float32),
             "grid": spaces.Box(0.0, 1.0, (2, P.GRID, P.GRID), dtype=np.float32),
         })
-        self.vehicles: list[Vehicle] = []
-        self.occluder_rects = np.zeros((0, 4))
-        self._static_segs = np.zeros((0, 2, 2))
-        self.episode_seed = 0
-        self._episode_ready = False
 
-    # ---------------------------------------------------------------- config
     def _validate(self, config: dict[str, Any]) -> dict[str, Any]:
         spec = {**COMMON_SPEC, **self.SPEC}
-        unknown = sorted(set(config) - set(spec) - set(self._extra_keys()))
+        unknown = sorted(set(config) - set(spec) - set(self._extra_keys()) - {"action_type"}, key=str)
         if unknown:
             raise UnknownConfigKeyError(
                 f"unexpected keyword argument {unknown[0]!r}: unknown config key for {self.SCENARIO}; allowed keys: "
                 f"{sorted(set(spec) | set(self._extra_keys()) | {'action_type', 'render_mode'})}")
+        action_type = config.get("action_type", ACTION_TYPES[0])
+        if not isinstance(action_type, str) or action_type not in ACTION_TYPES:
+            raise ValueError(f"config action_type={action_type!r}: expected one of {ACTION_TYPES}")
         out: dict[str, Any] = {}
         for key, (typ, lo, hi, default) in spec.items():
             out[key] = _check_number(key, config[key], typ, lo, hi) if key in config else default
+        out["action_type"] = action_type
         for key in self._extra_keys():
             out[key] = self._validate_extra(key, config.get(key))
         self._validate_pairs(out)
+        sim, pol = out["simulation_frequency"], out["policy_frequency"]
+        if sim % pol != 0:
+            raise ValueError(f"config simulation_frequency={sim} must be a multiple of policy_frequency={pol}")
         return out
 
-    def _extra_keys(self) -> tuple[str, ...]:
+    @classmethod
+    def _extra_keys(cls) -> tuple[str, ...]:
         return ()
 
     def _validate_extra(self, key: str, value: Any) -> Any:
@@ -165,8 +231,17 @@ class MemDriveEnv(gym.Env):
     # ---------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Start an episode; the scenario is drawn from `seed` (or from the env's generator)."""
+        """Start an episode; the scenario is drawn from `seed` (or from the env's generator).
+
+        A config set by `configure()` (or passed as `options={"config": {...}}`, as in highway-env) takes
+        effect here, before the episode is drawn.
+        """
         super().reset(seed=seed)
+        if options and options.get("config") is not None:  # highway-env's reset(options={"config": {...}})
+            self.configure(options["config"])
+        if self._pending_config is not None:
+            self._apply_config(self._pending_config)
+            self._pending_config = None
         if seed is not None:
             self.episode_seed = int(seed)
         else:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 
 from memdrive.scenario import MemDriveEnv
@@ -43,8 +46,9 @@ class UnprotectedLeftEnv(MemDriveEnv):
         "oncoming_speed_max": (float, 1.0, 15.0, 11.0),
     }
 
-    def __init__(self, render_mode: str | None = None, action_type: str = "discrete", **config: object) -> None:
-        super().__init__(render_mode=render_mode, action_type=action_type, **config)
+    def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None,
+                 **kwargs: Any) -> None:
+        super().__init__(config, render_mode=render_mode, **kwargs)
         self.turner_route = self.map.add_route(
             route_from_polyline("N-left-turner", 2, 1, _turner_polyline(), 30.0 - BOX, 25.0 + 7.0 * np.pi / 2 + 0.7))
         self.oncoming_route = self.map.index[(2, "straight")]

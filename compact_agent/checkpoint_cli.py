@@ -1,0 +1,33 @@
+"""`compact-agent checkpoint check DIR...`: verify checkpoints against their recorded sha256, without loading."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """`checkpoint check DIR...`."""
+    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    p = sub.add_parser("check", help="verify every file of checkpoint directories (or run dirs) by sha256")
+    p.add_argument("paths", nargs="+", metavar="DIR", help="checkpoint directory, or a run directory (its latest)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print one line per checkpoint: OK with the files verified, or the first mismatch; exit 1 on any."""
+    from pathlib import Path
+
+    from compact_agent.evaluate import checkpoint_dir
+    from compact_agent.train.checkpoint import verify_checkpoint
+
+    bad = 0
+    for raw in args.paths:
+        path = checkpoint_dir(Path(raw))
+        try:
+            files = verify_checkpoint(path)
+        except (ValueError, FileNotFoundError) as exc:
+            print(f"FAIL {path}: {exc}", file=sys.stderr)
+            bad += 1
+            continue
+        print(f"OK   {path}: {', '.join(files)}")
+    return 1 if bad else 0

@@ -1,0 +1,82 @@
+"""File plumbing shared by every writer: atomic writes (fsync + rename), JSON, sha256 manifests."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+CHECKSUMS = "checksums.json"
+
+
+def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write `text` to `path` through a synced temporary file in the same directory and one rename.
+
+    Readers see the old file or the new one, never half of it; a full disk or a read-only directory raises
+    before `path` is touched (the temporary file is removed).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs are shared like any other file
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: str | os.PathLike[str], data: Any, indent: int = 1) -> None:
+    """Write `data` as strict JSON (no NaN) atomically."""
+    atomic_write_text(path, json.dumps(data, indent=indent, allow_nan=False))
+
+
+def write_checksums(directory: Path, names: Iterable[str]) -> dict[str, str]:
+    """Write `checksums.json` ({file: sha256}) for the named files of `directory`; return the mapping."""
+    sums = {n: sha256_file(directory / n) for n in sorted(names)}
+    (directory / CHECKSUMS).write_text(json.dumps(sums, indent=1))
+    return sums
+
+
+def verify_checksums(directory: Path, expected: Mapping[str, str] | None = None) -> None:
+    """Raise ValueError naming the first file whose sha256 differs from `checksums.json` (or `expected`).
+
+    A directory without a manifest (written before checksums existed) passes: there is nothing to compare.
+    """
+    if expected is None:
+        f = directory / CHECKSUMS
+        if not f.is_file():
+            return
+        try:
+            expected = json.loads(f.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{f}: not valid JSON ({exc})") from exc
+        if not isinstance(expected, dict):
+            raise ValueError(f"{f}: expected an object {{file: sha256}}")
+    for name, digest in expected.items():
+        p = directory / name
+        if not p.is_file():
+            raise ValueError(f"{p}: listed in the checksums but missing")
+        got = sha256_file(p)
+        if got != digest:
+            raise ValueError(f"{p}: sha256 {got[:16]}... does not match the recorded {str(digest)[:16]}... "
+                             "(the file was changed or corrupted after it was written)")
