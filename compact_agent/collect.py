@@ -21,16 +21,13 @@ import importlib
 import importlib.util
 import io
 import json
-import multiprocessing as mp
 import os
 import re
 import shutil
 import sys
-import threading
 import time
 import warnings
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 
 from compact_agent.checks import require_int
+from compact_agent.io import sha256_file
 
 # Pose keys the trajectory tokenizer needs at every step (docs/contracts.md).
 POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
@@ -310,19 +308,10 @@ def make_env(env_id: str) -> gym.Env:
 
 
 def _worker_init(env_id: str, policy_name: str, staging: str) -> None:
-    # Only remember the job: a Pool initializer that raises is respawned forever, so the env and the
-    # policy are built on the first task, where an error propagates to the parent.
+    # Only remember the job: the env and the policy are built on the first task, where an error
+    # propagates to the parent (an initializer that raises would only break the pool).
     _WORKER.clear()
     _WORKER.update(env_id=env_id, policy_name=policy_name, staging=Path(staging))
-    # A SIGKILLed parent cannot stop its workers; without this they would go on writing episodes into the
-    # staging directory (racing a --resume) and then wait forever on the dead parent's queue.
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
-
-
-def _exit_with_parent(parent: int, period: float = 0.5) -> None:
-    while os.getppid() == parent:
-        time.sleep(period)
-    os._exit(1)
 
 
 def _worker_episode(task: tuple[int, int]) -> int:
@@ -431,6 +420,8 @@ def _build_dataset(cfg: RunConfig, staging: Path, out: Path, info_keys: list[str
         "info_keys": info_keys,
         "python": sys.version.split()[0],
         "versions": _versions(),
+        # sha256 of the data files, verified by `compact-agent data check` and by every training load.
+        "files": {f"data/{f.name}": sha256_file(f) for f in sorted((built / "data").iterdir()) if f.is_file()},
     }
     (built / COLLECTION_FILE).write_text(json.dumps(collection, indent=2))
     final = out / cfg.dataset_id
@@ -567,21 +558,14 @@ def _run_tasks(
                     _WORKER["env"].close()
                 _WORKER.clear()
             return
-        # spawn: the parent may hold torch threads that fork would copy in a broken state. An executor, not
-        # a Pool: a worker that dies raises BrokenProcessPool here instead of being respawned forever.
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_worker_init, initargs=(cfg.env_id, cfg.policy, str(staging))
-        ) as pool:
-            futures = [pool.submit(_worker_episode, task) for task in todo]
-            try:
-                for fut in as_completed(futures):
-                    fut.result()
-                    bar.update(1)
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
+        # The package's one worker pool: a worker that dies (SIGKILL, out of memory) costs only the
+        # episodes it held, which run again on a fresh worker; staged episodes are seeded and written
+        # atomically, so the dataset equals an uninterrupted run's.
+        from compact_agent.rollout import run_tasks
+
+        for _ in run_tasks(_worker_episode, todo, workers, init=_worker_init,
+                           initargs=(cfg.env_id, cfg.policy, str(staging)), what="collection worker"):
+            bar.update(1)
     finally:
         bar.close()
 

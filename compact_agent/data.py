@@ -240,7 +240,24 @@ def dataset_to_tensordict(dataset_dir: str | os.PathLike, tokens: TokenCache | N
                          f"`compact-agent data check {dataset_dir}`") from exc
 
 
+def verify_dataset_files(dataset_dir: str | os.PathLike) -> list[str]:
+    """Check the data files against the sha256 recorded in `collection.json` (raise ValueError naming the first
+    that differs); return the files verified (none for a dataset not written by `compact-agent collect`)."""
+    import json
+
+    from compact_agent.io import verify_checksums
+
+    ddir = resolve_dataset_dir(dataset_dir)
+    f = ddir / "collection.json"
+    files = json.loads(f.read_text()).get("files") if f.is_file() else None
+    if not files:
+        return []
+    verify_checksums(ddir, files)
+    return sorted(files)
+
+
 def _dataset_to_tensordict(dataset_dir: str | os.PathLike, tokens: TokenCache | None) -> TensorDict:
+    verify_dataset_files(dataset_dir)
     ds = open_minari(dataset_dir)
     cols: dict[str, list[np.ndarray]] = {}
     info_keys: list[str] | None = None

@@ -73,6 +73,13 @@ def check_dataset(path: str) -> dict:
     except (OSError, KeyError, ValueError, AssertionError) as exc:
         raise ValueError(f"{ddir}: cannot open the dataset ({type(exc).__name__}: {exc})") from exc
     problems: list[str] = []
+    from compact_agent.data import verify_dataset_files
+
+    try:
+        verified = verify_dataset_files(ddir)
+    except ValueError as exc:
+        problems.append(str(exc))
+        verified = []
     n_meta = int(meta.get("total_episodes", -1))
     collection = None
     if (ddir / COLLECTION_FILE).exists():
@@ -153,6 +160,7 @@ def check_dataset(path: str) -> dict:
         "info_keys": info_keys,
         "seeds": f"{min(seeds)}..{max(seeds)}" if seeds else "none",
         "collection": collection,
+        "sha256_verified": verified,
     }
 
 

@@ -184,9 +184,12 @@ class _Runner:
         specs: Mapping[str, PolicySpec],
         config: MetricsConfig,
         keep_infos: bool,
+        intent: str = "none",
     ) -> None:
         self.env = make_env(env_id, env_kwargs)
         self.policies = {role: resolve_policy(spec, self.env) for role, spec in specs.items()}
+        if intent != "none":
+            set_intent_intervention(self.policies["policy"], intent)
         self.config = config
         self.keep_infos = keep_infos
 
@@ -217,9 +220,19 @@ def _run_task(
     return _WORKER.run(task)
 
 
+def set_intent_intervention(policy: Any, mode: str) -> None:
+    """Apply an intent intervention (docs/model.md) to a loaded `checkpoint:` policy's model."""
+    model = getattr(policy, "model", None)
+    latent = getattr(model, "latent", None)
+    if latent is None:
+        raise ValueError(f"intent intervention {mode!r}: needs a 'checkpoint:' policy of variant 'compact'")
+    latent.set_intervention(mode)
+
+
 def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: str, tasks: Sequence[tuple[str, int, int]],
                 batch: int, config: MetricsConfig, keep_infos: bool,
-                on_done: Callable[[], None] | None = None) -> list[tuple[str, int, dict[str, Any], Any]]:
+                on_done: Callable[[], None] | None = None,
+                intent: str = "none") -> list[tuple[str, int, dict[str, Any], Any]]:
     """Episodes of a `checkpoint:` policy on `batch` envs in lockstep, one batched forward per step.
 
     Each env runs its episodes exactly as `run_episode` does (reset with the episode's seed, the action
@@ -232,6 +245,8 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
         model = load_model(checkpoint_dir(Path(checkpoint[len("checkpoint:"):])))
         resolve_policy(checkpoint, envs[0])  # the same layout checks as the one-env path
         stepper = BatchStepper(model, len(envs))
+        if intent != "none":
+            set_intent_intervention(stepper, intent)
         queue = list(tasks)
         live: dict[int, dict[str, Any]] = {}  # slot -> episode in progress
         results = []
@@ -316,13 +331,15 @@ def evaluate(
     config: MetricsConfig = DEFAULT_CONFIG,
     progress: bool = True,
     batch: int = 1,
+    intent: str = "none",
 ) -> dict[str, Any]:
     """Evaluate a policy for `episodes` episodes (episode i uses seed `seed + i`); return the results dict.
 
     The expert is also run on the same seeds (unless it is the policy itself, or `expert` is None) so that
     the stop duration error can be paired by seed. `batch` > 1 runs a `checkpoint:` policy on that many envs
     in lockstep with one batched forward per step (same per-seed results, several times faster); the other
-    roles then use `workers` as usual.
+    roles then use `workers` as usual. `intent` applies an intent intervention to a `compact` checkpoint
+    policy (none | mean | shuffle | randomize | remove; docs/model.md).
     """
     require_int("episodes", episodes, 1)
     require_int("workers", workers, 1)
@@ -339,7 +356,7 @@ def evaluate(
     tasks = [(role, i, seed + i) for role in specs for i in range(episodes)]
     start = time.perf_counter()
     # Built in this process first, so that a bad env id or policy name fails here with its own message.
-    runner = _Runner(env_id, env_kwargs, specs, config, keep_infos)
+    runner = _Runner(env_id, env_kwargs, specs, config, keep_infos, intent)
     results: list[tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]] = []
     # The bar counts episodes of the policy; the expert's reference episodes on the same seeds fill it too
     # (each task is 1/len(specs) of an episode), so `--episodes 20` shows 20, not 40.
@@ -350,7 +367,7 @@ def evaluate(
     try:
         if batched:
             results += run_batched(env_id, env_kwargs, str(policy_name), [t for t in tasks if t[0] == "policy"],
-                                   batch, config, keep_infos, on_done=lambda: bar.update(step))
+                                   batch, config, keep_infos, on_done=lambda: bar.update(step), intent=intent)
             tasks = [t for t in tasks if t[0] != "policy"]
         if not tasks:
             pass
@@ -366,7 +383,7 @@ def evaluate(
                     raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
             from compact_agent.rollout import run_tasks
 
-            init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos)
+            init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos, intent)
             for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
                                     what="evaluation worker"):
                 results.append(res)
@@ -381,6 +398,7 @@ def evaluate(
     out: dict[str, Any] = {
         "env": env_id,
         "policy": _policy_label(policy_name),
+        "intent": intent,
         "episodes": episodes,
         "seed": seed,
         "env_kwargs": dict(env_kwargs or {}),
@@ -504,6 +522,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i (default 0)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--intent", default="none", choices=["none", "mean", "shuffle", "randomize", "remove"],
+                        help="intent intervention on a compact checkpoint policy (default none)")
     parser.add_argument("--batch", type=int, default=1,
                         help="checkpoint: policies only: envs stepped together with one batched forward (default 1)")
     parser.add_argument("--json", metavar="PATH", help="write the results JSON here")
@@ -542,6 +562,7 @@ def run(args: argparse.Namespace) -> int:
         expert=None if args.expert.lower() == "none" else args.expert,
         progress=not args.no_progress,
         batch=args.batch,
+        intent=args.intent,
     )
     print(format_table(results))
     print(f"({results['elapsed_s']:.1f} s; the {len(METRICS)} behavioural metrics of docs/metrics.md, then extras)")

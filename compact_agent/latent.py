@@ -150,6 +150,9 @@ class VectorQuantizer(nn.Module):
         return out
 
 
+INTERVENTIONS: tuple[str, ...] = ("none", "mean", "shuffle", "randomize", "remove")
+
+
 class IntentLatent(nn.Module):
     """Prior (+ posterior for training) and the VQ or continuous latent -> one intent token."""
 
@@ -164,6 +167,9 @@ class IntentLatent(nn.Module):
         # Auxiliary decoder of the future tokens from the posterior latent (lambda_post_rec, docs/model.md).
         self.rec_head = mlp(cfg.d_latent, 2 * cfg.d_model,
                             cfg.horizon * (cfg.n_accel_bins + cfg.n_curv_bins))
+        # Inference-time intervention on the intent (the paper's intent ablation; `set_intervention`).
+        self.intervention = "none"
+        self._gen = torch.Generator().manual_seed(0)
 
     def prior_token(self, memory: torch.Tensor) -> dict[str, torch.Tensor]:
         """The policy's intent from the prior: token [N, d] plus mu, logvar, code, vq_loss."""
@@ -174,9 +180,35 @@ class IntentLatent(nn.Module):
             out.update(code_p=idx, vq_loss_p=vq_loss)
         else:
             z = mu
+        if self.intervention != "none":
+            z = self._intervene(z)
         out["z_p"] = z
         out["token"] = self.to_token(z)
+        if self.intervention == "remove":
+            out["token"] = torch.zeros_like(out["token"])
         return out
+
+    def set_intervention(self, mode: str, seed: int = 0) -> None:
+        """Change z_skill at inference: none | mean (usage-weighted mean code) | shuffle (a code drawn from the
+        prior's own code frequencies, whatever the situation) | randomize (a uniform code) | remove (zero token)."""
+        if mode not in INTERVENTIONS:
+            raise ValueError(f"intervention {mode!r}: expected one of {INTERVENTIONS}")
+        if mode != "none" and self.vq is None:
+            raise ValueError(f"intervention {mode!r}: needs the VQ intent of variant 'compact' (this latent is {self.kind!r})")
+        self.intervention = mode
+        self._gen = torch.Generator().manual_seed(seed)
+
+    def _intervene(self, z: torch.Tensor) -> torch.Tensor:
+        assert self.vq is not None
+        book, usage = self.vq.codebook.detach(), self.vq.usage / self.vq.usage.sum()
+        n = z.shape[0]
+        if self.intervention == "mean":
+            return (usage[:, None] * book).sum(0).expand(n, -1)
+        if self.intervention == "shuffle":
+            return book[torch.multinomial(usage.cpu(), n, replacement=True, generator=self._gen).to(z.device)]
+        if self.intervention == "randomize":
+            return book[torch.randint(0, book.shape[0], (n,), generator=self._gen).to(z.device)]
+        return z  # remove: the token itself is zeroed
 
     def posterior_terms(self, memory: torch.Tensor, traj: torch.Tensor, sample: bool) -> dict[str, torch.Tensor]:
         """Training-only terms: posterior mu/logvar, quantised z_q, its code and VQ loss."""

@@ -21,14 +21,15 @@ def ladder(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
     recipe.write_text(yaml.safe_dump(rec))
     out = tmp / "lad"
     summary = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out,
-                         baselines=["rule-memoryless"], progress=False)
+                         baselines=["rule-memoryless"], progress=False, interventions=["remove", "mean"])
     return recipe, out, summary
 
 
 def test_cells_train_only_variant_and_seed_on_shared_data(ladder: tuple[Path, Path, dict]) -> None:
     recipe, out, summary = ladder
     assert sorted(p.name for p in (out / "cells").iterdir()) == [
-        "baseline-expert.json", "baseline-rule-memoryless.json", "compact-s0.json", "short-s0.json"]
+        "baseline-expert.json", "baseline-rule-memoryless.json", "compact-s0-intent-mean.json",
+        "compact-s0-intent-remove.json", "compact-s0.json", "short-s0.json"]
     runs = {v: json.loads((out / "runs" / f"{v}-s0" / "recipe.json").read_text()) for v in ("short", "compact")}
     a, b = runs["short"], runs["compact"]
     assert a["variant"] == "short" and b["variant"] == "compact"
@@ -58,7 +59,7 @@ def test_resume_keeps_cells_and_refuses_other_settings(ladder: tuple[Path, Path,
     recipe, out, summary = ladder
     before = (out / "cells" / "compact-s0.json").stat().st_mtime_ns
     again = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out,
-                       baselines=["rule-memoryless"], resume=True, progress=False)
+                       baselines=["rule-memoryless"], resume=True, progress=False, interventions=["remove", "mean"])
     assert (out / "cells" / "compact-s0.json").stat().st_mtime_ns == before  # kept, not recomputed
     assert again["per_seed"]["compact"]["0"]["metrics"] == summary["per_seed"]["compact"]["0"]["metrics"]
     with pytest.raises(ValueError, match="--resume"):
@@ -86,3 +87,14 @@ def test_cell_recipe_changes_only_variant_seed_data_and_eval(tmp_path: Path) -> 
     cell = cell_recipe(base, "dense", 3, tmp_path).to_dict()
     changed = {k for k in base if base[k] != cell[k]}
     assert changed == {"variant", "seed", "dataset", "eval"}
+
+
+def test_intervention_cells_and_table(ladder: tuple[Path, Path, dict]) -> None:
+    _, out, summary = ladder
+    cell = json.loads((out / "cells" / "compact-s0-intent-remove.json").read_text())
+    assert cell["intent"] == "remove" and [r["seed"] for r in cell["records"]] == [500, 501, 502]
+    row = summary["interventions"]["remove"]["0"]
+    assert row["paired"]["success_rate"]["n_pairs"] == 3
+    assert "| remove | 0 |" in (out / "summary.md").read_text()
+    with pytest.raises(ValueError, match="--interventions"):
+        run_ladder(ladder[0], ["compact"], [0], 3, 500, out, resume=True, interventions=["none"], progress=False)

@@ -115,3 +115,20 @@ def test_cli_reports_an_os_error_in_one_line(tmp_path: Path, monkeypatch: pytest
     err = capsys.readouterr().err
     assert rc == 1 and "No space left on device" in err and "Traceback" not in err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_dataset_files_hashed_and_verified(tmp_path: Path) -> None:
+    """collect records the sha256 of the data files; a changed byte fails `data check` and the training load."""
+    from compact_agent.collect import collect
+    from compact_agent.data import dataset_to_tensordict, verify_dataset_files
+
+    path = collect(memdrive.ENV_IDS[1], "rule-memoryless", 2, 0, tmp_path, dataset_id="integ-v0", progress=False)
+    assert verify_dataset_files(path) == ["data/main_data.hdf5", "data/metadata.json"]
+    assert cli_main(["data", "check", str(path)]) == 0
+    f = path / "data" / "main_data.hdf5"
+    raw = bytearray(f.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    assert cli_main(["data", "check", str(path)]) == 2
+    with pytest.raises(ValueError, match=r"main_data\.hdf5: sha256"):
+        dataset_to_tensordict(path)

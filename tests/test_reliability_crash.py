@@ -115,6 +115,21 @@ def test_sigkill_collect_with_two_workers_then_resume(tmp_path: Path, reference:
     assert main(["data", "check", str(out / "crash-v0")]) == 0
 
 
+def test_sigkilled_collect_worker_is_replaced_and_the_dataset_equals_a_clean_run(tmp_path: Path,
+                                                                                reference: Path) -> None:
+    out = tmp_path / "out"
+    staging = out / ".staging-crash-v0"
+    proc = subprocess.Popen(_collect_cmd(out, "--workers", "2"), env=CHILD_ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    _wait_for(lambda: len(list(staging.glob("episode_*.npz"))) >= 3, 120, proc)
+    workers = [p for p in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+    assert workers, "no worker processes"
+    os.kill(workers[0], signal.SIGKILL)  # the worker, not the command
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err.decode()[-2000:]
+    _assert_same_dataset(out / "crash-v0", reference)
+
+
 def test_sigkill_collect_while_building_the_dataset_then_resume(tmp_path: Path, reference: Path) -> None:
     from compact_agent.cli import main
 

@@ -120,10 +120,18 @@ def _cpu_s() -> float:
 def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Sequence[int], episodes: int,
                seed: int, out: str | Path, workers: int = 1, resume: bool = False,
                baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
-               overrides: Sequence[str] = (), progress: bool = True, batch: int = 1) -> dict[str, Any]:
+               overrides: Sequence[str] = (), progress: bool = True, batch: int = 1,
+               interventions: Sequence[str] = ()) -> dict[str, Any]:
     """Train and evaluate every (variant, training seed) cell; return the summary.
 
-    `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results)."""
+    `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results).
+    `interventions` (mean, shuffle, randomize, remove) are also evaluated on every trained `compact` cell, on
+    the same seeds, as cells `compact-s<seed>-intent-<mode>`."""
+    from compact_agent.latent import INTERVENTIONS
+
+    for mode in interventions:
+        if mode not in INTERVENTIONS or mode == "none":
+            raise ValueError(f"--interventions: {mode!r} is not one of {[m for m in INTERVENTIONS if m != 'none']}")
     from compact_agent.train.cli import train
     from compact_agent.train.recipe import VARIANTS, load_recipe
 
@@ -153,13 +161,13 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     check_settings(out, settings, resume)
     eval_settings = {"version": 1, "env": env_id, "episodes": episodes, "seed": seed}
 
-    def cell_eval(path: Path, label: str, policy: str, extra: Mapping[str, Any]) -> dict[str, Any]:
+    def cell_eval(path: Path, label: str, policy: str, extra: Mapping[str, Any], intent: str = "none") -> dict[str, Any]:
         # Settings name the cell, not its absolute path: a moved OUT directory keeps its cells.
         cell = load_cell(path, {**eval_settings, "policy": label}) if path.is_file() else None
         if cell is not None:
             return cell
         res = evaluate(env_id, policy, episodes=episodes, seed=seed, workers=workers, expert=None,
-                       progress=progress, batch=batch if policy.startswith("checkpoint:") else 1)
+                       progress=progress, batch=batch if policy.startswith("checkpoint:") else 1, intent=intent)
         cell = {"suite": {**eval_settings, "policy": label}, **res, **extra}
         write_json(path, cell)
         return cell
@@ -169,6 +177,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         _log(progress, f"baseline {name}")
         base_cells[name] = cell_eval(out / "cells" / f"baseline-{name}.json", name, name, {})
     cells: dict[str, dict[int, dict[str, Any]]] = {v: {} for v in variants}
+    intervened: dict[str, dict[int, dict[str, Any]]] = {}
     for v in variants:
         for s in train_seeds:
             name = cell_name(v, s)
@@ -186,7 +195,14 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                 cell = cell_eval(path, f"cell:{name}", policy, {"variant": v, "train_seed": s, "cost": cost})
             _log(progress, f"cell {name}: success {_pct(cell['metrics']['success_rate'])}%")
             cells[v][s] = cell
+            if v == "compact":
+                for mode in interventions:
+                    iname = f"{name}-intent-{mode}"
+                    icell = cell_eval(out / "cells" / f"{iname}.json", f"cell:{iname}", policy,
+                                      {"variant": v, "train_seed": s, "intent": mode}, intent=mode)
+                    intervened.setdefault(mode, {})[s] = icell
     summary = summarise(cells, base_cells, ref, env_id, episodes, seed)
+    summary["interventions"] = summarise_interventions(cells.get("compact", {}), intervened, base_cells)
     summary["settings"] = settings
     write_json(out / "summary.json", summary)
     with atomic_path(out / "summary.md") as tmp:
@@ -239,6 +255,22 @@ def summarise(cells: Mapping[str, Mapping[int, Mapping[str, Any]]], base_cells: 
             "baselines": baselines, "paired": paired, "paired_direction": f"{reference} - variant, by episode seed"}
 
 
+def summarise_interventions(plain: Mapping[int, Mapping[str, Any]], intervened: Mapping[str, Mapping[int, Any]],
+                            base_cells: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Per intervention and training seed: metrics and the paired difference `mode - none` by episode seed."""
+    expert = base_cells[EXPERT]["records"] if EXPERT in base_cells else None
+    out: dict[str, Any] = {}
+    for mode, row in intervened.items():
+        out[mode] = {}
+        for s, cell in row.items():
+            if s not in plain:
+                continue
+            out[mode][str(s)] = {**aggregate(cell["records"], expert),
+                                 "paired": {m: paired_difference(cell["records"], plain[s]["records"], m, expert)
+                                            for m in PAIRED_METRICS}}
+    return out
+
+
 def _value(agg: Mapping[str, Any], m: str) -> str:
     value, ci, (num, den) = agg["metrics"][m], agg["ci95"][m], agg["counts"][m]
     if value is None:
@@ -288,6 +320,16 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         for v, row in summary["paired"].items():
             for s, rows in row.items():
                 lines.append(f"| {v} | {s} | " + " | ".join(_diff_cell(rows[m], m) for m in PAIRED_METRICS) + " |")
+    if summary.get("interventions"):
+        lines += ["", "Intent interventions on the trained `compact` cells (z_skill changed at inference only), "
+                  "and paired by episode seed, intervention - none (points):", "",
+                  "| intervention | train seed | " + " | ".join(heads) + " | paired success | paired Go SR |",
+                  "|---|---|" + "---|" * (len(heads) + 2)]
+        for mode, row in summary["interventions"].items():
+            for s, agg in row.items():
+                lines.append(f"| {mode} | {s} | " + " | ".join(_value(agg, m) for m, _ in COLUMNS) + " | "
+                             + _diff_cell(agg["paired"]["success_rate"], "success_rate") + " | "
+                             + _diff_cell(agg["paired"]["go_sr"], "go_sr") + " |")
     return "\n".join(lines)
 
 
@@ -302,6 +344,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=100_000, help="first held-out episode seed (default 100000)")
     parser.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
     parser.add_argument("--batch", type=int, default=1, help="envs in lockstep when evaluating trained cells")
+    parser.add_argument("--interventions", nargs="*", default=[], metavar="MODE",
+                        help="intent interventions evaluated on every compact cell: mean shuffle randomize remove")
     parser.add_argument("--baselines", nargs="*", default=["rule-history", "rule-memoryless"],
                         help="reference policies evaluated once on the same seeds (the expert always is)")
     parser.add_argument("--reference", default=None, help="variant the others are paired against (default compact)")
@@ -318,7 +362,7 @@ def run(args: argparse.Namespace) -> int:
     summary = run_ladder(args.recipe, args.variants, args.train_seeds, args.episodes, args.seed, args.out,
                          workers=args.workers, resume=args.resume, baselines=args.baselines,
                          reference=args.reference, overrides=args.set, progress=not args.no_progress,
-                         batch=args.batch)
+                         batch=args.batch, interventions=args.interventions)
     if args.json:
         write_json(args.json, summary)
     print(format_summary(summary))
