@@ -10,3 +10,21 @@ def require_int(name: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name}={value!r}: expected an int >= {minimum}")
     return value
+
+
+DEVICES = ("cpu", "cuda", "auto")
+
+
+def resolve_device(name: str) -> Any:
+    """`cpu`, `cuda` (an error naming the problem when CUDA is unavailable) or `auto` -> a torch.device."""
+    import torch
+
+    if name not in DEVICES:
+        raise ValueError(f"--device {name!r}: expected one of {list(DEVICES)}")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+        raise ValueError(f"--device cuda: CUDA is not available (torch {torch.__version__}, {build}); "
+                         "use --device cpu or --device auto")
+    return torch.device(name)

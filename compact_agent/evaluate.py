@@ -53,8 +53,10 @@ PolicySpec = str | Callable[[gym.Env], Policy]
 EXPERT = "expert"
 
 
-def resolve_policy(name: PolicySpec, env: gym.Env) -> Policy:
-    """Build a reset()/act(obs) policy for `env` from its name, `checkpoint:PATH`, `sb3:PATH` or a factory."""
+def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Policy:
+    """Build a reset()/act(obs) policy for `env` from its name, `checkpoint:PATH`, `sb3:PATH` or a factory.
+
+    `device` is where a `checkpoint:` model runs (`cpu`, `cuda`, `auto`)."""
     if callable(name):
         return name(env)
     if not isinstance(name, str) or not name:
@@ -70,9 +72,10 @@ def resolve_policy(name: PolicySpec, env: gym.Env) -> Policy:
                 raise FileNotFoundError(f"policy {name!r}: {path} does not exist")
             if prefix == "checkpoint:":
                 # Imported here so that evaluating rule policies never pays for importing torch.
+                from compact_agent.checks import resolve_device
                 from compact_agent.policy import load_stepper
 
-                return load_stepper(checkpoint_dir(path), env)
+                return load_stepper(checkpoint_dir(path), env, device=str(resolve_device(device)))
             try:
                 from compact_agent.sb3 import load_sb3_policy
 
@@ -185,9 +188,10 @@ class _Runner:
         config: MetricsConfig,
         keep_infos: bool,
         intent: str = "none",
+        device: str = "cpu",
     ) -> None:
         self.env = make_env(env_id, env_kwargs)
-        self.policies = {role: resolve_policy(spec, self.env) for role, spec in specs.items()}
+        self.policies = {role: resolve_policy(spec, self.env, device) for role, spec in specs.items()}
         if intent != "none":
             set_intent_intervention(self.policies["policy"], intent)
         self.config = config
@@ -232,7 +236,7 @@ def set_intent_intervention(policy: Any, mode: str) -> None:
 def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: str, tasks: Sequence[tuple[str, int, int]],
                 batch: int, config: MetricsConfig, keep_infos: bool,
                 on_done: Callable[[], None] | None = None,
-                intent: str = "none") -> list[tuple[str, int, dict[str, Any], Any]]:
+                intent: str = "none", device: str = "cpu") -> list[tuple[str, int, dict[str, Any], Any]]:
     """Episodes of a `checkpoint:` policy on `batch` envs in lockstep, one batched forward per step.
 
     Each env runs its episodes exactly as `run_episode` does (reset with the episode's seed, the action
@@ -242,7 +246,9 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
 
     envs = [make_env(env_id, env_kwargs) for _ in range(min(batch, len(tasks)))]
     try:
-        model = load_model(checkpoint_dir(Path(checkpoint[len("checkpoint:"):])))
+        from compact_agent.checks import resolve_device
+
+        model = load_model(checkpoint_dir(Path(checkpoint[len("checkpoint:"):]))).to(resolve_device(device))
         resolve_policy(checkpoint, envs[0])  # the same layout checks as the one-env path
         stepper = BatchStepper(model, len(envs))
         if intent != "none":
@@ -332,6 +338,7 @@ def evaluate(
     progress: bool = True,
     batch: int = 1,
     intent: str = "none",
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Evaluate a policy for `episodes` episodes (episode i uses seed `seed + i`); return the results dict.
 
@@ -339,12 +346,16 @@ def evaluate(
     the stop duration error can be paired by seed. `batch` > 1 runs a `checkpoint:` policy on that many envs
     in lockstep with one batched forward per step (same per-seed results, several times faster); the other
     roles then use `workers` as usual. `intent` applies an intent intervention to a `compact` checkpoint
-    policy (none | mean | shuffle | randomize | remove; docs/model.md).
+    policy (none | mean | shuffle | randomize | remove; docs/model.md). `device` runs a `checkpoint:` model
+    on `cpu`, `cuda` or `auto`.
     """
     require_int("episodes", episodes, 1)
     require_int("workers", workers, 1)
     require_int("seed", seed, 0)
     require_int("batch", batch, 1)
+    from compact_agent.checks import resolve_device
+
+    resolve_device(device)  # a missing CUDA fails here, in one line, before any episode
     batched = batch > 1 and isinstance(policy_name, str) and policy_name.startswith("checkpoint:")
     if batch > 1 and not batched:
         raise ValueError(f"batch={batch}: batched evaluation is for 'checkpoint:PATH' policies, got {policy_name!r}")
@@ -356,7 +367,7 @@ def evaluate(
     tasks = [(role, i, seed + i) for role in specs for i in range(episodes)]
     start = time.perf_counter()
     # Built in this process first, so that a bad env id or policy name fails here with its own message.
-    runner = _Runner(env_id, env_kwargs, specs, config, keep_infos, intent)
+    runner = _Runner(env_id, env_kwargs, specs, config, keep_infos, intent, device)
     results: list[tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]] = []
     # The bar counts episodes of the policy; the expert's reference episodes on the same seeds fill it too
     # (each task is 1/len(specs) of an episode), so `--episodes 20` shows 20, not 40.
@@ -367,7 +378,8 @@ def evaluate(
     try:
         if batched:
             results += run_batched(env_id, env_kwargs, str(policy_name), [t for t in tasks if t[0] == "policy"],
-                                   batch, config, keep_infos, on_done=lambda: bar.update(step), intent=intent)
+                                   batch, config, keep_infos, on_done=lambda: bar.update(step), intent=intent,
+                                   device=device)
             tasks = [t for t in tasks if t[0] != "policy"]
         if not tasks:
             pass
@@ -383,7 +395,7 @@ def evaluate(
                     raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
             from compact_agent.rollout import run_tasks
 
-            init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos, intent)
+            init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos, intent, device)
             for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
                                     what="evaluation worker"):
                 results.append(res)
@@ -524,6 +536,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument("--intent", default="none", choices=["none", "mean", "shuffle", "randomize", "remove"],
                         help="intent intervention on a compact checkpoint policy (default none)")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
+                        help="where a checkpoint: model runs (default cpu)")
     parser.add_argument("--batch", type=int, default=1,
                         help="checkpoint: policies only: envs stepped together with one batched forward (default 1)")
     parser.add_argument("--json", metavar="PATH", help="write the results JSON here")
@@ -563,6 +577,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         batch=args.batch,
         intent=args.intent,
+        device=args.device,
     )
     print(format_table(results))
     print(f"({results['elapsed_s']:.1f} s; the {len(METRICS)} behavioural metrics of docs/metrics.md, then extras)")

@@ -349,14 +349,15 @@ class Stepper:
 
     def act(self, obs: dict[str, np.ndarray]) -> int:
         """One decision from a numpy observation dict (argmax unless deterministic=False)."""
-        x = {k: v[None, None] for k, v in obs_tensors(obs, self.model.cfg).items()}
+        dev = self.model.bos.device
+        x = {k: v[None, None].to(dev) for k, v in obs_tensors(obs, self.model.cfg).items()}
         with torch.no_grad():
-            out = self.model.steps(x, self.state, torch.zeros(1, 1, dtype=torch.bool))
+            out = self.model.steps(x, self.state, torch.zeros(1, 1, dtype=torch.bool, device=dev))
         self.state = {k: out[f"next_{k}"] for k in self.state}
         logits = out["accel_logits"][0, 0]
         if self.deterministic:
             return int(logits.argmax())
-        return int(torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen))
+        return int(torch.multinomial(torch.softmax(logits.cpu(), -1), 1, generator=self.gen))
 
 
 def obs_tensors(obs: Any, cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
@@ -404,19 +405,21 @@ class BatchStepper:
             raise ValueError(f"act: {len(slots)} slots and {len(obs)} observations; expected the same, >= 1")
         cfg = self.model.cfg
         rows = [obs_tensors(o, cfg) for o in obs]
-        x = {k: torch.stack([r[k] for r in rows])[:, None] for k in OBS_KEYS}
-        idx = torch.as_tensor(slots)
+        dev = self.model.bos.device
+        x = {k: torch.stack([r[k] for r in rows])[:, None].to(dev) for k in OBS_KEYS}
+        idx = torch.as_tensor(slots, device=dev)
         state = {k: v[idx] for k, v in self.state.items()}
         with torch.no_grad():
-            out = self.model.steps(x, state, torch.zeros(len(slots), 1, dtype=torch.bool))
+            out = self.model.steps(x, state, torch.zeros(len(slots), 1, dtype=torch.bool, device=dev))
         for k in self.state:
             self.state[k][idx] = out[f"next_{k}"]
-        return [int(a) for a in out["accel_logits"][:, 0].argmax(-1)]
+        return [int(a) for a in out["accel_logits"][:, 0].argmax(-1).cpu()]
 
 
-def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True) -> Stepper:
-    """A Stepper from a checkpoint; with `env`, checks its observation/action layout matches the config."""
-    model = load_model(path)
+def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True,
+                 device: str = "cpu") -> Stepper:
+    """A Stepper from a checkpoint (on `device`); with `env`, checks its observation/action layout matches."""
+    model = load_model(path).to(device)
     if env is not None:
         cfg = config_for_env(env, config=model.cfg)
         if cfg != model.cfg:

@@ -62,3 +62,24 @@ def test_batched_evaluation_equals_the_one_env_path_per_seed(tmp_path: Path) -> 
     assert len({r["steps"] for r in one["records"]}) > 1  # episodes of different lengths: slots refill
     with pytest.raises(ValueError, match="checkpoint:PATH"):
         ev.evaluate(ENV, "rule-history", episodes=1, seed=0, batch=2, progress=False)
+
+
+def test_device_cpu_works_and_cuda_without_cuda_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import compact_agent as ca
+
+    torch.manual_seed(1)
+    cfg = ca.CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
+                                   levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    path = ca.save(ca.make_actor(gym.make(ENV), config=cfg), tmp_path / "ck")
+    for device in ("cpu", "auto"):
+        assert cli_main(["eval", "--env", ENV, "--policy", f"checkpoint:{path}", "--episodes", "1",
+                         "--expert", "none", "--device", device, "--batch", "2"]) == 0
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the missing-CUDA error cannot be provoked")
+    for cmd in (["eval", "--env", ENV, "--policy", f"checkpoint:{path}", "--episodes", "1", "--device", "cuda"],
+                ["train", "quickstart", "--out", str(tmp_path / "run"), "--device", "cuda"]):
+        capsys.readouterr()
+        assert cli_main(cmd) == 2
+        err = capsys.readouterr().err.strip()
+        assert "CUDA is not available" in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "run").exists()  # refused before any work

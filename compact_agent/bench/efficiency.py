@@ -78,25 +78,46 @@ def _random_obs(cfg: Any, length: int, seed: int = 0) -> dict[str, Any]:
             "grid": torch.rand(1, length, *cfg.grid_shape, generator=g)}
 
 
+def alloc_peak_mb(fn: Any) -> float:
+    """Peak of the bytes allocated and still live during one call of `fn`, from torch.profiler's memory
+    timeline (CPU allocator events): tensors that existed before the call (weights, the stored state) are
+    not counted, only what the decision itself allocates."""
+    from torch.profiler import ProfilerActivity, profile
+    from torch.profiler._memory_profiler import Action
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True,
+                 with_stack=True) as prof:
+        fn()
+    live = peak = 0
+    for _, action, _, size in prof._memory_profile().timeline:
+        if action == Action.CREATE:
+            live += size
+        elif action == Action.DESTROY:
+            live -= size
+        peak = max(peak, live)
+    return peak / 2**20
+
+
 def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int, n_layers: int,
-            n_heads: int) -> dict[str, Any]:
-    """Time `reps` decisions of one case in this process and read its RSS high-water mark."""
+            n_heads: int, device: str = "cpu") -> dict[str, Any]:
+    """Time `reps` decisions of one case in this process; read its RSS high-water mark and allocator peak."""
     import torch
 
     from compact_agent.backbone import CompactVA
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    dev = torch.device(device)
     cfg = case_config(case, d_model, n_layers, n_heads)
-    model = CompactVA(cfg).eval()
+    model = CompactVA(cfg).eval().to(dev)
     length = cfg.span
-    obs = _random_obs(cfg, length)
+    obs = {k: v.to(dev) for k, v in _random_obs(cfg, length).items()}
     last = {k: v[:, -1:] for k, v in obs.items()}
-    is_init = torch.zeros(1, 1, dtype=torch.bool)
+    is_init = torch.zeros(1, 1, dtype=torch.bool, device=dev)
     if case.mode == "compact-scratch":
         # All frames of the window compressed again in one batched pass; the backbone runs once (last step).
         empty = {k: v.unsqueeze(1).expand(1, length, *v.shape[1:]) for k, v in model.initial_state(1).items()}
-        no_init = torch.zeros(1, length, dtype=torch.bool)
+        no_init = torch.zeros(1, length, dtype=torch.bool, device=dev)
 
         def decide() -> Any:
             return model.steps(obs, empty, no_init, last_only=True)["accel_logits"]
@@ -109,13 +130,26 @@ def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int,
             return model.steps(last, state, is_init)["accel_logits"]
     rss_before_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     times = []
+    cuda = dev.type == "cuda"
     with torch.inference_mode():
         for i in range(warmup + reps):
+            if cuda:
+                torch.cuda.synchronize()
             t0 = time.perf_counter()
             logits = decide()
+            if cuda:
+                torch.cuda.synchronize()  # kernels are asynchronous: time them to completion
             dt = time.perf_counter() - t0
             if i >= warmup:
                 times.append(dt)
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+            base = torch.cuda.memory_allocated()
+            decide()
+            torch.cuda.synchronize()
+            alloc_peak = (torch.cuda.max_memory_allocated() - base) / 2**20
+        else:
+            alloc_peak = alloc_peak_mb(decide)
     if not torch.isfinite(logits).all():
         raise RuntimeError(f"{case.name}: non-finite logits")
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -123,19 +157,20 @@ def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int,
             "memory_tokens": cfg.memory_tokens(), "median_ms": 1e3 * statistics.median(times),
             "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times), "reps": reps,
             "peak_rss_mb": peak_kb / 1024, "rss_before_mb": rss_before_kb / 1024,
-            "activation_peak_mb": (peak_kb - rss_before_kb) / 1024,
+            "activation_peak_mb": (peak_kb - rss_before_kb) / 1024, "alloc_peak_mb": alloc_peak,
+            "device": str(dev),
             "params": sum(p.numel() for p in model.parameters())}
 
 
 def _run_case(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int, n_layers: int,
-              n_heads: int, timeout: float) -> dict[str, Any]:
+              n_heads: int, timeout: float, device: str = "cpu") -> dict[str, Any]:
     """Run one case in a fresh interpreter so its memory high-water mark is its own."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "result.json"
         cmd = [sys.executable, "-m", "compact_agent.bench.efficiency", "--worker", case.mode,
                "--worker-history", str(case.history), "--worker-out", str(out), "--reps", str(reps),
                "--warmup", str(warmup), "--threads", str(threads), "--d-model", str(d_model),
-               "--n-layers", str(n_layers), "--n-heads", str(n_heads)]
+               "--n-layers", str(n_layers), "--n-heads", str(n_heads), "--device", device]
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         if proc.returncode != 0:
@@ -153,6 +188,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             if r["history"] == 20 and name != "dense@20":
                 out[f"latency_ratio_dense_vs_{r['mode']}"] = dense["median_ms"] / r["median_ms"]
                 out[f"peak_rss_ratio_dense_vs_{r['mode']}"] = dense["peak_rss_mb"] / r["peak_rss_mb"]
+                if r.get("alloc_peak_mb"):
+                    out[f"alloc_peak_ratio_dense_vs_{r['mode']}"] = dense["alloc_peak_mb"] / r["alloc_peak_mb"]
                 if r["activation_peak_mb"] > 0:
                     out[f"activation_ratio_dense_vs_{r['mode']}"] = (
                         dense["activation_peak_mb"] / r["activation_peak_mb"])
@@ -186,6 +223,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-layers", type=int, default=4)
     parser.add_argument("--n-heads", type=int, default=8)
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per case")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"], help="where the model runs")
     parser.add_argument("--worker", choices=MODES, help=argparse.SUPPRESS)
     parser.add_argument("--worker-history", type=int, default=20, help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", type=Path, help=argparse.SUPPRESS)
@@ -198,9 +236,12 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name.replace('_', '-')}={getattr(args, name)}: expected >= 1")
     if args.warmup < 0:
         raise ValueError(f"--warmup={args.warmup}: expected >= 0")
+    from compact_agent.checks import resolve_device
+
+    device = str(resolve_device(args.device))
     if args.worker:
         res = _worker(BenchCase(args.worker, args.worker_history), args.reps, args.warmup, args.threads,
-                      args.d_model, args.n_layers, args.n_heads)
+                      args.d_model, args.n_layers, args.n_heads, device)
         _atomic_write_json(args.worker_out, res)
         return 0
     cases = [BenchCase(m) for m in MODES]
@@ -211,22 +252,24 @@ def run(args: argparse.Namespace) -> int:
     for case in tqdm(cases, desc="bench efficiency", unit="case"):
         reps = args.long_reps if (case.history > 20 and case.mode == "dense") else args.reps
         rows.append(_run_case(case, reps, args.warmup, args.threads, args.d_model, args.n_layers,
-                              args.n_heads, args.timeout))
+                              args.n_heads, args.timeout, device))
     summary = summarise(rows)
-    print(f"{'case':<22}{'tokens':>8}{'median ms':>12}{'peak RSS MB':>13}{'act. MB':>10}{'reps':>6}")
+    print(f"{'case':<22}{'tokens':>8}{'median ms':>12}{'peak RSS MB':>13}{'act. MB':>10}{'alloc MB':>10}{'reps':>6}")
     for r in rows:
         print(f"{r['case']:<22}{r['memory_tokens']:>8}{r['median_ms']:>12.1f}{r['peak_rss_mb']:>13.0f}"
-              f"{r['activation_peak_mb']:>10.0f}{r['reps']:>6}")
+              f"{r['activation_peak_mb']:>10.0f}{r['alloc_peak_mb']:>10.1f}{r['reps']:>6}")
     for k, v in summary.items():
         print(f"{k}: {v:.2f}x")
     import torch
 
     payload = {"rows": rows, "summary": summary, "paper": PAPER,
                "setup": {"d_model": args.d_model, "n_layers": args.n_layers, "n_heads": args.n_heads,
-                         "dtype": "float32", "batch": 1, "threads": args.threads, "device": "cpu",
+                         "dtype": "float32", "batch": 1, "threads": args.threads, "device": device,
                          "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
                          "attention": "F.scaled_dot_product_attention(is_causal=True)",
-                         "peak_memory": "ru_maxrss of a fresh subprocess per case"}}
+                         "peak_memory": "ru_maxrss of a fresh subprocess per case",
+                         "alloc_peak": "live bytes allocated during one decision (torch.profiler memory timeline "
+                                       "on CPU, torch.cuda.max_memory_allocated on CUDA), weights excluded"}}
     if args.json:
         _atomic_write_json(args.json, payload)
     return 0

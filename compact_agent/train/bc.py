@@ -228,6 +228,7 @@ def _fit(run: Run, data: BCData, opt: torch.optim.Optimizer, counter: str, total
         for group in opt.param_groups:
             group["lr"] = lr_at(step, total, lr, warmup)
         batch = data.sample(b.batch, length, span, start_frac=b.start_frac, change_weight=b.change_weight)
+        batch = batch.to(model.bos.device)  # the rows stay on the CPU; one slice batch moves per step
         out = compute_bc_loss(model, batch, action_weight=b.action_weight)
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()

@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue the run in --out from its latest checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the run summary here")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
+                        help="where the model trains (default cpu; environments always step on the CPU)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
 
     recipe = load_recipe(resolve_recipe(args.recipe), args.overrides)  # every key and value checked before any work
     out = Path(args.out) if args.out else Path("runs") / recipe.name
-    summary = train(recipe, out, resume=args.resume, progress=not args.no_progress)
+    summary = train(recipe, out, resume=args.resume, progress=not args.no_progress, device=args.device)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.json, json.dumps(summary, indent=1))
@@ -149,8 +151,15 @@ def build_actor(recipe: Any) -> Any:
         env.close()
 
 
-def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Run a validated recipe in `out` (or continue it with resume=True); return the summary."""
+def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = True,
+          device: str = "cpu") -> dict[str, Any]:
+    """Run a validated recipe in `out` (or continue it with resume=True); return the summary.
+
+    `device` (cpu, cuda, auto) holds the model and its updates; not part of the recipe, so a run may resume
+    on another device (bit-exact resumption is checked on the CPU only)."""
+    from compact_agent.checks import resolve_device
+
+    dev = resolve_device(device)  # before any work: a missing CUDA is a one-line error
     import numpy as np
     import torch
 
@@ -191,8 +200,10 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
             logger.log("resume", 0, {"checkpoint": str(latest), **state.to_dict()})
         run_.data = ensure_datasets(run_)
         run_.actor = build_actor(recipe)
+        from compact_agent.policy import get_model
+
+        get_model(run_.actor).to(dev)
         if latest is not None:
-            from compact_agent.policy import get_model
             from compact_agent.train.checkpoint import load_actor_weights
 
             load_actor_weights(get_model(run_.actor), latest)

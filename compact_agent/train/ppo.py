@@ -118,7 +118,7 @@ def train_ppo(run: Run) -> None:
     run.restore("ppo", optimizers={"ppo": opt, "ppo_critic": critic_opt})
     ref = None
     if p.kl_to_bc:
-        ref = compact_agent.load(run.out / "checkpoints" / "bc")  # the frozen BC policy
+        ref = compact_agent.load(run.out / "checkpoints" / "bc").to(model.bos.device)  # the frozen BC policy
         for x in ref.parameters():
             x.requires_grad_(False)
     loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy, critic_coeff=p.critic_coef,
@@ -129,8 +129,10 @@ def train_ppo(run: Run) -> None:
     it = run.state["ppo_iter"]
     env = make_train_env(run.recipe.env, actor, seed=run.recipe.seed + 7919 * (it + 1),
                          max_steps=p.max_episode_steps)
+    dev = model.bos.device  # envs step on the CPU; the policy and the stored batch live with the model
     collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
-                          auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM)
+                          auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM,
+                          policy_device=dev, env_device="cpu", storing_device=dev)
     bar = run.logger.bar(p.frames, f"ppo {run.recipe.variant}", initial=done_frames)
     t_phase, c_phase = time.perf_counter(), time.process_time()
     try:
