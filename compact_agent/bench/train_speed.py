@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -100,6 +101,54 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
     return {"step_s": sec, "gflop": flops / 1e9, "gflops": flops / sec / 1e9}
 
 
+def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int) -> dict[str, float]:
+    """PPO throughput of the recipe's model: Collector frames/s (streaming: one new frame compressed per step)
+    and frames/s of one ClipPPOLoss epoch in recurrent mode over that batch (slices of `ppo.slice_len`)."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import ExplorationType
+    from torchrl.modules import set_recurrent_mode
+    from torchrl.objectives import ClipPPOLoss
+
+    from compact_agent.policy import make_critic
+    from compact_agent.train.ppo import _slices, make_train_env
+
+    torch.set_num_threads(threads)
+    env = make_train_env(recipe.env, actor, seed=0)
+    col = Collector(env, actor, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=False,
+                    exploration_type=ExplorationType.RANDOM)
+    t0 = time.perf_counter()
+    data = next(iter(col))
+    collect_s = time.perf_counter() - t0
+    col.shutdown()
+    data = data.unsqueeze(0) if data.batch_dims == 1 else data
+    data["advantage"] = torch.randn(*data.shape, 1)
+    data["value_target"] = torch.randn(*data.shape, 1)
+    slice_len = recipe.ppo.slice_len if frames % recipe.ppo.slice_len == 0 else frames
+    slices = _slices(data, slice_len)
+    loss_mod = ClipPPOLoss(actor, make_critic(actor), normalize_advantage=True)
+    t0 = time.perf_counter()
+    per_mb = max(1, recipe.ppo.minibatch // slice_len)
+    for start in range(0, slices.shape[0], per_mb):
+        with set_recurrent_mode(True):
+            losses = loss_mod(slices[start:start + per_mb].clone())
+        (losses["loss_objective"] + losses["loss_critic"]).backward()
+    update_s = time.perf_counter() - t0
+    return {"collect_frames_per_s": frames / collect_s, "update_frames_per_s": frames / update_s}
+
+
+def eval_figures(checkpoint: str, env_id: str, episodes: int, batch: int) -> dict[str, float]:
+    """Closed-loop episodes/s of a checkpoint policy: the one-env path and `batch` envs in lockstep."""
+    from compact_agent.evaluate import evaluate
+
+    out = {}
+    for b in (1, batch):
+        t0 = time.perf_counter()
+        evaluate(env_id, checkpoint, episodes=episodes, seed=300_000, expert=None, progress=False, batch=b)
+        out[f"episodes_per_s_batch{b}"] = episodes / (time.perf_counter() - t0)
+    out["batched_speedup"] = out[f"episodes_per_s_batch{batch}"] / out["episodes_per_s_batch1"]
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """CLI flags."""
     p.add_argument("--recipe", default=DEFAULT_RECIPE, help="recipe file or shipped recipe name (model, bc.batch, bc.T)")
@@ -107,6 +156,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=8, help="timed BC steps per thread count (median reported)")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ppo-frames", type=int, default=256, help="frames collected for the PPO figures (0: skip)")
+    p.add_argument("--eval-episodes", type=int, default=32, help="episodes for the evaluation figures (0: skip)")
+    p.add_argument("--eval-batch", type=int, default=16, help="envs in lockstep for the batched evaluation")
     p.add_argument("--json", default=None, help="write the figures here")
 
 
@@ -140,8 +192,27 @@ def run(args: argparse.Namespace) -> int:
     if len(rows) > 1:
         print(f"speed-up {rows[0]['threads']} -> {rows[-1]['threads']} threads: "
               f"x{rows[0]['step_s'] / rows[-1]['step_s']:.2f}")
-    result = {"recipe": recipe.name, "variant": recipe.variant, "parameters": n_params,
-              "batch": [recipe.bc.batch, 2 * recipe.bc.T], "rows": rows, "torch": torch.__version__}
+    result: dict[str, Any] = {"recipe": recipe.name, "variant": recipe.variant, "parameters": n_params,
+                              "batch": [recipe.bc.batch, 2 * recipe.bc.T], "rows": rows, "torch": torch.__version__}
+    from compact_agent.policy import actor_from_model
+
+    actor = actor_from_model(model)
+    if args.ppo_frames:
+        result["ppo"] = ppo_figures(actor, recipe, args.ppo_frames, 1)
+        print(f"PPO (1 thread): collection {result['ppo']['collect_frames_per_s']:.0f} frames/s, "
+              f"update {result['ppo']['update_frames_per_s']:.0f} frames/s")
+    if args.eval_episodes:
+        import tempfile
+
+        import compact_agent
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = compact_agent.save(actor, Path(tmp) / "ck")
+            result["eval"] = eval_figures(f"checkpoint:{path}", recipe.env[0], args.eval_episodes, args.eval_batch)
+        e = result["eval"]
+        print(f"eval (1 thread, untrained model): {e['episodes_per_s_batch1']:.2f} episodes/s one env, "
+              f"{e[f'episodes_per_s_batch{args.eval_batch}']:.2f} with {args.eval_batch} envs in lockstep "
+              f"(x{e['batched_speedup']:.2f})")
     if args.json:
         from compact_agent.evaluate import write_json
 
