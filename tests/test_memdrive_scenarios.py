@@ -111,23 +111,27 @@ def test_hidden_vehicle_was_seen_on_the_approach() -> None:
 def test_all_way_stop_queue_order_and_right_hand_tie() -> None:
     env = gym.make("memdrive/AllWayStop-v0", n_vehicles_min=2, n_vehicles_max=2)
     u = env.unwrapped
-    env.reset(seed=0)
-    a, b = u.vehicles[1], u.vehicles[2]
-    for v in (a, b):
-        v.s = u._route(v).s_line - 1.0 - v.length / 2
-        v.v = 0.0
-    a.t_stop, b.t_stop = 1.0, 2.0
-    u.ego_t_stop = None
-    assert u.queue_head() == 1
-    a.t_stop, b.t_stop = 1.0, 1.1  # a tie: the vehicle with the other on its right yields
-    appr_a, appr_b = u._route(a).approach, u._route(b).approach
-    head = u.queue_head()
-    if appr_a == (appr_b + 1) % 4:
-        assert head == 1
-    elif appr_b == (appr_a + 1) % 4:
-        assert head == 2
-    else:
-        assert head == 1  # opposite approaches: earlier stop first
+    tied = 0
+    for seed in range(40):  # find seeds where the two NPCs come from adjacent approaches: a real tie case
+        env.reset(seed=seed)
+        a, b = u.vehicles[1], u.vehicles[2]
+        appr_a, appr_b = u._route(a).approach, u._route(b).approach
+        for v in (a, b):
+            v.s = u._route(v).s_line - 1.0 - v.length / 2
+            v.v = 0.0
+        u.ego_t_stop = None
+        a.t_stop, b.t_stop = 1.0, 2.0  # outside the tie window: first stopped goes first
+        assert u.queue_head() == 1
+        if (appr_a - appr_b) % 4 not in (1, 3):
+            continue
+        # `right` has the other vehicle on its right (the approach one quarter turn counter-clockwise).
+        right, left = (1, 2) if appr_b == (appr_a + 1) % 4 else (2, 1)
+        u.vehicles[right].t_stop, u.vehicles[left].t_stop = 1.0, 1.0 + 0.5 * u.config["tie_window"]
+        assert u.queue_head() == left, seed  # stopped first, but yields to the vehicle on its right
+        u.vehicles[right].t_stop, u.vehicles[left].t_stop = 1.0, 1.0 + 2 * u.config["tie_window"]
+        assert u.queue_head() == right, seed  # not a tie: first stopped goes first
+        tied += 1
+    assert tied >= 3, "no seed produced adjacent approaches: the tie branch was never exercised"
 
 
 def test_entering_out_of_turn_is_a_violation_and_npcs_do_not_drive_through() -> None:
