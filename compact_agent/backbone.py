@@ -240,7 +240,8 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
       start at episode starts or mask a burn-in of `history` steps).
     `action_weight` adds that multiple of the action token's cross-entropy (a1, what the env executes) to
     L_traj; 0 is the paper's loss.
-    Returns a dict of scalars: loss, traj, kl, commit, post_rec, accel_acc (accuracy of the action token).
+    Returns a dict of scalars: loss, traj, kl, commit, post_rec, accel_acc (accuracy of the action token),
+    plus for a VQ latent "codebook" (the codes picked, detached) for `update_codebook` after the step.
     """
     if not action_weight >= 0:
         raise ValueError(f"action_weight={action_weight!r}: expected >= 0")
@@ -296,22 +297,38 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
     acc = ((out["accel_logits"].argmax(-1) == flat[:, 0]) & mask[sel]).sum() / denom
     zero = l_traj.new_zeros(())
     kl = commit = post_rec = zero
+    codes: dict[str, torch.Tensor] | None = None
     if model.latent is not None:
         post = model.latent.posterior_terms(out["memory_tokens"], flat, sample=model.training)
         kl = (gaussian_kl(post["mu_q"], post["logvar_q"], out["mu_p"], out["logvar_p"]) * w).sum() / wsum
         if model.latent.vq is not None:
             commit = ((out["vq_loss_p"] + post["vq_loss_q"]) * w).sum() / wsum
-            if model.training:
-                vq = model.latent.vq
-                vq.track(out["code_p"])
-                vq.track(post["code_q"], posterior=True)
-                vq.restart_dead(post["z_cont_q"])
+            codes = {"code_p": out["code_p"].detach(), "code_q": post["code_q"].detach(),
+                     "z_cont_q": post["z_cont_q"].detach()}
         rec = model.latent.rec_head(post["z_q"]).view(flat.shape[0], cfg.horizon, -1)
         rec_a = F.cross_entropy(rec[..., : cfg.n_accel_bins].transpose(1, 2), flat[:, 0::2], reduction="none")
         rec_k = F.cross_entropy(rec[..., cfg.n_accel_bins:].transpose(1, 2), flat[:, 1::2], reduction="none")
         post_rec = (0.5 * (rec_a.mean(1) + rec_k.mean(1)) * w).sum() / wsum
     loss = l_traj + cfg.lambda_kl * kl + cfg.lambda_commit * commit + cfg.lambda_post_rec * post_rec
-    return {"loss": loss, "traj": l_traj, "kl": kl, "commit": commit, "post_rec": post_rec, "accel_acc": acc}
+    out_terms = {"loss": loss, "traj": l_traj, "kl": kl, "commit": commit, "post_rec": post_rec, "accel_acc": acc}
+    if codes is not None:
+        out_terms["codebook"] = codes  # type: ignore[assignment]  # for update_codebook, after the step
+    return out_terms
+
+
+def update_codebook(model: CompactVA, codes: dict[str, torch.Tensor] | None) -> None:
+    """After an optimiser step: track which codes the prior and posterior picked and restart dead codes.
+
+    `codes` is the "codebook" entry of `compute_bc_loss` (None for variants without a VQ latent). A loss
+    stays a pure function of its inputs; this is the one place the codebook's bookkeeping changes.
+    """
+    if codes is None or model.latent is None or model.latent.vq is None:
+        return
+    vq = model.latent.vq
+    with torch.no_grad():
+        vq.track(codes["code_p"])
+        vq.track(codes["code_q"], posterior=True)
+        vq.restart_dead(codes["z_cont_q"])
 
 
 def decision_cost_inputs(cfg: CompactVAConfig, batch: int = 1) -> tuple[CompactVA, dict[str, torch.Tensor]]:

@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from compact_agent.backbone import CompactVA, compute_bc_loss, decision_cost_inputs
+from compact_agent.backbone import CompactVA, compute_bc_loss, decision_cost_inputs, update_codebook
 from compact_agent.config import CompactVAConfig
 
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.
@@ -59,8 +59,10 @@ def test_bc_loss_learns_a_tiny_batch() -> None:
         opt.zero_grad()
         out["loss"].backward()
         opt.step()
+        update_codebook(model, out["codebook"])
     assert float(out["traj"].detach()) < 0.7 * first
-    assert set(out) == {"loss", "traj", "kl", "commit", "post_rec", "accel_acc"}
+    assert set(out) == {"loss", "traj", "kl", "commit", "post_rec", "accel_acc", "codebook"}
+    assert set(out["codebook"]) == {"code_p", "code_q", "z_cont_q"}
 
 
 def test_bc_loss_mask_and_validation() -> None:

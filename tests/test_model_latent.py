@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from compact_agent.backbone import CompactVA, compute_bc_loss
+from compact_agent.backbone import CompactVA, compute_bc_loss, update_codebook
 from compact_agent.config import CompactVAConfig
 from compact_agent.latent import VectorQuantizer, gaussian_kl
 
@@ -83,9 +83,9 @@ def test_codebook_utilisation_is_tracked() -> None:
     model = CompactVA(cfg)
     before = model.latent.vq.usage.clone()
     with torch.no_grad():
-        compute_bc_loss(model.eval(), _batch(cfg))
-    assert torch.equal(model.latent.vq.usage, before)  # evaluation does not move the tracker
-    compute_bc_loss(model.train(), _batch(cfg))
+        out = compute_bc_loss(model.train(), _batch(cfg))
+    assert torch.equal(model.latent.vq.usage, before)  # the loss is pure: it never moves the tracker
+    update_codebook(model, out["codebook"])  # the training loop's step after the optimiser
     assert not torch.equal(model.latent.vq.usage, before)
     assert torch.isclose(model.latent.vq.usage.sum(), torch.tensor(1.0))
 

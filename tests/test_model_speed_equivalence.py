@@ -100,6 +100,7 @@ def _loss_and_grads(model: CompactVA, batch: object, reference: bool,
         torch.manual_seed(1)  # the posterior's sample and the codebook restart draw from the global RNG
         model.zero_grad(set_to_none=True)
         out = compute_bc_loss(model, batch, action_weight=0.5)
+        out.pop("codebook", None)  # the codes picked, for update_codebook: compared through the loss terms
         out["loss"].backward()
     grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
     return {k: v.detach() for k, v in out.items()}, grads

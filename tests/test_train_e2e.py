@@ -216,7 +216,8 @@ def test_datasets_live_under_nested_minari_ids(tmp_path: Path, monkeypatch: pyte
     import minari
     from minari.namespace import list_local_namespaces
 
-    from compact_agent.train.cli import Run, dataset_path, ensure_datasets
+    from compact_agent.train.cli import dataset_path, ensure_datasets
+    from compact_agent.train.run import Run
 
     root = tmp_path / "root"
     recipe = parse_recipe(tiny_recipe(root))

@@ -73,7 +73,7 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
     """Median wall time of one BC update and its FLOPs (counted once)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from compact_agent.backbone import compute_bc_loss
+    from compact_agent.backbone import compute_bc_loss, update_codebook
     from compact_agent.train.bc import make_optimizer
 
     torch.set_num_threads(threads)
@@ -82,10 +82,12 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
 
     def step() -> None:
         out = compute_bc_loss(model, batch, action_weight=action_weight)
+        codes = out.pop("codebook", None)
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
+        update_codebook(model, codes)
 
     with FlopCounterMode(display=False, custom_mapping=_attention_flops()) as fc:
         step()

@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 
 if TYPE_CHECKING:
-    from compact_agent.train.cli import Run
+    from compact_agent.train.run import Run
 
 ROW_KEYS = ("ego", "objects", "grid", "episode", "step", "is_init", "future_tokens")
 TOKENIZER_FILE = "tokenizer.json"
@@ -214,7 +214,7 @@ def closed_loop_eval(run: Run, ckpt: Path, episodes: int, label: str, step: int)
 def _fit(run: Run, data: BCData, opt: torch.optim.Optimizer, counter: str, total: int, lr: float,
          warmup: int, phase: str, tag: str) -> None:
     """The BC update loop shared by BC and each DAgger round: sample, loss, clip, step, log, checkpoint."""
-    from compact_agent.backbone import compute_bc_loss
+    from compact_agent.backbone import compute_bc_loss, update_codebook
 
     b = run.recipe.bc
     model = model_of(run.actor)
@@ -230,10 +230,12 @@ def _fit(run: Run, data: BCData, opt: torch.optim.Optimizer, counter: str, total
         batch = data.sample(b.batch, length, span, start_frac=b.start_frac, change_weight=b.change_weight)
         batch = batch.to(model.bos.device)  # the rows stay on the CPU; one slice batch moves per step
         out = compute_bc_loss(model, batch, action_weight=b.action_weight)
+        codes = out.pop("codebook", None)
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), b.grad_clip)
         opt.step()
+        update_codebook(model, codes)
         step += 1
         run.state[counter] = step
         bar.update(1)

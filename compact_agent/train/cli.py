@@ -8,11 +8,11 @@ import os
 import random
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from compact_agent.io import atomic_write_text
+from compact_agent.train.run import Run
 
 # Only light imports at module level: `compact-agent --help` builds every subcommand's parser.
 
@@ -44,50 +44,6 @@ def run(args: argparse.Namespace) -> int:
         atomic_write_text(args.json, json.dumps(summary, indent=1))
     print(format_summary(summary))
     return 0
-
-
-@dataclass
-class Run:
-    """Everything a phase needs: the recipe, the run directory, the model, counters, logging, checkpoints."""
-
-    recipe: Any
-    out: Path
-    logger: Any
-    np_rng: Any
-    state: Any
-    actor: Any = None
-    data: dict[str, str] = field(default_factory=dict)  # env id -> dataset path
-    metrics: dict[str, Any] = field(default_factory=dict)
-    resume_from: Path | None = None  # the checkpoint a phase restores its optimizer/RNG from, then cleared
-    resume_meta: dict[str, Any] = field(default_factory=dict)
-    progress: bool = True
-    cache: dict[str, Any] = field(default_factory=dict)  # what phases share in one process (data, tokenizer)
-
-    def save(self, tag: str, phase: str, optimizers: Mapping[str, Any] | None = None) -> Path:
-        """Checkpoint the actor, optimizers, RNG and counters under `checkpoints/<tag>`."""
-        from compact_agent.train.checkpoint import save_checkpoint
-
-        meta = {
-            "phase": phase,
-            "recipe": self.recipe.to_dict(),
-            "variant": self.recipe.variant,
-            "env": list(self.recipe.env),
-            "data": dict(self.data),
-            "metrics": dict(self.metrics),
-            "counters": self.state.to_dict(),
-        }
-        return save_checkpoint(self.out, tag, self.actor, meta, optimizers=optimizers, np_rng=self.np_rng,
-                               keep=self.recipe.keep_checkpoints)
-
-    def restore(self, phase: str, optimizers: Mapping[str, Any] | None = None) -> bool:
-        """If resuming inside `phase`, load its optimizers and RNG state; return whether it did."""
-        from compact_agent.train.checkpoint import load_training_state
-
-        if self.resume_from is None or self.resume_meta.get("phase") != phase:
-            return False
-        load_training_state(self.resume_from, optimizers=optimizers, np_rng=self.np_rng)
-        self.resume_from = None
-        return True
 
 
 def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 if TYPE_CHECKING:
-    from compact_agent.train.cli import Run
+    from compact_agent.train.run import Run
 
 INFO_KEYS = ("arrived", "crashed", "violation")
 

@@ -1,0 +1,99 @@
+"""Reference policies across each scenario's configuration ranges (not only the defaults).
+
+    python scripts/config_ranges.py [--episodes 30] [--points 5] [--json out.json]
+
+For every config key of every scenario (its SPEC range), the key is set to `--points` values spread over
+its range, the other keys staying at their defaults. A `_min`/`_max` pair moves together where it has to
+stay ordered. The expert and rule-history then run the same seeds (disjoint from every test and
+benchmark: 700000+). Prints one row per (scenario, key, value): success of each policy with counts, and
+whether expert >= 98% and rule-history is within 5 points of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+import numpy as np
+
+SEED = 700_000
+
+
+def _values(typ: type, lo: float, hi: float, points: int) -> list[Any]:
+    vals = np.linspace(lo, hi, points)
+    out = sorted({int(round(v)) for v in vals}) if typ is int else [round(float(v), 3) for v in vals]
+    return out
+
+
+def _config_for(cls: Any, key: str, value: Any) -> dict[str, Any]:
+    """{key: value} plus the partner of a _min/_max pair moved so that min <= max holds."""
+    cfg = {key: value}
+    defaults = cls.default_config()
+    for a, b in (("_min", "_max"), ("_max", "_min")):
+        other = key[: -len(a)] + b
+        if key.endswith(a) and other in defaults:
+            if (a == "_min" and value > defaults[other]) or (a == "_max" and value < defaults[other]):
+                cfg[other] = value
+    if key == "policy_frequency" and defaults["simulation_frequency"] % value:
+        cfg["simulation_frequency"] = value * max(1, round(defaults["simulation_frequency"] / value))
+    if key == "simulation_frequency" and value % defaults["policy_frequency"]:
+        cfg["policy_frequency"] = 1
+    return cfg
+
+
+def _success(env_id: str, policy: str, cfg: dict[str, Any], episodes: int) -> tuple[int, int]:
+    from compact_agent.evaluate import evaluate
+
+    res = evaluate(env_id, policy, episodes=episodes, seed=SEED, env_kwargs=cfg, expert=None, progress=False)
+    num, den = res["counts"]["success_rate"]
+    return int(num), int(den)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the sweep, print the table, optionally write JSON."""
+    import gymnasium as gym
+    import memdrive
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--points", type=int, default=5)
+    p.add_argument("--skip", nargs="*", default=["render_size", "sensor_range"],
+                   help="keys not swept (rendering only; sensor range changes what is observable by design)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    rows = []
+    print("| scenario | key | value | expert success | rule-history success | holds |")
+    print("|---|---|---|---|---|---|")
+    for env_id in memdrive.ENV_IDS:
+        env = gym.make(env_id)
+        cls = type(env.unwrapped)
+        env.close()
+        from memdrive.scenario import COMMON_SPEC
+
+        spec = {**COMMON_SPEC, **cls.SPEC}
+        for key, (typ, lo, hi, _default) in spec.items():
+            if key in args.skip:
+                continue
+            for value in _values(typ, lo, hi, args.points):
+                cfg = _config_for(cls, key, value)
+                try:
+                    e = _success(env_id, "expert", cfg, args.episodes)
+                    r = _success(env_id, "rule-history", cfg, args.episodes)
+                except ValueError as exc:  # a combination the env refuses
+                    print(f"| {env_id.split('/')[1]} | {key} | {value} | refused: {exc} | | |", flush=True)
+                    continue
+                holds = e[0] / e[1] >= 0.98 and (e[0] - r[0]) / e[1] <= 0.05
+                rows.append({"env": env_id, "key": key, "value": value, "config": cfg, "expert": e,
+                             "rule_history": r, "holds": holds})
+                print(f"| {env_id.split('/')[1]} | {key} | {value} | {e[0]}/{e[1]} | {r[0]}/{r[1]} | "
+                      f"{'yes' if holds else '**no**'} |", flush=True)
+    if args.json:
+        from compact_agent.io import write_json
+
+        write_json(args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
