@@ -8,6 +8,7 @@ nav:
   - Data: data.md
   - Model: model.md
   - torchrl loop: torchrl.md
+  - Ablation ladder: ladder.md
   - Training: training.md
   - Benchmarks: benchmarks.md
   - Suite benchmark: benchmarks_suite.md

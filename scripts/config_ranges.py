@@ -18,6 +18,13 @@ from typing import Any
 import numpy as np
 
 SEED = 700_000
+# Keys whose linear points would be meaningless: the frequencies must divide, and the time limit's interest
+# is where it starts to cut episodes short.
+VALUES: dict[str, list[Any]] = {
+    "simulation_frequency": [4, 8, 12, 24, 60, 120],
+    "policy_frequency": [1, 2, 3, 4, 6, 12],
+    "time_limit": [10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 60.0, 600.0],
+}
 
 
 def _values(typ: type, lo: float, hi: float, points: int) -> list[Any]:
@@ -35,10 +42,6 @@ def _config_for(cls: Any, key: str, value: Any) -> dict[str, Any]:
         if key.endswith(a) and other in defaults:
             if (a == "_min" and value > defaults[other]) or (a == "_max" and value < defaults[other]):
                 cfg[other] = value
-    if key == "policy_frequency" and defaults["simulation_frequency"] % value:
-        cfg["simulation_frequency"] = value * max(1, round(defaults["simulation_frequency"] / value))
-    if key == "simulation_frequency" and value % defaults["policy_frequency"]:
-        cfg["policy_frequency"] = 1
     return cfg
 
 
@@ -60,12 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--points", type=int, default=5)
     p.add_argument("--skip", nargs="*", default=["render_size", "sensor_range"],
                    help="keys not swept (rendering only; sensor range changes what is observable by design)")
+    p.add_argument("--keys", nargs="*", default=None, help="only these keys (default: all)")
+    p.add_argument("--envs", nargs="*", default=None, help="only these env ids (default: all)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     rows = []
     print("| scenario | key | value | expert success | rule-history success | holds |")
     print("|---|---|---|---|---|---|")
-    for env_id in memdrive.ENV_IDS:
+    for env_id in args.envs or memdrive.ENV_IDS:
         env = gym.make(env_id)
         cls = type(env.unwrapped)
         env.close()
@@ -73,9 +78,9 @@ def main(argv: list[str] | None = None) -> int:
 
         spec = {**COMMON_SPEC, **cls.SPEC}
         for key, (typ, lo, hi, _default) in spec.items():
-            if key in args.skip:
+            if key in args.skip or (args.keys is not None and key not in args.keys):
                 continue
-            for value in _values(typ, lo, hi, args.points):
+            for value in VALUES.get(key) or _values(typ, lo, hi, args.points):
                 cfg = _config_for(cls, key, value)
                 try:
                     e = _success(env_id, "expert", cfg, args.episodes)

@@ -109,13 +109,27 @@ _TINY = ["model.history=8", "model.levels=[[2,16],[2,4],[4,1]]", "model.ego_hist
          "dagger.rounds=0", "ppo.frames=0", "eval.episodes=1", "eval.workers=1", "eval.baselines=[]", "threads=1"]
 
 
-def _run(args: list[str], cwd: Path, site: Path, rc: int = 0) -> subprocess.CompletedProcess[str]:
-    # Only the installed wheel on the path: PYTHONPATH comes before site-packages, where the editable
-    # install's finder (appended to sys.meta_path, after the path finder) would map to the checkout.
-    env = {**os.environ, "PYTHONPATH": str(site), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+def _run(args: list[str], cwd: Path, python: Path, rc: int = 0) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([str(python), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == rc, f"{args}: exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
     return proc
+
+
+def _fresh_venv(root: Path, wheel: Path) -> Path:
+    """A new virtualenv holding only our wheel; the dependencies (torch & co., gigabytes, no network here) come
+    from the test interpreter's site-packages through a .pth path line. A path line does not run that
+    directory's own .pth files, so the checkout's editable-install finder stays out."""
+    import sysconfig
+
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(root)], check=True, timeout=120)
+    python = root / "bin" / "python"
+    site = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                               check=True, capture_output=True, text=True).stdout.strip())
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
+                   check=True, capture_output=True, timeout=300)
+    (site / "zz_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    return python
 
 
 @pytest.mark.slow
@@ -134,27 +148,25 @@ def test_wheel_works_outside_the_checkout(tmp_path: Path) -> None:
     (wheel,) = (tmp_path / "dist").glob("compact_agent-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert {f"compact_agent/recipes/{n}.yaml" for n in shipped_recipes()} <= set(names)
-    site = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
-                   check=True, capture_output=True, timeout=300)
+    python = _fresh_venv(tmp_path / "venv", wheel)
     work = tmp_path / "work"  # outside the checkout: no recipes/ and no sources in reach
     work.mkdir()
 
     where = json.loads(_run(["-c", "import json, compact_agent, memdrive; "
-                                   "print(json.dumps([compact_agent.__file__, memdrive.__file__]))"], work, site).stdout)
-    assert all(Path(p).is_relative_to(site) for p in where), where
+                                   "print(json.dumps([compact_agent.__file__, memdrive.__file__]))"], work, python).stdout)
+    assert all(Path(p).is_relative_to(tmp_path / "venv") for p in where), where
 
-    listing = _run(["-m", "compact_agent.cli", "recipes"], work, site).stdout
+    listing = _run(["-m", "compact_agent.cli", "recipes"], work, python).stdout
     assert "quickstart" in listing and "occluded_crossing" in listing
     # The quickstart finds its default recipe in the package (it used to look for <site>/../recipes/).
-    err = _run(["-m", "compact_agent.quickstart", "--out", str(tmp_path / "qs"), "--set", "bc.stepz=3"], work, site,
+    err = _run(["-m", "compact_agent.quickstart", "--out", str(tmp_path / "qs"), "--set", "bc.stepz=3"], work, python,
                rc=2).stderr
     assert "bc.stepz" in err and "does not exist" not in err
     run = tmp_path / "run"
     _run(["-m", "compact_agent.cli", "train", "quickstart", "--out", str(run), "--no-progress",
-          *(a for kv in _TINY for a in ("--set", kv))], work, site)
+          *(a for kv in _TINY for a in ("--set", kv))], work, python)
     assert (run / "checkpoints" / "final" / "model.safetensors").is_file()
     out = tmp_path / "eval.json"
     _run(["-m", "compact_agent.cli", "eval", "--env", ENV, "--policy", f"checkpoint:{run / 'checkpoints' / 'final'}",
-          "--episodes", "1", "--expert", "none", "--no-progress", "--json", str(out)], work, site)
+          "--episodes", "1", "--expert", "none", "--no-progress", "--json", str(out)], work, python)
     assert json.loads(out.read_text())["episodes"] == 1

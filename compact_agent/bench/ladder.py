@@ -133,7 +133,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         if mode not in INTERVENTIONS or mode == "none":
             raise ValueError(f"--interventions: {mode!r} is not one of {[m for m in INTERVENTIONS if m != 'none']}")
     from compact_agent.train.cli import train
-    from compact_agent.train.recipe import VARIANTS, load_recipe
+    from compact_agent.train.recipe import VARIANTS, load_recipe, resolve_recipe
 
     require_int("episodes", episodes, 1)
     require_int("seed", seed, 0)
@@ -150,7 +150,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     ref = reference or ("compact" if "compact" in variants else variants[0])
     if ref not in variants:
         raise ValueError(f"--reference {ref!r}: expected one of the --variants {list(variants)}")
-    recipe = load_recipe(recipe_path, overrides)
+    recipe = load_recipe(resolve_recipe(recipe_path), overrides)
     if len(recipe.env) != 1:
         raise ValueError(f"recipe env: the ladder evaluates one scenario per recipe, got {recipe.env}")
     env_id = recipe.env[0]
@@ -337,7 +337,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `compact-agent bench ladder`."""
     from compact_agent.train.recipe import VARIANTS
 
-    parser.add_argument("recipe", help="training recipe (YAML); only variant and seed change between cells")
+    parser.add_argument("recipe", help="training recipe (YAML file or shipped name); only variant and seed change "
+                                       "between cells")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), metavar="V", help="variants to train")
     parser.add_argument("--train-seeds", nargs="+", type=int, default=[0], metavar="S", help="training seeds")
     parser.add_argument("--episodes", type=int, default=500, help="held-out episodes per cell (default 500)")
