@@ -20,6 +20,7 @@ _EXPORTS = {
     "save": "compact_agent.policy",
     "load": "compact_agent.policy",
     "load_stepper": "compact_agent.policy",
+    "load_pretrained": "compact_agent.policy",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -61,6 +61,11 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
         return name(env)
     if not isinstance(name, str) or not name:
         raise ValueError(f"policy {name!r}: expected a policy name, 'checkpoint:PATH' or 'sb3:PATH'")
+    if name.startswith("pretrained:"):
+        from compact_agent.pretrained import pretrained_dir
+
+        directory = pretrained_dir(name[len("pretrained:"):])  # ValueError listing the names
+        name = f"checkpoint:{directory}"  # installed as files (a wheel is unpacked), so a real path
     for prefix in ("checkpoint:", "sb3:"):
         if name.startswith(prefix):
             path = Path(name[len(prefix) :])
@@ -248,6 +253,10 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
     try:
         from compact_agent.checks import resolve_device
 
+        if checkpoint.startswith("pretrained:"):
+            from compact_agent.pretrained import pretrained_dir
+
+            checkpoint = f"checkpoint:{pretrained_dir(checkpoint[len('pretrained:'):])}"
         model = load_model(checkpoint_dir(Path(checkpoint[len("checkpoint:"):]))).to(resolve_device(device))
         resolve_policy(checkpoint, envs[0])  # the same layout checks as the one-env path
         stepper = BatchStepper(model, len(envs))
@@ -356,9 +365,10 @@ def evaluate(
     from compact_agent.checks import resolve_device
 
     resolve_device(device)  # a missing CUDA fails here, in one line, before any episode
-    batched = batch > 1 and isinstance(policy_name, str) and policy_name.startswith("checkpoint:")
+    batched = batch > 1 and isinstance(policy_name, str) and policy_name.startswith(("checkpoint:", "pretrained:"))
     if batch > 1 and not batched:
-        raise ValueError(f"batch={batch}: batched evaluation is for 'checkpoint:PATH' policies, got {policy_name!r}")
+        raise ValueError(f"batch={batch}: batched evaluation is for 'checkpoint:PATH' and 'pretrained:NAME' "
+                         f"policies, got {policy_name!r}")
     specs: dict[str, PolicySpec] = {"policy": policy_name}
     expert_is_policy = expert is not None and policy_name == expert
     if expert is not None and not expert_is_policy:

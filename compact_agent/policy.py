@@ -332,6 +332,16 @@ def load(path: str | os.PathLike[str]) -> CompactVAActor:
     return actor_from_model(load_model(path))
 
 
+def load_pretrained(name: str) -> CompactVAActor:
+    """A shipped pretrained policy by name (`compact-agent pretrained` lists them)."""
+    from importlib.resources import as_file
+
+    from compact_agent.pretrained import pretrained_dir
+
+    with as_file(pretrained_dir(name)) as path:
+        return load(path)
+
+
 # -------------------------------------------------------------------------------------- numpy stepper
 class Stepper:
     """Gymnasium-side policy: `reset()` then `act(obs) -> int` per step, carrying the memory itself."""

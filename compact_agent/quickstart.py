@@ -86,7 +86,8 @@ def reference(out: Path, episodes: int, seed: int, gif: bool, workers: int) -> i
     return 0
 
 
-def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bool, progress: bool) -> dict[str, Any]:
+def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bool, progress: bool,
+               pretrained_episodes: int = 100) -> dict[str, Any]:
     """Train compact and short with the recipe (file or shipped name) on shared data, evaluate; return results."""
     from compact_agent.evaluate import evaluate
     from compact_agent.train.cli import train
@@ -131,6 +132,7 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
         print(format_table(rows, f"\n{env_id}  ({ev.episodes} held-out episodes, seeds {ev.seed}.."
                                  f"{ev.seed + ev.episodes - 1}; rates in % [95% CI])"))
     eval_s = time.perf_counter() - t_eval
+    pretrained_rows = _pretrained_tables(recipe.env, pretrained_episodes, ev.seed, progress)
     times = {v: _phase_times(p) for v, p in runs.items()}
     print("\nwall time per phase (s): " + "; ".join(
         f"{v}: " + ", ".join(f"{k} {s:.0f}" for k, s in t.items()) for v, t in times.items())
@@ -141,9 +143,36 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
         print(f"wrote {_gif(env_id, policies['compact BC+PPO'], ev.seed, out / f'{name}_compact.gif')}")
     result = {"tables": {e: {k: {"metrics": r["metrics"], "ci95": r.get("ci95")} for k, r in rows.items()}
                          for e, rows in tables.items()},
+              "pretrained": {e: {k: {"metrics": r["metrics"], "ci95": r.get("ci95")} for k, r in rows.items()}
+                             for e, rows in pretrained_rows.items()},
               "phase_wall_s": times, "eval_wall_s": eval_s, "total_wall_s": time.perf_counter() - t_start}
-    (out / "quickstart.json").write_text(json.dumps(result, indent=1))
+    from compact_agent.io import atomic_write_text
+
+    atomic_write_text(out / "quickstart.json", json.dumps(result, indent=1))
     return result
+
+
+def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool) -> dict[str, dict[str, Any]]:
+    """The shipped pretrained policies of each env (trained with the full recipes) on held-out seeds."""
+    from compact_agent.evaluate import evaluate
+    from compact_agent.pretrained import index
+
+    tables: dict[str, dict[str, Any]] = {}
+    if not episodes:
+        return tables
+    for env_id in envs:
+        names = [n for n, rec in sorted(index().items()) if rec["env"] == env_id]
+        if not names:
+            continue
+        rows = {f"pretrained:{n}": evaluate(env_id, f"pretrained:{n}", episodes=episodes, seed=seed, batch=16,
+                                            progress=progress) for n in names}
+        rows["rule-memoryless"] = evaluate(env_id, "rule-memoryless", episodes=episodes, seed=seed, progress=progress)
+        tables[env_id] = rows
+        print(format_table(rows, f"\n{env_id}: the shipped pretrained policies, trained with the full recipe "
+                                 f"(docs/ladder.md), on {episodes} held-out episodes (seeds {seed}.."
+                                 f"{seed + episodes - 1}); the smoke run above trains for minutes, these for "
+                                 "about 20 CPU-minutes each. Rates in % [95% CI]"))
+    return tables
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,13 +187,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="only evaluate the reference policies on every scenario (no training)")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per policy with --reference")
     parser.add_argument("--seed", type=int, default=100_000, help="first seed with --reference")
+    parser.add_argument("--pretrained-episodes", type=int, default=100,
+                        help="held-out episodes for the shipped pretrained policies (0: skip; default 100)")
     parser.add_argument("--no-gif", action="store_true", help="do not render GIFs")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     try:
         if args.reference:
             return reference(Path(args.out), args.episodes, args.seed, not args.no_gif, workers=1)
-        quickstart(args.recipe, Path(args.out), args.overrides, not args.no_gif, not args.no_progress)
+        quickstart(args.recipe, Path(args.out), args.overrides, not args.no_gif, not args.no_progress,
+                   pretrained_episodes=args.pretrained_episodes)
     except (ValueError, FileNotFoundError) as exc:
         print(f"quickstart: error: {exc}", file=sys.stderr)
         return 2

@@ -148,6 +148,7 @@ def test_wheel_works_outside_the_checkout(tmp_path: Path) -> None:
     (wheel,) = (tmp_path / "dist").glob("compact_agent-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert {f"compact_agent/recipes/{n}.yaml" for n in shipped_recipes()} <= set(names)
+    assert "compact_agent/pretrained/index.json" in names and any(n.endswith("/model.safetensors") for n in names)
     python = _fresh_venv(tmp_path / "venv", wheel)
     work = tmp_path / "work"  # outside the checkout: no recipes/ and no sources in reach
     work.mkdir()

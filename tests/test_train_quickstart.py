@@ -28,3 +28,14 @@ def test_format_table_shows_rates_with_intervals() -> None:
     res = {"metrics": {"success_rate": 0.5, "go_sr": None}, "ci95": {"success_rate": [0.25, 0.75]}}
     table = quickstart.format_table({"x": res}, "title")
     assert "50.0 [  25,  75]" in table and "title" in table
+
+
+def test_pretrained_table_evaluates_the_shipped_policies(capsys: pytest.CaptureFixture[str]) -> None:
+    from compact_agent.pretrained import index
+
+    env_id = next(iter(index().values()))["env"]
+    tables = quickstart._pretrained_tables([env_id], 2, 100_000, progress=False)
+    names = {f"pretrained:{n}" for n, r in index().items() if r["env"] == env_id}
+    assert set(tables[env_id]) == names | {"rule-memoryless"}
+    assert "shipped pretrained policies" in capsys.readouterr().out
+    assert quickstart._pretrained_tables([env_id], 0, 100_000, progress=False) == {}

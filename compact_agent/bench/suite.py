@@ -101,10 +101,10 @@ def validate(envs: Sequence[str], policies: Sequence[str], reference: str | None
             raise ValueError(f"unknown env id {env_id!r}; expected one of {list(memdrive.ENV_IDS)}")
     for policy in policies:
         is_path = policy.startswith(("checkpoint:", "sb3:"))
-        if not is_path and policy not in memdrive.POLICY_NAMES:
+        if not is_path and not policy.startswith("pretrained:") and policy not in memdrive.POLICY_NAMES:
             raise ValueError(
                 f"unknown policy {policy!r}; expected one of {list(memdrive.POLICY_NAMES)}, "
-                "'checkpoint:PATH' or 'sb3:PATH'"
+                "'checkpoint:PATH', 'sb3:PATH' or 'pretrained:NAME'"
             )
         if is_path and not Path(policy.split(":", 1)[1]).exists():
             raise ValueError(f"policy {policy!r}: {policy.split(':', 1)[1]} does not exist")
@@ -116,7 +116,7 @@ def validate(envs: Sequence[str], policies: Sequence[str], reference: str | None
         env = make_env(env_id)
         try:
             for policy in policies:
-                if policy.startswith(("checkpoint:", "sb3:")):
+                if policy.startswith(("checkpoint:", "sb3:", "pretrained:")):
                     resolve_policy(policy, env)
         finally:
             env.close()
@@ -269,7 +269,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `compact-agent bench suite`."""
     parser.add_argument("--envs", nargs="+", required=True, metavar="ID", help="memdrive env ids")
     parser.add_argument("--policies", nargs="+", required=True, metavar="NAME",
-                        help="expert | rule-history | rule-memoryless | random | checkpoint:PATH | sb3:PATH")
+                        help="expert | rule-history | rule-memoryless | random | checkpoint:PATH | sb3:PATH | "
+                             "pretrained:NAME")
     parser.add_argument("--episodes", type=int, default=200, help="episodes per cell (default 200)")
     parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i in every cell (default 0)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes per cell (default 1)")
