@@ -204,3 +204,21 @@ def test_same_value_both_ways_is_accepted() -> None:
     assert env.unwrapped.config["time_limit"] == 20.0
     with pytest.raises(ValueError, match="expected a dict"):
         env.unwrapped.configure([("time_limit", 20.0)])
+
+
+def test_values_outside_the_validated_ranges_warn_and_still_run() -> None:
+    import warnings
+
+    from memdrive.scenario import ConfigRangeWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConfigRangeWarning)  # defaults and validated values: no warning
+        gym.make("memdrive/OccludedCrossing-v0")
+        gym.make("memdrive/OccludedCrossing-v0", wall_length_max=50.0, time_limit=60.0)
+    with pytest.warns(ConfigRangeWarning, match=r"wall_length_min=80.0 is outside \[10.0, 35.0\]"):
+        env = gym.make("memdrive/OccludedCrossing-v0", wall_length_min=80.0, wall_length_max=90.0)
+    env.reset(seed=0)  # accepted: only the reference policies' guarantee ends there
+    with pytest.warns(ConfigRangeWarning, match="time_limit=10.0"):
+        gym.make("memdrive/AllWayStop-v0", config={"time_limit": 10.0})
+    with pytest.warns(ConfigRangeWarning, match="tie_window"):
+        gym.make("memdrive/AllWayStop-v0").unwrapped.configure({"tie_window": 1.5})

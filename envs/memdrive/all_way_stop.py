@@ -24,6 +24,7 @@ class AllWayStopEnv(MemDriveEnv):
         "min_arrival_gap": (float, 0.0, 5.0, 1.2),
         "tie_window": (float, 0.0, 2.0, 0.3),
     }
+    VALIDATED = {"policy_frequency": (2, 12), "tie_window": (0.0, 0.5)}
 
     def _sample(self, rng: np.random.Generator) -> None:
         c = self.config

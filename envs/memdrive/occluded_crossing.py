@@ -30,6 +30,8 @@ class OccludedCrossingEnv(MemDriveEnv):
         "cross_speed_min": (float, 1.0, 15.0, 9.0),
         "cross_speed_max": (float, 1.0, 15.0, 12.0),
     }
+    VALIDATED = {"policy_frequency": (3, 12), "ego_start_max": (50.0, 150.0), "wall_length_min": (10.0, 35.0),
+                 "wall_length_max": (10.0, 55.0), "cross_speed_min": (1.0, 11.5), "cross_speed_max": (4.5, 12.0)}
 
     @classmethod
     def _extra_keys(cls) -> tuple[str, ...]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -48,6 +49,14 @@ COMMON_SPEC: dict[str, tuple[type, float, float, Any]] = {
     "render_size": (int, 64, 2048, 256),
 }
 ACTION_TYPES = ("discrete", "continuous")
+# Where the reference policies are validated (expert >= 98% success, rule-history within 5 points of it;
+# scripts/config_ranges.py, docs/scenarios.md): a value outside is accepted, with a warning. Scenario classes
+# add theirs in VALIDATED.
+COMMON_VALIDATED: dict[str, tuple[float, float]] = {"time_limit": (20.0, 600.0), "simulation_frequency": (4, 120)}
+
+
+class ConfigRangeWarning(UserWarning):
+    """A config value outside the range where the reference policies are validated."""
 
 
 class UnknownConfigKeyError(ValueError, TypeError):
@@ -113,6 +122,7 @@ class MemDriveEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
     SCENARIO = "base"
     SPEC: dict[str, tuple[type, float, float, Any]] = {}
+    VALIDATED: dict[str, tuple[float, float]] = {}
     stop_required = True
     STOP_APPROACHES: tuple[int, ...] = (0, 1, 2, 3)  # approaches with a stop sign (for rendering)
 
@@ -193,6 +203,11 @@ class MemDriveEnv(gym.Env):
         sim, pol = out["simulation_frequency"], out["policy_frequency"]
         if sim % pol != 0:
             raise ValueError(f"config simulation_frequency={sim} must be a multiple of policy_frequency={pol}")
+        for key, (lo, hi) in {**COMMON_VALIDATED, **self.VALIDATED}.items():
+            if key in config and not lo <= out[key] <= hi:
+                warnings.warn(f"memdrive {self.SCENARIO}: config {key}={out[key]} is outside [{lo}, {hi}], the range "
+                              "where the reference policies are validated (docs/scenarios.md); the expert's "
+                              "success there is not guaranteed", ConfigRangeWarning, stacklevel=4)
         return out
 
     @classmethod

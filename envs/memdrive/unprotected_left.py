@@ -45,6 +45,8 @@ class UnprotectedLeftEnv(MemDriveEnv):
         "oncoming_speed_min": (float, 1.0, 15.0, 8.0),
         "oncoming_speed_max": (float, 1.0, 15.0, 11.0),
     }
+    VALIDATED = {"policy_frequency": (1, 12), "oncoming_speed_max": (4.5, 15.0), "turner_wait_min": (0.0, 15.0),
+                 "turner_wait_max": (0.0, 22.5)}
 
     def __init__(self, config: Mapping[str, Any] | None = None, render_mode: str | None = None,
                  **kwargs: Any) -> None:
