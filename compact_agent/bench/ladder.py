@@ -121,7 +121,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                seed: int, out: str | Path, workers: int = 1, resume: bool = False,
                baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
                overrides: Sequence[str] = (), progress: bool = True, batch: int = 1,
-               interventions: Sequence[str] = ()) -> dict[str, Any]:
+               interventions: Sequence[str] = (), device: str = "cpu") -> dict[str, Any]:
     """Train and evaluate every (variant, training seed) cell; return the summary.
 
     `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results).
@@ -188,7 +188,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
             if cell is None:
                 _log(progress, f"cell {name}: training in {run_dir}")
                 t0, c0 = time.perf_counter(), _cpu_s()
-                train(cell_recipe(recipe_data, v, s, out), run_dir, resume=True, progress=progress)
+                train(cell_recipe(recipe_data, v, s, out), run_dir, resume=True, progress=progress, device=device)
                 wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
                 cost = _cost(run_dir, wall, cpu)
                 cost["resumed"] = (run_dir / "metrics.jsonl").is_file() and _was_resumed(run_dir)
@@ -345,6 +345,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=100_000, help="first held-out episode seed (default 100000)")
     parser.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
     parser.add_argument("--batch", type=int, default=1, help="envs in lockstep when evaluating trained cells")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
+                        help="where the cells train (not a setting: cells may resume on another device)")
     parser.add_argument("--interventions", nargs="*", default=[], metavar="MODE",
                         help="intent interventions evaluated on every compact cell: mean shuffle randomize remove")
     parser.add_argument("--baselines", nargs="*", default=["rule-history", "rule-memoryless"],
@@ -363,7 +365,7 @@ def run(args: argparse.Namespace) -> int:
     summary = run_ladder(args.recipe, args.variants, args.train_seeds, args.episodes, args.seed, args.out,
                          workers=args.workers, resume=args.resume, baselines=args.baselines,
                          reference=args.reference, overrides=args.set, progress=not args.no_progress,
-                         batch=args.batch, interventions=args.interventions)
+                         batch=args.batch, interventions=args.interventions, device=args.device)
     if args.json:
         write_json(args.json, summary)
     print(format_summary(summary))
