@@ -24,9 +24,10 @@ IDS = [f"{e.split('/')[1]}-{o.get('action_type', 'discrete')}" for e, o in CASES
 def test_passive_checker_raises_no_warning(env_id: str, opts: dict) -> None:
     from gymnasium.wrappers import PassiveEnvChecker
 
+    base = gym.make(env_id, disable_env_checker=True, **opts).unwrapped
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # any passive-checker complaint fails the test
-        env = PassiveEnvChecker(gym.make(env_id, disable_env_checker=True, **opts).unwrapped)
+        env = PassiveEnvChecker(base)
         obs, info = env.reset(seed=0)
         assert env.observation_space.contains(obs)
         for _ in range(5):

@@ -1,4 +1,4 @@
-"""`compact-agent bench {env,efficiency,suite,ladder,train-speed}`: each benchmark lives in its own module."""
+"""`compact-agent bench {env,efficiency,suite,ladder,reward,train-speed}`: each benchmark lives in its own module."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ _BENCHES = {
     "efficiency": ("compact_agent.bench.efficiency", "latency and peak memory: dense vs compact memory"),
     "suite": ("compact_agent.bench.suite", "behavioural benchmark of policies across the scenario suite"),
     "ladder": ("compact_agent.bench.ladder", "train and evaluate the ablation ladder with one recipe (Table I)"),
+    "reward": ("compact_agent.bench.reward", "does the return rank policies as success does (per reward version)"),
     "train-speed": ("compact_agent.bench.train_speed", "BC step time and GFLOP/s against the same core's matmul"),
 }
 

@@ -97,8 +97,8 @@ def validate(envs: Sequence[str], policies: Sequence[str], reference: str | None
         if dups:
             raise ValueError(f"{name}: {dups} given more than once")
     for env_id in envs:
-        if env_id not in memdrive.ENV_IDS:
-            raise ValueError(f"unknown env id {env_id!r}; expected one of {list(memdrive.ENV_IDS)}")
+        if env_id not in memdrive.ALL_ENV_IDS:
+            raise ValueError(f"unknown env id {env_id!r}; expected one of {list(memdrive.ALL_ENV_IDS)}")
     for policy in policies:
         is_path = policy.startswith(("checkpoint:", "sb3:"))
         if not is_path and not policy.startswith("pretrained:") and policy not in memdrive.POLICY_NAMES:

@@ -21,6 +21,9 @@ ENV_IDS: tuple[str, ...] = (
     "memdrive/AllWayStop-v0",
     "memdrive/OccludedCrossing-v0",
     "memdrive/UnprotectedLeft-v0",
+    "memdrive/AllWayStop-v1",  # reward version 1 (docs/scenarios.md)
+    "memdrive/OccludedCrossing-v1",
+    "memdrive/UnprotectedLeft-v1",
 )
 VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont")
 DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")

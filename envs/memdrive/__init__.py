@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium
 
 from memdrive.scenario import ACCEL_BINS, INFO_KEYS
@@ -11,6 +13,9 @@ ENV_IDS: tuple[str, ...] = (
     "memdrive/OccludedCrossing-v0",
     "memdrive/UnprotectedLeft-v0",
 )
+# The same scenarios with reward version 1 (docs/scenarios.md, "Reward"): -v0 keeps the published reward.
+ENV_IDS_V1: tuple[str, ...] = tuple(e.replace("-v0", "-v1") for e in ENV_IDS)
+ALL_ENV_IDS: tuple[str, ...] = ENV_IDS + ENV_IDS_V1
 _ENTRY_POINTS = {
     "memdrive/AllWayStop-v0": "memdrive.all_way_stop:AllWayStopEnv",
     "memdrive/OccludedCrossing-v0": "memdrive.occluded_crossing:OccludedCrossingEnv",
@@ -23,10 +28,18 @@ def register_envs() -> None:
     for env_id, entry in _ENTRY_POINTS.items():
         if env_id not in gymnasium.registry:
             gymnasium.register(id=env_id, entry_point=entry, disable_env_checker=False)
+        v1 = env_id.replace("-v0", "-v1")
+        if v1 not in gymnasium.registry:
+            gymnasium.register(id=v1, entry_point=entry, disable_env_checker=False, kwargs={"reward_version": 1})
 
 
 register_envs()
 
+# gymnasium calls an id "out of date" once a higher version exists. Here -v0 is not deprecated: it keeps the
+# published reward, -v1 is the other reward version, and both stay supported.
+warnings.filterwarnings("ignore", message=r".*memdrive/\w+-v0 is out of date", category=DeprecationWarning)
+
 from memdrive.experts import POLICY_NAMES, make_policy  # noqa: E402
 
-__all__ = ["ACCEL_BINS", "ENV_IDS", "INFO_KEYS", "POLICY_NAMES", "make_policy", "register_envs"]
+__all__ = ["ACCEL_BINS", "ALL_ENV_IDS", "ENV_IDS", "ENV_IDS_V1", "INFO_KEYS", "POLICY_NAMES", "make_policy",
+           "register_envs"]

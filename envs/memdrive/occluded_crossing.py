@@ -35,9 +35,11 @@ class OccludedCrossingEnv(MemDriveEnv):
 
     @classmethod
     def _extra_keys(cls) -> tuple[str, ...]:
-        return ("occluders",)
+        return (*super()._extra_keys(), "occluders")
 
     def _validate_extra(self, key: str, value: Any) -> Any:
+        if key != "occluders":
+            return super()._validate_extra(key, value)
         if value is None:
             return None
         rects = []

@@ -39,6 +39,29 @@ R_COLLISION = -1.0
 R_VIOLATION = -0.5
 R_ROLL_THROUGH = -0.3
 R_TIME = -0.01
+# Reward terms (docs/scenarios.md, "Reward"); `reward_version` picks the defaults, `reward={...}` overrides
+# terms. Version 0 is the reward of the -v0 ids, kept bit for bit; version 1 (the -v1 ids) prices going
+# early above any time it saves and makes waiting after the right of way is granted cost time.
+REWARD_TERMS: tuple[str, ...] = ("time", "wait", "arrive", "collision", "violation", "roll_through", "timeout")
+REWARDS: dict[int, dict[str, float]] = {
+    0: {"time": R_TIME, "wait": 0.0, "arrive": R_ARRIVE, "collision": R_COLLISION, "violation": R_VIOLATION,
+        "roll_through": R_ROLL_THROUGH, "timeout": 0.0},
+    1: {"time": -0.01, "wait": -0.03, "arrive": 1.0, "collision": -4.0, "violation": -2.5, "roll_through": -1.0,
+        "timeout": -1.0},
+}
+
+
+def step_reward(terms: Mapping[str, float], *, new_violation: bool, new_roll_through: bool, crashed: bool,
+                arrived: bool, waiting: bool, timed_out: bool) -> float:
+    """One decision step's reward from its events: each term is added when, and only when, its event happens."""
+    r = terms["time"]
+    r += terms["wait"] if waiting else 0.0
+    r += terms["violation"] if new_violation else 0.0
+    r += terms["roll_through"] if new_roll_through else 0.0
+    r += terms["collision"] if crashed else 0.0
+    r += terms["arrive"] if arrived else 0.0
+    r += terms["timeout"] if timed_out else 0.0
+    return float(r)
 
 # Common config: key -> (type, low, high, default). Scenario classes add their own keys.
 COMMON_SPEC: dict[str, tuple[type, float, float, Any]] = {
@@ -47,6 +70,7 @@ COMMON_SPEC: dict[str, tuple[type, float, float, Any]] = {
     "time_limit": (float, 1.0, 600.0, 40.0),
     "sensor_range": (float, 10.0, 300.0, 100.0),
     "render_size": (int, 64, 2048, 256),
+    "reward_version": (int, 0, 1, 0),
 }
 ACTION_TYPES = ("discrete", "continuous")
 # Where the reference policies are validated (expert >= 98% success, rule-history within 5 points of it;
@@ -140,6 +164,11 @@ class MemDriveEnv(gym.Env):
         self._pending_config: dict[str, Any] | None = None
         self._apply_config(self._validate(_merge_config(config, kwargs)))
 
+    @property
+    def reward_terms(self) -> dict[str, float]:
+        """The reward in force: its version's terms with the `reward` overrides applied."""
+        return dict(self._reward)
+
     # ---------------------------------------------------------------- config
     @classmethod
     def default_config(cls) -> dict[str, Any]:
@@ -165,6 +194,7 @@ class MemDriveEnv(gym.Env):
     def _apply_config(self, config: dict[str, Any]) -> None:
         # Everything derived from the config is rebuilt here, so a configure()d change reaches all of it.
         self.config = config
+        self._reward = {**REWARDS[config["reward_version"]], **(config["reward"] or {})}
         self.action_type = config["action_type"]
         self.frames = config["simulation_frequency"] // config["policy_frequency"]
         self.dt = 1.0 / config["simulation_frequency"]
@@ -212,10 +242,22 @@ class MemDriveEnv(gym.Env):
 
     @classmethod
     def _extra_keys(cls) -> tuple[str, ...]:
-        return ()
+        return ("reward",)
 
     def _validate_extra(self, key: str, value: Any) -> Any:
-        return value
+        if key != "reward" or value is None:
+            return value
+        if not isinstance(value, Mapping):
+            raise ValueError(f"config reward={value!r}: expected a dict of reward terms {{term: value}} with "
+                             f"terms among {list(REWARD_TERMS)}")
+        out = {}
+        for term, v in value.items():
+            if term not in REWARD_TERMS:
+                raise ValueError(f"config reward[{term!r}]: unknown reward term; expected one of {list(REWARD_TERMS)}")
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise ValueError(f"config reward[{term!r}]={v!r}: expected a finite number")
+            out[str(term)] = float(v)
+        return out
 
     def _validate_pairs(self, config: dict[str, Any]) -> None:
         for key in config:
@@ -312,7 +354,6 @@ class MemDriveEnv(gym.Env):
         if not self._episode_ready:
             raise RuntimeError("call reset() before step()")
         acc = self._action_accel(action)
-        reward = R_TIME
         was_violation, was_roll = self.violation, self.roll_through
         for _ in range(self.frames):
             self._physics(acc)
@@ -320,16 +361,13 @@ class MemDriveEnv(gym.Env):
                 break
         self.steps += 1
         self.right_of_way = self._compute_right_of_way()
-        if self.violation and not was_violation:
-            reward += R_VIOLATION
-        if self.roll_through and not was_roll:
-            reward += R_ROLL_THROUGH
-        if self.crashed:
-            reward += R_COLLISION
-        if self.arrived:
-            reward += R_ARRIVE
         terminated = self.crashed or self.arrived
         truncated = (not terminated) and self.t >= self.config["time_limit"] - 1e-9
+        # Waiting: standing still before the line although the right of way is granted.
+        waiting = self.right_of_way and self.ego.v < V_STOP and self.ego_line_offset() < STOP_ZONE[1]
+        reward = step_reward(self._reward, new_violation=self.violation and not was_violation,
+                             new_roll_through=self.roll_through and not was_roll, crashed=self.crashed,
+                             arrived=self.arrived, waiting=waiting, timed_out=truncated)
         if terminated or truncated:
             self._episode_ready = False
         return self._observe(), float(reward), bool(terminated), bool(truncated), self._info()
