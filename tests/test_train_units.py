@@ -76,3 +76,62 @@ def test_kl_to_bc_is_the_categorical_kl_of_policy_from_reference() -> None:
     x = cur.clone().requires_grad_(True)
     _kl_categorical(x, ref).sum().backward()
     assert (_kl_categorical(x.detach() - 0.1 * x.grad, ref) < _kl_categorical(cur, ref)).all()
+
+
+class _CountingExpert:
+    """A fake privileged expert: action = (its step count) % 7, so every label names its step."""
+
+    def __init__(self, env: object) -> None:
+        self.t = 0
+
+    def reset(self) -> None:
+        self.t = 0
+
+    def act(self, obs: object) -> int:
+        a = self.t % 7
+        self.t += 1
+        return a
+
+
+def test_dagger_labels_are_the_experts_next_h_actions_and_the_student_drives(monkeypatch: pytest.MonkeyPatch,
+                                                                            tmp_path) -> None:
+    import memdrive
+    import numpy as np
+    from test_train_e2e import tiny_recipe
+
+    from compact_agent.train import bc
+    from compact_agent.train.cli import build_actor
+    from compact_agent.train.recipe import parse_recipe
+    from compact_agent.train.run import Run
+    from compact_agent.trajectory import TrajectoryTokenizer
+
+    recipe = parse_recipe(tiny_recipe(tmp_path, dagger={"rounds": 1, "episodes": 2, "beta": 0.0, "steps": 1},
+                                      env="memdrive/OccludedCrossing-v0"))
+    torch.manual_seed(0)
+    actor = build_actor(recipe)
+    monkeypatch.setattr(memdrive, "make_policy", lambda name, env: _CountingExpert(env))
+    executed: list[int] = []
+    step = memdrive.scenario.MemDriveEnv.step
+
+    def spy(self, action):  # type: ignore[no-untyped-def]
+        executed.append(int(action))
+        return step(self, action)
+
+    monkeypatch.setattr(memdrive.scenario.MemDriveEnv, "step", spy)
+    tok = TrajectoryTokenizer(horizon=recipe.bc.H)
+    run = Run(recipe=recipe, out=tmp_path, logger=None, np_rng=np.random.default_rng(0), state=None,  # type: ignore[arg-type]
+              actor=actor, cache={"tokenizer": tok})
+    rows, stats = bc.dagger_rollouts(run, 0)
+    assert stats["episodes"] == 2 and stats["expert_executed_frac"] == 0.0
+    h = recipe.bc.H
+    for ep in range(2):
+        fut = rows["future_tokens"][rows["episode"] == ep]
+        t = fut.shape[0]
+        labels = torch.arange(t) % 7
+        padded = torch.cat([labels, labels[-1:].expand(h)])
+        for s in range(t):  # accel tokens = the expert's actions at this and the next H-1 visited steps
+            assert torch.equal(fut[s, 0::2], padded[s:s + h]), (ep, s)
+    # beta 0: the student drove every step (its actions, not the labels, reached the env).
+    assert len(executed) == rows.shape[0]
+    assert executed != [int(x) for x in (torch.cat([torch.arange(int((rows["episode"] == e).sum())) % 7
+                                                     for e in range(2)]))]
