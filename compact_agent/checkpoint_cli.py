@@ -17,7 +17,7 @@ def run(args: argparse.Namespace) -> int:
     """Print one line per checkpoint: OK with the files verified, or the first mismatch; exit 1 on any."""
     from pathlib import Path
 
-    from compact_agent.evaluate import checkpoint_dir
+    from compact_agent.rollout import checkpoint_dir
     from compact_agent.train.checkpoint import verify_checkpoint
 
     bad = 0

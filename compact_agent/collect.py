@@ -17,8 +17,6 @@ Episode i is played with seed `seed + i`, so a resumed run replays exactly the m
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import io
 import json
 import os
@@ -168,28 +166,10 @@ def staging_dir(out: str | os.PathLike, dataset_id: str) -> Path:
 
 
 def make_policy(name: str, env: gym.Env) -> Any:
-    """Policy object with `reset()` and `act(obs)`, by name.
+    """Policy object with `reset()` and `act(obs)`, by name (`compact_agent.rollout.resolve_policy`)."""
+    from compact_agent.rollout import resolve_policy
 
-    `module:factory` calls `factory(env)`; other names go to `compact_agent.evaluate.resolve_policy` when that
-    module exists, else to `memdrive.make_policy`.
-    """
-    if ":" in name and not name.startswith(("checkpoint:", "sb3:")):
-        module, _, attr = name.partition(":")
-        factory = getattr(importlib.import_module(module), attr, None)
-        if not callable(factory):
-            raise ValueError(f"policy {name!r}: {module} has no callable {attr!r}")
-        policy = factory(env)
-    elif importlib.util.find_spec("compact_agent.evaluate") is not None:
-        from compact_agent.evaluate import resolve_policy  # another engineer's module; optional at this time
-
-        policy = resolve_policy(name, env)
-    else:
-        import memdrive
-
-        policy = memdrive.make_policy(name, env)
-    if not (hasattr(policy, "act") and hasattr(policy, "reset")):
-        raise ValueError(f"policy {name!r} must have reset() and act(obs), got {type(policy).__name__}")
-    return policy
+    return resolve_policy(name, env)
 
 
 # ---------------------------------------------------------------------------------------------- episodes
@@ -298,13 +278,10 @@ _WORKER: dict[str, Any] = {}
 
 
 def make_env(env_id: str) -> gym.Env:
-    """`gym.make(env_id)`, importing `memdrive` first for its ids (gymnasium 1.x has no registration plugins)."""
-    if env_id.startswith("memdrive/"):
-        import memdrive  # noqa: F401  (registers the memdrive ids)
-    try:
-        return gym.make(env_id)
-    except gym.error.Error as exc:  # unknown id / namespace / version: a usage error, one line
-        raise ValueError(f"env {env_id!r}: {exc}") from exc
+    """`gym.make(env_id)` with the memdrive ids registered (`compact_agent.rollout.make_env`)."""
+    from compact_agent.rollout import make_env as _make_env
+
+    return _make_env(env_id)
 
 
 def _worker_init(env_id: str, policy_name: str, staging: str) -> None:

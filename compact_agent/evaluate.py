@@ -18,9 +18,8 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from memdrive.metrics import (
     ALL_METRICS,
@@ -38,148 +37,20 @@ from tqdm import tqdm
 
 from compact_agent.checks import require_int
 
-
-class Policy(Protocol):
-    """What evaluation needs of a policy: reset at episode start, then one action per observation."""
-
-    def reset(self) -> None: ...
-
-    def act(self, obs: Any) -> Any: ...
-
-
-# A policy name (`expert`, `checkpoint:PATH`, `sb3:PATH`, ...) or a picklable factory env -> Policy.
-PolicySpec = str | Callable[[gym.Env], Policy]
-
-EXPERT = "expert"
-
-
-def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Policy:
-    """Build a reset()/act(obs) policy for `env` from its name, `checkpoint:PATH`, `sb3:PATH` or a factory.
-
-    `device` is where a `checkpoint:` model runs (`cpu`, `cuda`, `auto`)."""
-    if callable(name):
-        return name(env)
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"policy {name!r}: expected a policy name, 'checkpoint:PATH' or 'sb3:PATH'")
-    if name.startswith("pretrained:"):
-        from compact_agent.pretrained import pretrained_dir
-
-        directory = pretrained_dir(name[len("pretrained:"):])  # ValueError listing the names
-        name = f"checkpoint:{directory}"  # installed as files (a wheel is unpacked), so a real path
-    for prefix in ("checkpoint:", "sb3:"):
-        if name.startswith(prefix):
-            path = Path(name[len(prefix) :])
-            if not str(path) or str(path) == ".":
-                raise ValueError(f"policy {name!r}: expected a path after {prefix!r}")
-            if prefix == "sb3:" and not path.exists() and path.suffix != ".zip" and path.with_name(path.name + ".zip").is_file():
-                path = path.with_name(path.name + ".zip")  # as SB3's own `load` accepts the name without .zip
-            if not path.exists():
-                raise FileNotFoundError(f"policy {name!r}: {path} does not exist")
-            if prefix == "checkpoint:":
-                # Imported here so that evaluating rule policies never pays for importing torch.
-                from compact_agent.checks import resolve_device
-                from compact_agent.policy import load_stepper
-
-                return load_stepper(checkpoint_dir(path), env, device=str(resolve_device(device)))
-            try:
-                from compact_agent.sb3 import load_sb3_policy
-
-                return load_sb3_policy(path, env)
-            except ModuleNotFoundError as exc:  # sb3-contrib is imported only for a RecurrentPPO zip
-                if exc.name and exc.name.split(".")[0] in ("stable_baselines3", "sb3_contrib"):
-                    raise ValueError(f"policy {name!r}: needs {exc.name.split('.')[0]}, which is not installed; "
-                                     "install the extra: pip install 'compact-agent[sb3]'") from None
-                raise
-    import memdrive
-
-    make_policy = getattr(memdrive, "make_policy", None)
-    if make_policy is None:
-        raise ValueError(
-            f"policy {name!r}: memdrive.make_policy is not available; expected 'checkpoint:PATH' or 'sb3:PATH'"
-        )
-    if name in getattr(memdrive, "POLICY_NAMES", ()) and name != "random":
-        from memdrive.scenario import MemDriveEnv
-
-        if not isinstance(env.unwrapped, MemDriveEnv):
-            raise ValueError(f"policy {name!r} is a privileged memdrive policy; env {env.spec.id if env.spec else env!r} "
-                             f"is not a memdrive scenario (expected one of {list(memdrive.ENV_IDS)})")
-    return make_policy(name, env)
-
-
-def checkpoint_dir(path: Path) -> Path:
-    """A model checkpoint directory, or a training run directory resolved to the checkpoint its `latest` names."""
-    if (path / "config.json").is_file() or not (path / "latest").is_symlink():
-        return path
-    from compact_agent.train.checkpoint import latest_checkpoint
-
-    latest = latest_checkpoint(path)
-    return latest if latest is not None else path
-
-
-def _policy_label(spec: PolicySpec) -> str:
-    if isinstance(spec, str):
-        return spec
-    return f"{getattr(spec, '__module__', '?')}:{getattr(spec, '__qualname__', repr(spec))}"
-
-
-def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, render_mode: str | None = None) -> gym.Env:
-    """`gym.make` with the memdrive ids registered; an unknown id raises ValueError listing the known ones."""
-    import memdrive  # noqa: F401  (registers the memdrive ids)
-
-    kwargs = dict(env_kwargs or {})
-    if render_mode is not None:
-        kwargs["render_mode"] = render_mode
-    try:
-        return gym.make(env_id, **kwargs)
-    except gym.error.Error as exc:
-        known = sorted(k for k in gym.registry if k.startswith("memdrive/"))
-        raise ValueError(f"unknown env id {env_id!r} ({exc}); expected one of {known}") from None
-
-
-def to_env_action(action: Any, space: gym.Space) -> Any:
-    """Convert a policy's output (int, numpy or torch scalar/array) to what `space` accepts."""
-    arr = np.asarray(action)
-    if isinstance(space, gym.spaces.Discrete):
-        if arr.size != 1:
-            raise ValueError(f"action {action!r}: expected one integer for {space}")
-        return int(arr.reshape(-1)[0])
-    if isinstance(space, gym.spaces.Box):
-        return arr.astype(space.dtype).reshape(space.shape)
-    raise ValueError(f"action space {space}: expected Discrete or Box")
-
-
-def jsonable(value: Any, key: str = "info") -> Any:
-    """Plain-JSON copy of an info value (numpy scalars and arrays become Python numbers and lists)."""
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, (int, float)):
-        return value
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v, f"{key}.{k}") for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v, key) for v in value]
-    raise ValueError(f"{key}={value!r}: expected JSON-representable info values, got {type(value).__name__}")
-
-
-def run_episode(env: gym.Env, policy: Policy, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Run one episode from `env.reset(seed=seed)`; return the per-step infos and its outcome."""
-    obs, _ = env.reset(seed=seed)
-    # Seeding the action space makes `action_space.sample()` policies reproducible per episode.
-    env.action_space.seed(seed)
-    policy.reset()
-    infos: list[dict[str, Any]] = []
-    total = 0.0
-    while True:
-        action = to_env_action(policy.act(obs), env.action_space)
-        obs, reward, terminated, truncated, info = env.step(action)
-        total += float(reward)
-        infos.append({k: jsonable(v, k) for k, v in info.items()})
-        if terminated or truncated:
-            return infos, {"return": total, "terminated": bool(terminated), "truncated": bool(truncated)}
+# Env and policy plumbing lives in compact_agent.rollout (shared with collect, render, bench, train); these
+# names stay importable from here.
+from compact_agent.rollout import (
+    EXPERT,
+    PolicySpec,
+    checkpoint_dir,
+    jsonable,
+    make_env,
+    resolve_policy,
+    run_episode,
+    set_intent_intervention,
+    to_env_action,
+)
+from compact_agent.rollout import policy_label as _policy_label
 
 
 class _Runner:
@@ -227,15 +98,6 @@ def _run_task(
     if _WORKER is None:
         _WORKER = _Runner(*init_args)
     return _WORKER.run(task)
-
-
-def set_intent_intervention(policy: Any, mode: str) -> None:
-    """Apply an intent intervention (docs/model.md) to a loaded `checkpoint:` policy's model."""
-    model = getattr(policy, "model", None)
-    latent = getattr(model, "latent", None)
-    if latent is None:
-        raise ValueError(f"intent intervention {mode!r}: needs a 'checkpoint:' policy of variant 'compact'")
-    latent.set_intervention(mode)
 
 
 def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: str, tasks: Sequence[tuple[str, int, int]],

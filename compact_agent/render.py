@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 
 from compact_agent.checks import require_int
-from compact_agent.evaluate import PolicySpec, atomic_path, make_env, resolve_policy, to_env_action
+from compact_agent.evaluate import atomic_path
+from compact_agent.rollout import PolicySpec, make_env, resolve_policy, to_env_action
 
 
 def render_episodes(

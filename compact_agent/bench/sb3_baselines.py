@@ -98,7 +98,8 @@ def train_baseline(
     import torch
     from stable_baselines3.common.env_util import make_vec_env
 
-    from compact_agent.evaluate import atomic_path, make_env, write_json
+    from compact_agent.evaluate import atomic_path, write_json
+    from compact_agent.rollout import make_env
     from compact_agent.sb3 import MemDriveExtractor
 
     if algo not in ALGOS:

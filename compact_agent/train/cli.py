@@ -97,7 +97,7 @@ def ensure_datasets(run: Run) -> dict[str, str]:
 
 def build_actor(recipe: Any) -> Any:
     """A fresh actor for the recipe's first env, variant and model overrides (seeded by the caller)."""
-    from compact_agent.evaluate import make_env
+    from compact_agent.rollout import make_env
     from compact_agent.train.bc import make_model
 
     env = make_env(recipe.env[0])

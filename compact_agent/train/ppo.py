@@ -35,7 +35,7 @@ def _gym_env(env_id: str) -> Any:
     from torchrl.envs import GymWrapper
     from torchrl.envs.gym_like import default_info_dict_reader
 
-    from compact_agent.evaluate import make_env
+    from compact_agent.rollout import make_env
 
     class _OutcomeReader(default_info_dict_reader):
         """The outcome info keys, as arrays (torchrl's reader expects numpy values, memdrive gives bools)."""

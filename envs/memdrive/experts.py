@@ -14,7 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from memdrive import perception as P
+import memdrive.perception as P
 from memdrive.scenario import ACCEL_BINS, STOP_ZONE, V_STOP
 from memdrive.vehicles import BOX, LANE_WIDTH, idm_accel
 

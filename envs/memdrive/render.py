@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 
-from memdrive import perception as P
+import memdrive.perception as P
 from memdrive.vehicles import BOX, LANE_WIDTH
-
-if TYPE_CHECKING:
-    from memdrive.scenario import MemDriveEnv
 
 HALF_EXTENT = 45.0  # metres shown either side of the intersection centre
 GRASS = np.array([70, 105, 70], np.uint8)
@@ -44,8 +41,9 @@ def _fill_rect(img: np.ndarray, x: np.ndarray, y: np.ndarray, cx: float, cy: flo
     img[inside] = colour
 
 
-def draw(env: MemDriveEnv) -> np.ndarray:
-    """Render the current state of a memdrive env to an (H, W, 3) uint8 array."""
+def draw(env: Any) -> np.ndarray:
+    """Render the current state of a memdrive env (a `MemDriveEnv`: typed loosely, the scenario module imports
+    this one) to an (H, W, 3) uint8 array."""
     size = int(env.config["render_size"])
     x, y = _pixel_centres(size)
     img = np.empty((size, size, 3), np.uint8)

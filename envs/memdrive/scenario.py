@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from memdrive import perception as P
+import memdrive.perception as P
 from memdrive.vehicles import (
     B_MAX,
     BOX,

@@ -1,0 +1,25 @@
+"""The house rules of the layout: memdrive never imports torch or compact_agent; no two modules import each other."""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from import_cycles import module_imports, mutual_pairs  # noqa: E402
+
+
+def test_no_module_imports_one_that_imports_it_back() -> None:
+    assert mutual_pairs() == []
+    assert module_imports()["compact_agent.sb3"] >= {"compact_agent.rollout"}  # the check sees lazy imports
+
+
+def test_memdrive_never_imports_torch_or_compact_agent() -> None:
+    for f in (ROOT / "envs" / "memdrive").rglob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.split(".")[0] in ("torch", "compact_agent", "tensordict", "torchrl") for n in names), f
