@@ -56,18 +56,20 @@ def _spec_cases() -> list[tuple[str, str, Any, str]]:
 SPEC_CASES = _spec_cases()
 
 
-def _spec_params() -> list[Any]:
-    return [pytest.param(env_id, key, value, kind, id=f"{env_id.split('/')[1]}-{key}-{kind}")
-            for env_id, key, value, kind in SPEC_CASES]
-
-
-@pytest.mark.parametrize(("env_id", "key", "value", "kind"), _spec_params())
-def test_every_env_config_key_rejects_a_bad_value(env_id: str, key: str, value: Any, kind: str) -> None:
-    with pytest.raises(ValueError) as err:
-        gym.make(env_id, **{key: value})
-    msg = str(err.value)
-    assert key in msg and (repr(value) in msg or str(value) in msg), msg
-    assert "\n" not in msg
+def test_every_env_config_key_rejects_each_kind_of_bad_value() -> None:
+    """One test over every (env, key, bad value) case: below / above the range, a string, a bool, NaN, inf and
+    a fraction for integer keys (random values are the property test's, tests/test_reliability_properties.py)."""
+    failures = []
+    for env_id, key, value, kind in SPEC_CASES:
+        try:
+            gym.make(env_id, **{key: value})
+        except ValueError as exc:
+            msg = str(exc)
+            if not (key in msg and (repr(value) in msg or str(value) in msg)) or "\n" in msg:
+                failures.append(f"{env_id} {key} {kind}: unclear message {msg!r}")
+            continue
+        failures.append(f"{env_id} {key}={value!r} ({kind}) was accepted")
+    assert not failures, failures
 
 
 def test_spec_covers_every_env() -> None:

@@ -164,6 +164,7 @@ SPECS = _specs()
 
 @settings(max_examples=120, deadline=None)
 @given(case=st.sampled_from(SPECS), value=st.one_of(st.integers(-1000, 1000), st.floats(-1e3, 1e3),
+                                                    st.sampled_from([float("nan"), float("inf"), -float("inf")]),
                                                     st.text(max_size=3), st.none(), st.booleans()))
 def test_env_config_value_is_accepted_in_range_or_refused_by_name(case: tuple, value: Any) -> None:
     env_id, key, (typ, lo, hi, _) = case
