@@ -251,3 +251,21 @@ def test_dataset_collected_under_the_old_flat_id_is_reused(tmp_path: Path) -> No
     assert dataset_path(parse_recipe(tiny_recipe(other)), tmp_path / "run", ENV) == other / "occludedcrossing-expert-v0"
     (tmp_path / "memdrive" / "occluded-crossing" / "expert-v0").mkdir(parents=True)  # the nested one wins when both
     assert dataset_path(recipe, tmp_path / "run", ENV) == tmp_path / "memdrive" / "occluded-crossing" / "expert-v0"
+
+
+def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path) -> None:
+    """ppo-best is the best of BC and each validated PPO iteration on seeds disjoint from the test seeds;
+    the evaluation reports it beside the last iterate."""
+    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 2, "val_seed": 300_000},
+                      eval={"episodes": 1, "seed": 1000, "baselines": []})
+    out = tmp_path / "run"
+    summary = train(parse_recipe(rec), out, progress=False)
+    vals = read_metrics(out, "ppo_val")
+    assert [r["iter"] for r in vals] == [0, 1, 2]  # BC first, then every iteration
+    best = max(vals, key=lambda r: (r["val_success"], -r["iter"]))
+    assert summary["metrics"]["ppo_best"] == {"iter": best["iter"], "val_success": best["val_success"]}
+    assert (out / "checkpoints" / "ppo-best" / "model.safetensors").is_file()
+    ev = json.loads((out / "eval.json").read_text())[ENV]
+    assert {"final", "bc", "ppo_best"} <= set(ev) and "ppo_best - bc" in ev["paired"]
+    with pytest.raises(ValueError, match="overlap the evaluation seeds"):
+        parse_recipe({**rec, "ppo": {**rec["ppo"], "val_seed": 1000}})

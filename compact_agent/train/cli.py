@@ -200,11 +200,14 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
     policies = {"final": f"checkpoint:{run_.out / 'checkpoints' / 'final'}"}
     if r.ppo.frames:
         policies["bc"] = f"checkpoint:{run_.out / 'checkpoints' / 'bc'}"
+    if (run_.out / "checkpoints" / "ppo-best").is_dir():  # selected on validation seeds, reported beside last
+        policies["ppo_best"] = f"checkpoint:{run_.out / 'checkpoints' / 'ppo-best'}"
     for name in r.eval.baselines:
         policies[name] = name
     # Paired by seed: BC+PPO against BC alone, and each trained policy against each baseline.
-    trained = [p for p in ("final", "bc") if p in policies]
+    trained = [p for p in ("final", "ppo_best", "bc") if p in policies]
     pairs = [("final", "bc")] if "bc" in policies else []
+    pairs += [("ppo_best", "bc")] if "ppo_best" in policies else []
     pairs += [(a, b) for a in trained for b in r.eval.baselines]
     results: dict[str, Any] = {}
     for env_id in r.env:

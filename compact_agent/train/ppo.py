@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     from compact_agent.train.run import Run
 
 INFO_KEYS = ("arrived", "crashed", "violation")
@@ -94,6 +96,28 @@ def _kl_categorical(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Ten
     return (logp.exp() * (logp - logq)).sum(-1)
 
 
+def validation_success(run: Run, ckpt: Path) -> float:
+    """Mean success over the run's envs on the validation seeds (`ppo.val_seed`, disjoint from eval's)."""
+    from compact_agent.evaluate import evaluate
+
+    p = run.recipe.ppo
+    rates = [evaluate(env_id, f"checkpoint:{ckpt}", episodes=p.val_episodes, seed=p.val_seed, expert=None,
+                      progress=False, batch=min(16, p.val_episodes) if p.val_episodes > 1 else 1)
+             ["metrics"]["success_rate"] for env_id in run.recipe.env]
+    return float(sum(rates) / len(rates))
+
+
+def _select(run: Run, ckpt: Path, it: int, optimizers: Any) -> None:
+    """Validate `ckpt`; if it beats the best so far (BC counts as iteration 0), save it as `ppo-best`."""
+    succ = validation_success(run, ckpt)
+    run.logger.log("ppo_val", it, {"iter": it, "val_success": succ})
+    best = run.metrics.get("ppo_best")
+    if best is None or succ > best["val_success"]:
+        run.metrics["ppo_best"] = {"iter": it, "val_success": succ}
+        # The live actor holds `ckpt`'s weights (at iteration 0 the BC weights PPO starts from).
+        run.save("ppo-best", "ppo", optimizers=optimizers)
+
+
 def train_ppo(run: Run) -> None:
     """The PPO phase: `ppo.frames` environment steps of fine-tuning, started from the BC checkpoint."""
     from torchrl.collectors import Collector
@@ -133,6 +157,8 @@ def train_ppo(run: Run) -> None:
     collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                           auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM,
                           policy_device=dev, env_device="cpu", storing_device=dev)
+    if p.val_episodes and "ppo_best" not in run.metrics:  # BC is the first candidate: PPO must beat it
+        _select(run, run.out / "checkpoints" / "bc", 0, optimizers={"ppo": opt, "ppo_critic": critic_opt})
     bar = run.logger.bar(p.frames, f"ppo {run.recipe.variant}", initial=done_frames)
     t_phase, c_phase = time.perf_counter(), time.process_time()
     try:
@@ -202,7 +228,9 @@ def train_ppo(run: Run) -> None:
             run.metrics["ppo_last"] = rec
             bar.update(frames)
             bar.set_postfix(succ=f"{rec.get('success_rate', float('nan')):.2f}", warm=warmup)
-            run.save(f"ppo-{it:06d}", "ppo", optimizers={"ppo": opt, "ppo_critic": critic_opt})
+            ckpt = run.save(f"ppo-{it:06d}", "ppo", optimizers={"ppo": opt, "ppo_critic": critic_opt})
+            if p.val_episodes and (it % p.val_every == 0 or done_frames >= p.frames):
+                _select(run, ckpt, it, optimizers={"ppo": opt, "ppo_critic": critic_opt})
             collector.update_policy_weights_()
     finally:
         bar.close()

@@ -97,6 +97,11 @@ class PPOSpec:
     critic_lr: float = 3e-4
     grad_clip: float = 1.0
     max_episode_steps: int = 0  # 0: the env's own time limit
+    # Model selection on validation seeds (disjoint from eval's): `checkpoints/ppo-best` is the best of BC and
+    # every `val_every`-th PPO iteration by validation success; 0 episodes: off.
+    val_episodes: int = 0
+    val_every: int = 1
+    val_seed: int = 200_000
 
 
 @dataclass
@@ -351,6 +356,14 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.critic_lr", p.critic_lr)
     _positive("ppo.grad_clip", p.grad_clip)
     _positive("ppo.max_episode_steps", p.max_episode_steps, allow_zero=True)
+    _positive("ppo.val_episodes", p.val_episodes, allow_zero=True)
+    _positive("ppo.val_every", p.val_every)
+    _positive("ppo.val_seed", p.val_seed, allow_zero=True)
+    e_seeds = range(recipe.eval.seed, recipe.eval.seed + recipe.eval.episodes)
+    v_seeds = range(p.val_seed, p.val_seed + p.val_episodes)
+    if p.val_episodes and recipe.eval.episodes and e_seeds.start < v_seeds.stop and v_seeds.start < e_seeds.stop:
+        raise ValueError(f"ppo.val_seed: validation seeds {v_seeds.start}..{v_seeds.stop - 1} overlap the evaluation "
+                         f"seeds {e_seeds.start}..{e_seeds.stop - 1}; model selection must not see the test seeds")
 
     e = recipe.eval
     _positive("eval.episodes", e.episodes, allow_zero=True)
