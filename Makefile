@@ -19,6 +19,7 @@ venv: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 	MPLBACKEND=Agg SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q
 
 quickstart: $(STAMP)
@@ -26,6 +27,7 @@ quickstart: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 # The mkdocs site, strict: a broken link or anchor, or a docs/ page missing from mkdocs.yml's nav, fails.
 docs: $(STAMP)

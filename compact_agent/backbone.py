@@ -7,6 +7,8 @@ trajectory token i predicts token i+1 (teacher forcing); the value head reads th
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
@@ -63,6 +65,8 @@ class CausalBlock(nn.Module):
 
 class Backbone(nn.Module):
     """The shared causal transformer with trajectory-token embeddings, token heads and the value head."""
+
+    rot: torch.Tensor  # buffer (declared for type checkers)
 
     def __init__(self, cfg: CompactVAConfig, positions: torch.Tensor) -> None:
         super().__init__()
@@ -228,7 +232,7 @@ def _as_bl(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
     return x if batch_dims == 2 else x.unsqueeze(0)
 
 
-def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: float = 0.0) -> dict[str, torch.Tensor]:
+def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: float = 0.0) -> dict[str, Any]:
     """Behaviour-cloning loss L_traj + lambda_KL*KL(q||p) + lambda_commit*L_commit (+ lambda_post_rec*L_rec).
 
     `batch` is a TensorDict with batch dims [B, L] (or [L]) holding, per step:
@@ -310,9 +314,9 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
         rec_k = F.cross_entropy(rec[..., cfg.n_accel_bins:].transpose(1, 2), flat[:, 1::2], reduction="none")
         post_rec = (0.5 * (rec_a.mean(1) + rec_k.mean(1)) * w).sum() / wsum
     loss = l_traj + cfg.lambda_kl * kl + cfg.lambda_commit * commit + cfg.lambda_post_rec * post_rec
-    out_terms = {"loss": loss, "traj": l_traj, "kl": kl, "commit": commit, "post_rec": post_rec, "accel_acc": acc}
+    out_terms: dict[str, Any] = {"loss": loss, "traj": l_traj, "kl": kl, "commit": commit, "post_rec": post_rec, "accel_acc": acc}
     if codes is not None:
-        out_terms["codebook"] = codes  # type: ignore[assignment]  # for update_codebook, after the step
+        out_terms["codebook"] = codes  # for update_codebook, after the step
     return out_terms
 
 
@@ -331,7 +335,7 @@ def update_codebook(model: CompactVA, codes: dict[str, torch.Tensor] | None) -> 
         vq.restart_dead(codes["z_cont_q"])
 
 
-def decision_cost_inputs(cfg: CompactVAConfig, batch: int = 1) -> tuple[CompactVA, dict[str, torch.Tensor]]:
+def decision_cost_inputs(cfg: CompactVAConfig, batch: int = 1) -> tuple[CompactVA, dict[str, Any]]:
     """A model and one step of random inputs (obs, state, is_init) for timing a decision (benchmarks)."""
     model = CompactVA(cfg).eval()
     g = torch.Generator().manual_seed(0)

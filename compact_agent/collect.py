@@ -225,7 +225,10 @@ def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) 
     keys = _scalar_info_keys(info)
     observations = [_flatten_obs(obs)]
     infos = [{k: info[k] for k in keys}]
-    actions, rewards, terms, truncs = [], [], [], []
+    actions: list[Any] = []
+    rewards: list[float] = []
+    terms: list[bool] = []
+    truncs: list[bool] = []
     params = _scenario_params(env, info)
     strings = {k: v for k, v in info.items() if isinstance(v, str)}
     for _ in range(max_steps):
@@ -260,7 +263,7 @@ def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    np.savez(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as its allow_pickle flag
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
         f.write(buf.getvalue())

@@ -185,7 +185,7 @@ class CompactVAConfig:
     def paper(cls, variant: str = "compact", **overrides: Any) -> CompactVAConfig:
         """The paper's setting: T=20, N_cam=2, N_img=160, levels (4,160),(5,10),(11,2) (r = 1, 16, 80)."""
         # The grid shape only has to split into 160 patches (4x4 cells); the benchmark feeds frame tokens.
-        base = dict(variant=variant, n_img=160, grid_shape=(2, 40, 64), history=20,
+        base: dict[str, Any] = dict(variant=variant, n_img=160, grid_shape=(2, 40, 64), history=20,
                     levels=((4, 160), (5, 10), (11, 2)), short_frames=9, d_model=256, n_layers=4, n_heads=8,
                     horizon=64, n_local=4)
         base.update(overrides)

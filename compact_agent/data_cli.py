@@ -104,7 +104,7 @@ def check_dataset(path: str) -> dict:
             for k, sp in obs_spaces.items():
                 if k in obs:
                     _check_array(
-                        f"episode {i} obs {k}", np.asarray(obs[k]), (t + 1, *sp.shape), sp.dtype, problems
+                        f"episode {i} obs {k}", np.asarray(obs[k]), (t + 1, *(sp.shape or ())), sp.dtype, problems
                     )
             actions = np.asarray(ep.actions)
             _check_array(f"episode {i} actions", actions, (t, *act_space.shape), None, problems)
@@ -155,7 +155,7 @@ def check_dataset(path: str) -> dict:
         "dataset_id": meta.get("dataset_id"),
         "episodes": seen,
         "steps": steps,
-        "observation_keys": {k: [list(sp.shape), str(sp.dtype)] for k, sp in obs_spaces.items()},
+        "observation_keys": {k: [list(sp.shape or ()), str(sp.dtype)] for k, sp in obs_spaces.items()},
         "action_space": str(act_space),
         "info_keys": info_keys,
         "seeds": f"{min(seeds)}..{max(seeds)}" if seeds else "none",

@@ -90,6 +90,9 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 class VectorQuantizer(nn.Module):
     """Shared K x d codebook, nearest-code lookup, straight-through gradients, EWMA utilisation."""
 
+    usage: torch.Tensor  # buffers (declared for type checkers)
+    usage_q: torch.Tensor
+
     def __init__(self, n_codes: int, dim: int, alpha: float = 0.99, restart: float = 0.0) -> None:
         super().__init__()
         self.codebook = nn.Parameter(torch.randn(n_codes, dim) * (1.0 / dim**0.5))

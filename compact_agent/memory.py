@@ -16,6 +16,8 @@ Design (docs/model.md, "Data flow"):
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -84,7 +86,7 @@ class JointAttentionBlock(nn.Module):
             n, t, d = x.shape
             hx = self.ln1[i](x)
             if queries_only and i > 0:
-                lin = self.qkv[i]
+                lin = cast(nn.Linear, self.qkv[i])
                 kv = F.linear(hx, lin.weight[d:], lin.bias[d:]).view(n, t, 2, self.h, d // self.h)
                 kv = kv.permute(2, 0, 3, 1, 4)
                 ks.append(apply_rope(kv[0], rots[i]))
@@ -107,6 +109,9 @@ class JointAttentionBlock(nn.Module):
 
 class QFormer(nn.Module):
     """One level's compressor: learnable queries read a frame's tokens (+ conditioning tokens) out."""
+
+    rot_q: torch.Tensor  # buffers (declared for type checkers)
+    rot_in: torch.Tensor
 
     def __init__(self, cfg: CompactVAConfig, tokens_in: int, ratio_in: int, tokens_out: int, ratio_out: int) -> None:
         super().__init__()
@@ -138,6 +143,9 @@ class QFormer(nn.Module):
 # ---------------------------------------------------------------------------------------------- memory
 class HierarchicalMemory(nn.Module):
     """Compression of frames into per-level FIFOs and assembly of the chronological memory tokens."""
+
+    entry_age: torch.Tensor  # buffers (declared for type checkers)
+    positions: torch.Tensor
 
     def __init__(self, cfg: CompactVAConfig) -> None:
         super().__init__()

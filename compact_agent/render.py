@@ -62,7 +62,7 @@ def write_gif(path: str | os.PathLike, frames: list[np.ndarray], fps: float) -> 
         raise ValueError("write_gif: expected at least one frame")
     with atomic_path(path, suffix=".gif") as tmp:
         # Pillow's GIF writer takes the frame duration in milliseconds.
-        imageio.mimsave(tmp, frames, format="GIF", duration=1000.0 / fps, loop=0)
+        imageio.mimsave(tmp, list(frames), format="GIF", duration=1000.0 / fps, loop=0)  # type: ignore[arg-type]
     return path
 
 

@@ -242,11 +242,11 @@ def summarise(cells: Mapping[str, Mapping[int, Mapping[str, Any]]], base_cells: 
             pooled[v]["cost"]["decision_latency_ms"] = statistics.median(c["decision_latency_ms"] for c in costs)
             pooled[v]["cost"]["train_wall_s"] = statistics.fmean(c["train_wall_s"] for c in costs)
     paired: dict[str, dict[str, Any]] = {}
-    for v, row in cells.items():
+    for v, cell_row in cells.items():
         if v == reference:
             continue
         paired[v] = {}
-        for s, c in row.items():
+        for s, c in cell_row.items():
             if s in cells[reference]:
                 ref_recs = cells[reference][s]["records"]
                 paired[v][str(s)] = {m: paired_difference(ref_recs, c["records"], m, expert) for m in PAIRED_METRICS}

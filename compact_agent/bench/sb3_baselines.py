@@ -131,7 +131,7 @@ def train_baseline(
     if algo == "ppo":
         from stable_baselines3 import PPO
 
-        model = PPO("MultiInputPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
+        model: Any = PPO("MultiInputPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
                     tensorboard_log=tensorboard_log, **params)
     elif algo == "recurrent-ppo":
         from sb3_contrib import RecurrentPPO

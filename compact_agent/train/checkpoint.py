@@ -54,8 +54,8 @@ def git_commit(repo: str | Path | None = None) -> str | None:
 
 def rng_state(np_rng: np.random.Generator | None = None) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Capture Python, numpy (legacy and the run's Generator) and torch RNG states as (JSON part, tensors)."""
-    py = random.getstate()
-    legacy = np.random.get_state()
+    py: Any = random.getstate()
+    legacy: Any = np.random.get_state()
     js: dict[str, Any] = {
         "python": [py[0], list(py[1]), py[2]],
         "numpy_legacy": [legacy[0], legacy[1].tolist(), int(legacy[2]), int(legacy[3]), float(legacy[4])],

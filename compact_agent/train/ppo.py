@@ -131,6 +131,8 @@ def train_ppo(run: Run) -> None:
 
     p = run.recipe.ppo
     actor = run.actor
+    if actor is None:
+        raise RuntimeError("train_ppo: the run has no actor (build it before the PPO phase)")
     model = get_model(actor)
     critic = make_critic(actor)
     value_params = list(model.backbone.value_head.parameters())

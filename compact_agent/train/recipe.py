@@ -223,7 +223,7 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
         if key not in types_:
             raise ValueError(f"unknown recipe key {full!r}; expected one of {sorted(types_)}")
         tp = types_[key]
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             kwargs[key] = _build(tp, value if value is not None else {}, f"{full}.")
         else:
             kwargs[key] = _coerce(full, value, tp)
@@ -433,8 +433,8 @@ def _apply_override(data: dict[str, Any], assignment: str) -> None:
 
 def parse_recipe(data: Mapping[str, Any], overrides: Sequence[str] = ()) -> Recipe:
     """Build and validate a Recipe from parsed YAML plus `key=value` overrides."""
-    data = dict(data) if data is not None else {}
-    data = yaml.safe_load(yaml.safe_dump(data))  # deep copy, plain types only
+    plain: dict[str, Any] = yaml.safe_load(yaml.safe_dump(dict(data) if data is not None else {}))  # deep copy
+    data = plain
     for assignment in overrides:
         _apply_override(data, assignment)
     return validate(_build(Recipe, data, ""))

@@ -46,6 +46,8 @@ class Run:
             "metrics": dict(self.metrics),
             "counters": self.state.to_dict(),
         }
+        if self.actor is None:
+            raise RuntimeError("Run.save before the actor was built")
         return save_checkpoint(self.out, tag, self.actor, meta, optimizers=optimizers, np_rng=self.np_rng,
                                keep=self.recipe.keep_checkpoints)
 

@@ -56,7 +56,7 @@ class _Base:
 
     def __init__(self, env: gym.Env) -> None:
         self.env = env
-        self.u = env.unwrapped
+        self.u: Any = env.unwrapped  # a MemDriveEnv: the privileged policies read its state
         self.continuous = getattr(self.u, "action_type", "discrete") == "continuous"
         self.reset()
 

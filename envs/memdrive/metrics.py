@@ -318,7 +318,8 @@ def wilson_interval(successes: int, n: int, z: float = _Z95) -> tuple[float, flo
     return (lo, hi)
 
 
-def bootstrap_interval(values: Sequence[float], config: MetricsConfig = DEFAULT_CONFIG) -> tuple[float, float] | None:
+def bootstrap_interval(values: Sequence[float] | np.ndarray, config: MetricsConfig = DEFAULT_CONFIG
+                       ) -> tuple[float, float] | None:
     """Percentile bootstrap 95% interval of the mean, seeded by the config (None when empty)."""
     arr = np.asarray(values, dtype=float)
     if arr.size == 0:

@@ -378,10 +378,10 @@ class MemDriveEnv(gym.Env):
             if not 0 <= a < len(ACCEL_BINS):
                 raise ValueError(f"action {action!r}: expected an integer in [0, {len(ACCEL_BINS) - 1}]")
             return ACCEL_BINS[a]
-        a = float(np.asarray(action, dtype=float).reshape(-1)[0])
-        if not np.isfinite(a):
+        acc = float(np.asarray(action, dtype=float).reshape(-1)[0])
+        if not np.isfinite(acc):
             raise ValueError(f"action {action!r}: expected a finite acceleration in [-6, 3]")
-        return float(np.clip(a, -6.0, 3.0))
+        return float(np.clip(acc, -6.0, 3.0))
 
     # ---------------------------------------------------------------- dynamics
     @property
