@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 from compact_agent.checks import require_int
-from compact_agent.io import sha256_file
+from compact_agent.io import atomic_write_text, sha256_file
 
 # Pose keys the trajectory tokenizer needs at every step (docs/contracts.md).
 POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
@@ -264,12 +264,9 @@ def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     buf = io.BytesIO()
     np.savez(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as its allow_pickle flag
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(buf.getvalue())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    from compact_agent.io import atomic_write_bytes
+
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _episode_path(staging: Path, index: int) -> Path:
@@ -501,7 +498,7 @@ def collect(
             raise ValueError(f"--resume: {run_file} records {saved}, this run is {cfg.to_dict()}")
     else:
         staging.mkdir(parents=True)
-        run_file.write_text(json.dumps(cfg.to_dict(), indent=2))
+        atomic_write_text(run_file, json.dumps(cfg.to_dict(), indent=2))
     for stale in out.glob(f"{BUILD_PREFIX}*"):
         shutil.rmtree(stale, ignore_errors=True)
     for tmp in staging.glob(".*.tmp"):

@@ -216,8 +216,9 @@ def compute_tokens(
     )
     if use_cache:
         tok.save(tok_file)
-        tmp = cache.with_name(f".{cache.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
+        from compact_agent.io import atomic_path
+
+        with atomic_path(cache, suffix=".npz") as tmp, open(tmp, "wb") as f:
             np.savez(
                 f,
                 future_pose=out.future_pose,
@@ -227,7 +228,6 @@ def compute_tokens(
                 fingerprint=np.asarray(_fingerprint(ddir, tok)),
                 request=np.asarray(json.dumps(request)),
             )
-        os.replace(tmp, cache)
     return out
 
 

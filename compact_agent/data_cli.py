@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,7 +39,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{k:>17}: {summary[k]}")
     print("OK")
     if args.json:
-        Path(args.json).write_text(json.dumps(summary, indent=2))
+        from compact_agent.io import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps(summary, indent=2))
     return 0
 
 

@@ -8,15 +8,13 @@ info dict as a JSON line so that anyone can recompute the metrics with `memdrive
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
 import pickle
 import sys
-import tempfile
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +34,7 @@ from memdrive.metrics import (
 from tqdm import tqdm
 
 from compact_agent.checks import require_int
+from compact_agent.io import atomic_path
 
 # Env and policy plumbing lives in compact_agent.rollout (shared with collect, render, bench, train); these
 # names stay importable from here.
@@ -162,25 +161,6 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
     finally:
         for env in envs:
             env.close()
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]:
-    """Yield a temporary path beside `path`; on success it replaces `path` (readers never see half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        # mkstemp makes the file 0600; give it the permissions a plain open() would have.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _write_atomic(path: Path, write: Callable[[Any], None]) -> None:

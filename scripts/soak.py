@@ -108,10 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         "growth": growth(samples, int(args.warmup * args.episodes)), "counts": counts,
         "samples": [{"episode": e, "rss_mb": r} for e, r in samples],
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_name(f".{args.json.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, args.json)
+    from compact_agent.io import atomic_write_text
+
+    atomic_write_text(args.json, json.dumps(result, indent=1))
     g = result["growth"]
     print(f"RSS {g['rss_first_mb']:.1f} -> {g['rss_last_mb']:.1f} MiB over episodes {g['from_episode']}.."
           f"{g['to_episode']} (growth {g['growth_mb']:+.1f} MiB, slope {g['slope_mb_per_1000_episodes']:+.2f} "

@@ -280,10 +280,7 @@ def test_cli_run_raises_the_errors_main_reports() -> None:
 def test_cli_main_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
     from compact_agent import cli
 
-    try:
-        cli.build_parser()
-    except ModuleNotFoundError as exc:  # other subcommands' modules are still being written
-        pytest.skip(f"compact-agent parser incomplete: {exc}")
+    cli.build_parser()  # every subcommand's module imports
     rc = cli.main(["eval", "--env", "memdrive/NoSuchEnv-v0", "--policy", "expert", "--episodes", "1", "--no-progress"])
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -226,10 +226,9 @@ def test_ppo_two_iterations_fake_env(variant: str) -> None:
 
 
 def _memdrive_setup(env_id: str):
-    memdrive = pytest.importorskip("memdrive")
-    del memdrive
-    if env_id not in gym.registry:
-        pytest.skip(f"{env_id} is not registered yet")
+    import memdrive  # noqa: F401  (registers the ids)
+
+    assert env_id in gym.registry
     torch.manual_seed(0)
     base = GymWrapper(gym.make(env_id), categorical_action_encoding=True)
     actor = ca.make_actor(base, "compact", tiny_config())

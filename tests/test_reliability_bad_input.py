@@ -463,8 +463,7 @@ def test_garbage_metadata_dataset_clear_error(dataset: Path, tmp_path: Path) -> 
     ds = tmp_path / dataset.name
     shutil.copytree(dataset, ds)
     meta = next(ds.rglob("metadata.json"), None)
-    if meta is None:
-        pytest.skip("this Minari version keeps no metadata.json")
+    assert meta is not None, "Minari 0.5 writes data/metadata.json"
     meta.write_text("{not json")
     before = _snapshot(ds)
     with pytest.raises(ValueError):

@@ -171,7 +171,6 @@ def test_save_load_round_trip(tmp_path) -> None:
 
 
 def test_contract_accel_bins_match_memdrive() -> None:
-    memdrive = pytest.importorskip("memdrive")
-    if not hasattr(memdrive, "ACCEL_BINS"):
-        pytest.skip("memdrive does not export ACCEL_BINS yet")
+    import memdrive
+
     assert tuple(float(x) for x in memdrive.ACCEL_BINS) == CONTRACT_ACCEL_BINS

@@ -202,11 +202,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _atomic_write_json(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)
+    from compact_agent.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(payload, indent=2))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

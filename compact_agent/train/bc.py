@@ -14,7 +14,6 @@ curvature of the path actually driven (lateral control follows the route whateve
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -138,11 +137,10 @@ def _env_accel_bins() -> tuple[float, ...]:
 
 def write_rows(path: Path, rows: TensorDict) -> None:
     """Save rows as an .npz (no pickles), atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
+    from compact_agent.io import atomic_path
+
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **{k: rows[k].numpy() for k in ROW_KEYS})
-    os.replace(tmp, path)
 
 
 def read_rows(path: Path) -> TensorDict:
