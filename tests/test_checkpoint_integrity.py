@@ -5,18 +5,18 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import memdrive
 import numpy as np
 import pytest
 import torch
+from conftest import TINY  # the shared test-sized model
 
 import compact_agent as ca
 from compact_agent.cli import main as cli_main
 from compact_agent.train.checkpoint import load_training_state, save_checkpoint, verify_checkpoint
-
-TINY = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
 
 
 def _flip_inside_tensor_data(f: Path) -> None:
@@ -27,9 +27,9 @@ def _flip_inside_tensor_data(f: Path) -> None:
 
 
 @pytest.fixture()
-def run(tmp_path: Path) -> Path:
+def run(tmp_path: Path, tiny_config: Any) -> Path:
     torch.manual_seed(0)
-    actor = ca.make_actor(gym.make(memdrive.ENV_IDS[1]), config=ca.CompactVAConfig.small("compact", **TINY))
+    actor = ca.make_actor(gym.make(memdrive.ENV_IDS[1]), config=tiny_config())
     opt = torch.optim.AdamW(actor.parameters(), lr=1e-3)
     actor.module[0].model.bos.sum().backward()
     opt.step()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import TINY  # the shared test-sized model
 from tensordict import TensorDict
 
 from compact_agent.backbone import CompactVA, compute_bc_loss, update_codebook
@@ -13,7 +14,6 @@ from compact_agent.latent import VectorQuantizer, gaussian_kl
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.
 torch.set_num_threads(1)
 
-TINY = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
 
 
 def _batch(cfg: CompactVAConfig, b: int = 2, length: int = 5, seed: int = 0) -> TensorDict:

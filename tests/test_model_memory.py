@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import TINY  # the shared test-sized model
 
 from compact_agent.backbone import CompactVA
 from compact_agent.config import CompactVAConfig
@@ -12,7 +13,6 @@ from compact_agent.memory import apply_rope, compressed_positions, push, replay,
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.
 torch.set_num_threads(1)
 
-TINY = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
 
 
 def test_compressed_positions_equal_the_positions_they_summarise() -> None:

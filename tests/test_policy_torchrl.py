@@ -7,6 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import TINY  # the shared test-sized model
 from gymnasium import spaces
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
@@ -21,7 +22,6 @@ from compact_agent.policy import Stepper, get_model, get_module
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.
 torch.set_num_threads(1)
 
-TINY = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
 
 
 @pytest.fixture(autouse=True)

@@ -19,12 +19,12 @@ import gymnasium as gym
 import memdrive
 import numpy as np
 import pytest
+from conftest import TINY  # the shared test-sized model
 
 CASES = [(e, o) for e in memdrive.ENV_IDS for o in ({}, {"action_type": "continuous"})]
 IDS = [f"{e.split('/')[1]}-{o.get('action_type', 'discrete')}" for e, o in CASES]
 N_STEPS = 25
 # A CPU-test-sized model (the untrained network is enough: determinism, not skill, is under test).
-TINY = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
 
 
 def _actions(env: gym.Env, n: int, seed: int) -> list[Any]:
