@@ -8,6 +8,7 @@ Every policy may use the static map and its own route (as a navigation map would
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,7 +52,7 @@ def classify_approach(xy: np.ndarray, heading: float) -> tuple[int, float] | Non
     return None
 
 
-class _Base:
+class _Base(abc.ABC):
     """Shared controller: approach, stop at the line when required, go when the rules allow."""
 
     def __init__(self, env: gym.Env) -> None:
@@ -100,16 +101,16 @@ class _Base:
             return np.array([np.clip(a, -6.0, 3.0)], dtype=np.float32)
         return _bin(a)
 
-    def observe(self, obs: dict[str, np.ndarray]) -> None:
+    def observe(self, obs: dict[str, np.ndarray]) -> None:  # noqa: B027  (a hook: most policies keep no state)
         """Update internal state from the observation (no-op for memoryless policies)."""
 
     def stopped_now(self, obs: dict[str, np.ndarray]) -> bool:
         """Has the ego made its full stop (for the memoryless policy: is it stopped or starting from one)?"""
         return self.ego_t_stop is not None
 
+    @abc.abstractmethod
     def may_go(self, obs: dict[str, np.ndarray]) -> bool:
         """May the ego pass its line now?"""
-        raise NotImplementedError
 
     def leader(self, obs: dict[str, np.ndarray]) -> tuple[float, float]:
         """Gap and speed of the vehicle ahead in the ego's lane (speed 0 when unknown)."""
@@ -202,8 +203,9 @@ def _objects_world(obs: dict[str, np.ndarray], ego_xy: np.ndarray, ego_h: float)
 class _RuleLogic(_Base):
     """Traffic rules over a list of (position, heading, length, speed, accel, t_stop) estimates."""
 
+    @abc.abstractmethod
     def vehicles(self, obs: dict[str, np.ndarray]) -> list[Track]:
-        raise NotImplementedError
+        """The other vehicles as the policy knows them (seen now, and for the history policy, remembered)."""
 
     def may_go(self, obs: dict[str, np.ndarray]) -> bool:
         """Apply the scenario's rule to the current estimates."""

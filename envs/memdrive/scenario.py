@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 import copy
 import math
 import warnings
@@ -140,7 +141,7 @@ def rect_on_road(rect: tuple[float, float, float, float]) -> bool:
     return (x0 < ROAD_HALF and x1 > -ROAD_HALF) or (y0 < ROAD_HALF and y1 > -ROAD_HALF)
 
 
-class MemDriveEnv(gym.Env):
+class MemDriveEnv(gym.Env, abc.ABC):
     """Base class: a 4-way intersection on highway-env lanes with fast route-following vehicles."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -267,9 +268,9 @@ class MemDriveEnv(gym.Env):
                     raise ValueError(f"config {key}={config[key]} must be <= {base}_max={config[base + '_max']}")
 
     # ---------------------------------------------------------------- scenario hooks
+    @abc.abstractmethod
     def _sample(self, rng: np.random.Generator) -> None:
         """Create self.vehicles (ego first), self.ego_route, self.s_target, occluders."""
-        raise NotImplementedError
 
     def _npc_walls(self, i: int) -> list[float]:
         """Scenario stop targets (front-bumper arc lengths) for NPC i this frame."""
@@ -278,12 +279,13 @@ class MemDriveEnv(gym.Env):
     def _post_physics(self) -> None:
         """Scenario bookkeeping after each physics frame (stop registration, timers)."""
 
+    @abc.abstractmethod
     def _compute_right_of_way(self) -> bool:
-        raise NotImplementedError
+        """May the ego go now (privileged: the info key `right_of_way`)?"""
 
+    @abc.abstractmethod
     def _entry_violation(self) -> bool:
         """Called when the ego's front crosses its line: did it enter out of turn / fail to yield?"""
-        raise NotImplementedError
 
     # ---------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
