@@ -15,6 +15,9 @@ nav:
   - Reliability: reliability.md
 # `make docs` builds with --strict: every warning below fails the build (a page left out of nav, a link to
 # a missing page or anchor, a link mkdocs cannot check).
+# Raw result files (JSON and their generated Markdown summaries) are data, not pages.
+exclude_docs: |
+  results/
 validation:
   omitted_files: warn
   not_found: warn

@@ -98,3 +98,18 @@ def test_intervention_cells_and_table(ladder: tuple[Path, Path, dict]) -> None:
     assert "| remove | 0 |" in (out / "summary.md").read_text()
     with pytest.raises(ValueError, match="--interventions"):
         run_ladder(ladder[0], ["compact"], [0], 3, 500, out, resume=True, interventions=["none"], progress=False)
+
+
+def test_resume_accepts_a_ladder_started_before_a_recipe_key_existed(ladder: tuple[Path, Path, dict]) -> None:
+    recipe, out, _ = ladder
+    settings = json.loads((out / "ladder.json").read_text())
+    old = json.loads(json.dumps(settings))
+    del old["recipe"]["ppo"]["val_episodes"], old["recipe"]["ppo"]["val_seed"]  # as an older release wrote it
+    (out / "ladder.json").write_text(json.dumps(old))
+    try:
+        run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, resume=True, progress=False)
+        with pytest.raises(ValueError, match="val_episodes"):  # a changed value is still refused
+            run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, resume=True, progress=False,
+                       overrides=["ppo.val_episodes=3"])
+    finally:
+        (out / "ladder.json").write_text(json.dumps(settings))

@@ -38,7 +38,9 @@ def test_every_docs_page_is_in_the_nav() -> None:
         return []
 
     nav = pages(yaml.safe_load((ROOT / "mkdocs.yml").read_text())["nav"])
-    assert sorted(nav) == sorted(str(p.relative_to(ROOT / "docs")) for p in (ROOT / "docs").rglob("*.md"))
+    pages_on_disk = [p.relative_to(ROOT / "docs") for p in (ROOT / "docs").rglob("*.md")]
+    # docs/results/ holds data (mkdocs.yml `exclude_docs`), not pages.
+    assert sorted(nav) == sorted(str(p) for p in pages_on_disk if p.parts[0] != "results")
 
 
 def test_no_reference_to_documents_outside_the_repository() -> None:

@@ -71,7 +71,12 @@ def check_settings(out: Path, settings: Mapping[str, Any], resume: bool) -> None
     if path.is_file():
         if not resume:
             raise ValueError(f"--out {str(out)!r} already holds a ladder; pass --resume to continue it")
+        from compact_agent.train.recipe import with_defaults
+
         stored = json.loads(path.read_text())
+        # Recipe keys added since the ladder started count at their defaults (`with_defaults`).
+        stored["recipe"] = {k: v for k, v in with_defaults(stored.get("recipe", {})).items()
+                            if k not in ("variant", "seed")}
         diff = _diff(stored, json.loads(json.dumps(settings)))
         if diff:
             raise ValueError(f"--resume: the ladder in {out} was run with other settings at {diff}; "

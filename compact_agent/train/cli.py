@@ -128,7 +128,9 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
     latest = latest_checkpoint(out) if out.exists() else None
     if resume:
         if recipe_file.is_file():
-            stored = json.loads(recipe_file.read_text())
+            from compact_agent.train.recipe import with_defaults
+
+            stored = with_defaults(json.loads(recipe_file.read_text()))
             diff = _diff(stored, recipe.to_dict())
             if diff:
                 raise ValueError(f"--resume: the recipe differs from the one {out} was started with at {diff}; "

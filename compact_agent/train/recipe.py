@@ -462,6 +462,22 @@ def recipe_from_dict(data: Mapping[str, Any]) -> Recipe:
     return parse_recipe(data)
 
 
+def with_defaults(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored recipe dict with the keys added since it was written filled in at their defaults.
+
+    A run or ladder started before a recipe key existed resumes when the new key keeps its default (the run
+    computes what it computed); a value that differs is still reported by the resume check.
+    """
+    defaults = Recipe().to_dict()
+
+    def fill(d: Any, base: Any) -> Any:
+        if not (isinstance(d, Mapping) and isinstance(base, Mapping)):
+            return d
+        return {**{k: v for k, v in base.items() if k not in d}, **{k: fill(v, base.get(k)) for k, v in d.items()}}
+
+    return fill(dict(data), defaults)
+
+
 RECIPES_PACKAGE = "compact_agent.recipes"
 
 
