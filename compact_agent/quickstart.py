@@ -171,7 +171,7 @@ def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool
         print(format_table(rows, f"\n{env_id}: the shipped pretrained policies, trained with the full recipe "
                                  f"(docs/ladder.md), on {episodes} held-out episodes (seeds {seed}.."
                                  f"{seed + episodes - 1}); the smoke run above trains for minutes, these for "
-                                 "about 20 CPU-minutes each. Rates in % [95% CI]"))
+                                 "10-70 minutes each on 2 CPU cores. Rates in % [95% CI]"))
     return tables
 
 
