@@ -34,14 +34,13 @@ from memdrive.metrics import (
 from tqdm import tqdm
 
 from compact_agent.checks import require_int
-from compact_agent.io import atomic_path
+from compact_agent.io import atomic_path, write_json  # noqa: F401  (write_json: re-exported)
 
 # Env and policy plumbing lives in compact_agent.rollout (shared with collect, render, bench, train); these
 # names stay importable from here.
 from compact_agent.rollout import (
     EXPERT,
     PolicySpec,
-    checkpoint_dir,
     jsonable,
     make_env,
     resolve_policy,
@@ -108,19 +107,12 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
     Each env runs its episodes exactly as `run_episode` does (reset with the episode's seed, the action
     space seeded, the memory emptied), so every per-seed record equals the one-env path's.
     """
-    from compact_agent.policy import BatchStepper, load_model
+    from compact_agent.policy import BatchStepper
 
     envs = [make_env(env_id, env_kwargs) for _ in range(min(batch, len(tasks)))]
     try:
-        from compact_agent.checks import resolve_device
-
-        if checkpoint.startswith("pretrained:"):
-            from compact_agent.pretrained import pretrained_dir
-
-            checkpoint = f"checkpoint:{pretrained_dir(checkpoint[len('pretrained:'):])}"
-        model = load_model(checkpoint_dir(Path(checkpoint[len("checkpoint:"):]))).to(resolve_device(device))
-        resolve_policy(checkpoint, envs[0])  # the same layout checks as the one-env path
-        stepper = BatchStepper(model, len(envs))
+        # The one-env resolution (names, run directories, checksums, layout checks, device), loaded once.
+        stepper = BatchStepper(resolve_policy(checkpoint, envs[0], device).model, len(envs))  # type: ignore[attr-defined]
         if intent != "none":
             set_intent_intervention(stepper, intent)
         queue = list(tasks)
@@ -166,13 +158,6 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
 def _write_atomic(path: Path, write: Callable[[Any], None]) -> None:
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         write(f)
-
-
-def write_json(path: str | os.PathLike, data: Any) -> None:
-    """Write `data` as JSON atomically (synced temporary file in the same folder, then os.replace)."""
-    from compact_agent.io import write_json as _write
-
-    _write(path, data)
 
 
 def evaluate(
