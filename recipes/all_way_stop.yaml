@@ -1,5 +1,8 @@
-# BC with DAgger on the all-way stop: the privileged expert relabels the states the student visits.
-# Same CPU-sized model as the other scenario recipes; no PPO phase (set ppo.frames to add one).
+# BC + DAgger on the all-way stop, with the occluded_crossing recipe's model, memory and training settings,
+# so the two scenarios' ablation ladders are trained alike (only env differs). The ego must remember who had
+# stopped before it: it waits up to several seconds while earlier arrivals cross, so the memory keeps 10 s /
+# 40 frames (116 tokens). The previous version of this recipe (300 episodes, 5 s memory, DAgger beta 0.5)
+# reached 7% success at 500 BC steps (docs/training.md). Results: docs/ladder.md.
 name: all_way_stop
 env: memdrive/AllWayStop-v0
 variant: compact
@@ -7,27 +10,35 @@ model:
   d_model: 32
   n_heads: 2
   n_layers: 1
-  levels: [[4, 4], [5, 2], [11, 1]]   # 5 s / 20 frames; 74 memory tokens (the default small config has 190)
+  history: 40
+  levels: [[4, 4], [6, 2], [30, 1]]   # 10 s / 40 frames; 116 memory tokens
 dataset:
   policy: expert
-  episodes: 300
+  episodes: 2000
   seed: 0
   workers: 2
 bc:
-  steps: 2000
+  steps: 1100
   batch: 16
   lr: 1.0e-3
+  weight_decay: 0.01
   warmup: 100
-  T: 20
+  lambda_kl: 0.1
+  lambda_commit: 0.25
+  T: 40
   H: 8
-  eval_every: 500
-  eval_episodes: 50
-dagger:
+  grad_clip: 1.0
+  eval_every: 0
+  eval_episodes: 0
+  action_weight: 1.0   # + CE of the executed action token
+  change_weight: 3.0   # key frames (the expert changes its action) weigh 4x: counters the copycat shortcut
+  start_frac: 0.5      # half the slices start at an episode start (all their steps have exact memory)
+dagger:              # driven by the student alone (beta 0): it must see itself wait at the line to be told to go
   rounds: 2
   episodes: 50
-  beta: 0.5
+  beta: 0.0
   beta_decay: 0.5
-  steps: 500
+  steps: 200
   seed: 50000
 ppo:
   frames: 0
