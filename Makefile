@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test quickstart lint docs clean
+.PHONY: venv test test-ray quickstart lint docs clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -12,7 +12,7 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install torch==2.13.0
-	$(BIN)/pip install -e ".[dev]"
+	$(BIN)/pip install -e ".[dev,ray]"
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -21,6 +21,10 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	MPLBACKEND=Agg SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q
+
+# The Ray backend's tests (tests/test_ray.py): a local Ray with 2 CPUs, a few minutes on 2 cores.
+test-ray: $(STAMP)
+	MPLBACKEND=Agg SDL_VIDEODRIVER=dummy $(BIN)/python -m pytest -q -m ray tests/test_ray.py
 
 quickstart: $(STAMP)
 	MPLBACKEND=Agg SDL_VIDEODRIVER=dummy $(BIN)/python -m compact_agent.quickstart

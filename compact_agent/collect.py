@@ -25,7 +25,6 @@ import shutil
 import sys
 import time
 import warnings
-from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -71,6 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--resume", action="store_true", help="continue an interrupted run from its staging dir"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from compact_agent.ray_backend import add_backend_arguments
+
+    add_backend_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
         dataset_id=args.dataset_id,
         progress=not args.no_progress,
+        backend=args.backend,
+        address=args.address,
     )
     dt = time.perf_counter() - t0
     # After --resume only part of the episodes were played in this run: no rate then.
@@ -284,21 +288,22 @@ def make_env(env_id: str) -> gym.Env:
     return _make_env(env_id)
 
 
-def _worker_init(env_id: str, policy_name: str, staging: str) -> None:
+def _worker_init(env_id: str, policy_name: str) -> None:
     # Only remember the job: the env and the policy are built on the first task, where an error
     # propagates to the parent (an initializer that raises would only break the pool).
+    if "env" in _WORKER:
+        _WORKER["env"].close()
     _WORKER.clear()
-    _WORKER.update(env_id=env_id, policy_name=policy_name, staging=Path(staging))
+    _WORKER.update(env_id=env_id, policy_name=policy_name)
 
 
-def _worker_episode(task: tuple[int, int]) -> int:
+def _worker_episode(task: tuple[int, int]) -> tuple[int, dict[str, np.ndarray]]:
+    # The episode comes back to the parent, which stages it: Ray workers on other nodes need no shared disk.
     index, seed = task
     if "env" not in _WORKER:
         env = make_env(_WORKER["env_id"])
         _WORKER.update(env=env, policy=make_policy(_WORKER["policy_name"], env))
-    arrays = run_episode(_WORKER["env"], _WORKER["policy"], seed)
-    _save_npz_atomic(_episode_path(_WORKER["staging"], index), arrays)
-    return index
+    return index, run_episode(_WORKER["env"], _WORKER["policy"], seed)
 
 
 # ---------------------------------------------------------------------------------------------- dataset
@@ -468,8 +473,16 @@ def collect(
     resume: bool = False,
     dataset_id: str | None = None,
     progress: bool = True,
+    backend: str = "local",
+    address: str | None = None,
 ) -> Path:
-    """Collect `episodes` episodes of `policy` on `env_id` into a Minari dataset under `out`; return its path."""
+    """Collect `episodes` episodes of `policy` on `env_id` into a Minari dataset under `out`; return its path.
+
+    `backend="ray"` collects the episodes as Ray tasks (`address`: the cluster; default a local Ray); the
+    dataset holds the same episodes either way (episode i is seeded `seed + i`)."""
+    from compact_agent.ray_backend import check_backend
+
+    check_backend(backend, address)
     require_int("episodes", episodes, 1)
     require_int("workers", workers, 1)
     require_int("seed", seed, 0)
@@ -505,7 +518,7 @@ def collect(
         tmp.unlink()
     done = {i for i in range(episodes) if _episode_path(staging, i).exists()}
     todo = [(i, seed + i) for i in range(episodes) if i not in done]
-    _run_tasks(cfg, staging, todo, workers, progress, initial=len(done))
+    _run_tasks(cfg, staging, todo, workers, progress, initial=len(done), backend=backend, address=address)
     first = load_staged_episode(_episode_path(staging, 0))
     info_keys = sorted(k[len("info.") :] for k in first if k.startswith("info."))
     path = _build_dataset(cfg, staging, out, info_keys)
@@ -514,7 +527,8 @@ def collect(
 
 
 def _run_tasks(
-    cfg: RunConfig, staging: Path, todo: list[tuple[int, int]], workers: int, progress: bool, initial: int
+    cfg: RunConfig, staging: Path, todo: list[tuple[int, int]], workers: int, progress: bool, initial: int,
+    backend: str = "local", address: str | None = None,
 ) -> None:
     from tqdm import tqdm
 
@@ -524,11 +538,11 @@ def _run_tasks(
     try:
         if not todo:
             return
-        if workers == 1:
-            _worker_init(cfg.env_id, cfg.policy, str(staging))
-            results: Iterable[int] = map(_worker_episode, todo)
+        if workers == 1 and backend == "local":
+            _worker_init(cfg.env_id, cfg.policy)
             try:
-                for _ in results:
+                for index, arrays in map(_worker_episode, todo):
+                    _save_npz_atomic(_episode_path(staging, index), arrays)
                     bar.update(1)
             finally:
                 if "env" in _WORKER:
@@ -540,8 +554,10 @@ def _run_tasks(
         # atomically, so the dataset equals an uninterrupted run's.
         from compact_agent.rollout import run_tasks
 
-        for _ in run_tasks(_worker_episode, todo, workers, init=_worker_init,
-                           initargs=(cfg.env_id, cfg.policy, str(staging)), what="collection worker"):
+        for _, (index, arrays) in run_tasks(_worker_episode, todo, workers, init=_worker_init,
+                                            initargs=(cfg.env_id, cfg.policy), what="collection worker",
+                                            backend=backend, address=address):
+            _save_npz_atomic(_episode_path(staging, index), arrays)
             bar.update(1)
     finally:
         bar.close()

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from compact_agent.checks import require_int
 from compact_agent.io import atomic_path, write_json  # noqa: F401  (write_json: re-exported)
+from compact_agent.ray_backend import add_backend_arguments, check_backend
 
 # Env and policy plumbing lives in compact_agent.rollout (shared with collect, render, bench, train); these
 # names stay importable from here.
@@ -85,7 +86,8 @@ class _Runner:
 
 # One runner per worker process, built by its first task. Built lazily rather than in a Pool initializer:
 # an initializer that raises makes the Pool respawn workers forever instead of reporting the error.
-_WORKER: _Runner | None = None
+# Keyed by the job's arguments: Ray reuses a worker process for the next evaluation (a ladder's next cell).
+_WORKER: tuple[tuple[Any, ...], _Runner] | None = None
 
 
 def _run_task(
@@ -93,9 +95,20 @@ def _run_task(
 ) -> tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]:
     global _WORKER
     init_args, task = job
-    if _WORKER is None:
-        _WORKER = _Runner(*init_args)
-    return _WORKER.run(task)
+    if _WORKER is None or _WORKER[0] != init_args:
+        if _WORKER is not None:
+            _WORKER[1].close()
+        _WORKER = (init_args, _Runner(*init_args))
+    return _WORKER[1].run(task)
+
+
+def _run_batched_chunk(job: tuple[tuple[Any, ...], list[tuple[str, int, int]]]) -> list[tuple[str, int, dict[str, Any], Any]]:
+    (env_id, env_kwargs, checkpoint, batch, config, keep_infos, intent, device), tasks = job
+    return run_batched(env_id, env_kwargs, checkpoint, tasks, batch, config, keep_infos, intent=intent, device=device)
+
+
+# These interventions draw codes from one generator per batched run: their episodes must stay in one group.
+_SEQUENTIAL_INTENTS = ("shuffle", "randomize")
 
 
 def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: str, tasks: Sequence[tuple[str, int, int]],
@@ -175,6 +188,8 @@ def evaluate(
     batch: int = 1,
     intent: str = "none",
     device: str = "cpu",
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy for `episodes` episodes (episode i uses seed `seed + i`); return the results dict.
 
@@ -183,8 +198,10 @@ def evaluate(
     in lockstep with one batched forward per step (same per-seed results, several times faster); the other
     roles then use `workers` as usual. `intent` applies an intent intervention to a `compact` checkpoint
     policy (none | mean | shuffle | randomize | remove; docs/model.md). `device` runs a `checkpoint:` model
-    on `cpu`, `cuda` or `auto`.
+    on `cpu`, `cuda` or `auto`. `backend="ray"` runs the episodes as Ray tasks (on the cluster at `address`, or
+    a local Ray with `workers` CPUs); the per-seed records are the same as with the local backend.
     """
+    check_backend(backend, address)
     require_int("episodes", episodes, 1)
     require_int("workers", workers, 1)
     require_int("seed", seed, 0)
@@ -213,14 +230,27 @@ def evaluate(
                bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
     step = 1 / len(specs)
     try:
-        if batched:
+        if batched and backend == "ray":
+            # Groups of episodes, each a batched run in one Ray task; per-seed records do not depend on grouping.
+            policy_tasks = [t for t in tasks if t[0] == "policy"]
+            groups = 1 if intent in _SEQUENTIAL_INTENTS else min(workers, len(policy_tasks))
+            args = (env_id, dict(env_kwargs or {}), str(policy_name), batch, config, keep_infos, intent, device)
+            chunks = [(args, policy_tasks[g::groups]) for g in range(groups)]
+            from compact_agent.rollout import run_tasks
+
+            for _, res in run_tasks(_run_batched_chunk, chunks, workers, what="evaluation worker", backend=backend,
+                                    address=address):
+                results += res
+                bar.update(step * len(res))
+            tasks = [t for t in tasks if t[0] != "policy"]
+        elif batched:
             results += run_batched(env_id, env_kwargs, str(policy_name), [t for t in tasks if t[0] == "policy"],
                                    batch, config, keep_infos, on_done=lambda: bar.update(step), intent=intent,
                                    device=device)
             tasks = [t for t in tasks if t[0] != "policy"]
         if not tasks:
             pass
-        elif workers == 1:
+        elif workers == 1 and backend == "local":
             for task in tasks:
                 results.append(runner.run(task))
                 bar.update(step)
@@ -234,7 +264,7 @@ def evaluate(
 
             init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos, intent, device)
             for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
-                                    what="evaluation worker"):
+                                    what="evaluation worker", backend=backend, address=address):
                 results.append(res)
                 bar.update(step)
     finally:
@@ -387,6 +417,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env-kwargs", metavar="JSON", default="{}", help="env options as a JSON object")
     parser.add_argument("--against", metavar="RESULTS", help="also print a paired comparison with this results JSON")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -415,6 +446,8 @@ def run(args: argparse.Namespace) -> int:
         batch=args.batch,
         intent=args.intent,
         device=args.device,
+        backend=args.backend,
+        address=args.address,
     )
     print(format_table(results))
     print(f"({results['elapsed_s']:.1f} s; the {len(METRICS)} behavioural metrics of docs/metrics.md, then extras)")

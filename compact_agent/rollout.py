@@ -229,13 +229,22 @@ def _exit_with_parent(parent: int, period: float = 0.5) -> None:
 
 def run_tasks(fn: Callable[[Any], Any], tasks: Iterable[Any], workers: int,
               init: Callable[..., None] | None = None, initargs: Sequence[Any] = (),
-              restarts: int = 2, what: str = "worker") -> Iterator[tuple[Any, Any]]:
+              restarts: int = 2, what: str = "worker", backend: str = "local",
+              address: str | None = None) -> Iterator[tuple[Any, Any]]:
     """Yield (task, fn(task)) as tasks finish, over `workers` spawned processes (any order).
 
     `fn`, `init` and the tasks must be picklable (module-level functions). A worker that dies costs the
     tasks it held, which run again on a new pool; after `restarts` such deaths `WorkerDied` is raised. An
     exception raised by `fn` itself is not retried: it propagates (remaining tasks are cancelled).
+    `backend="ray"` runs the same tasks as Ray tasks (`compact_agent.ray_backend`), on the Ray at `address`
+    or a local one with `workers` CPUs.
     """
+    from compact_agent.ray_backend import check_backend, run_tasks_ray
+
+    check_backend(backend, address)
+    if backend == "ray":
+        yield from run_tasks_ray(fn, tasks, workers, init, initargs, restarts, what, address, died=WorkerDied)
+        return
     items = list(tasks)
     todo = list(range(len(items)))  # indices: equal tasks stay distinct
     died = 0

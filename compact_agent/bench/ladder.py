@@ -126,13 +126,19 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                seed: int, out: str | Path, workers: int = 1, resume: bool = False,
                baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
                overrides: Sequence[str] = (), progress: bool = True, batch: int = 1,
-               interventions: Sequence[str] = (), device: str = "cpu") -> dict[str, Any]:
+               interventions: Sequence[str] = (), device: str = "cpu", backend: str = "local",
+               address: str | None = None) -> dict[str, Any]:
     """Train and evaluate every (variant, training seed) cell; return the summary.
 
     `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results).
     `interventions` (mean, shuffle, randomize, remove) are also evaluated on every trained `compact` cell, on
-    the same seeds, as cells `compact-s<seed>-intent-<mode>`."""
+    the same seeds, as cells `compact-s<seed>-intent-<mode>`. `backend="ray"` trains the missing cells as
+    parallel Ray tasks (`workers` at a time; OUT must be a directory every Ray node sees) after collecting
+    the dataset once, and evaluates episodes as Ray tasks."""
     from compact_agent.latent import INTERVENTIONS
+    from compact_agent.ray_backend import check_backend
+
+    check_backend(backend, address)
 
     for mode in interventions:
         if mode not in INTERVENTIONS or mode == "none":
@@ -172,7 +178,8 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         if cell is not None:
             return cell
         res = evaluate(env_id, policy, episodes=episodes, seed=seed, workers=workers, expert=None,
-                       progress=progress, batch=batch if policy.startswith("checkpoint:") else 1, intent=intent)
+                       progress=progress, batch=batch if policy.startswith("checkpoint:") else 1, intent=intent,
+                       backend=backend, address=address)
         cell = {"suite": {**eval_settings, "policy": label}, **res, **extra}
         write_json(path, cell)
         return cell
@@ -183,6 +190,19 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         base_cells[name] = cell_eval(out / "cells" / f"baseline-{name}.json", name, name, {})
     cells: dict[str, dict[int, dict[str, Any]]] = {v: {} for v in variants}
     intervened: dict[str, dict[int, dict[str, Any]]] = {}
+    trained: dict[str, tuple[float, float]] = {}
+    if backend == "ray":
+        todo = [(v, s) for v in variants for s in train_seeds
+                if not (out / "cells" / f"{cell_name(v, s)}.json").is_file()]
+        if todo:
+            _collect_once(cell_recipe(recipe_data, todo[0][0], todo[0][1], out), out, address)
+            from compact_agent.rollout import run_tasks
+
+            jobs = [(recipe_data, v, s, str(out), device) for v, s in todo]
+            for _, (name, wall, cpu) in run_tasks(_train_cell, jobs, workers, what="ladder cell", backend=backend,
+                                                  address=address):
+                _log(progress, f"cell {name}: trained on Ray in {wall:.0f} s")
+                trained[name] = (wall, cpu)
     for v in variants:
         for s in train_seeds:
             name = cell_name(v, s)
@@ -191,10 +211,13 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
             policy = f"checkpoint:{run_dir / 'checkpoints' / 'final'}"
             cell = load_cell(path, {**eval_settings, "policy": f"cell:{name}"}) if path.is_file() else None
             if cell is None:
-                _log(progress, f"cell {name}: training in {run_dir}")
-                t0, c0 = time.perf_counter(), _cpu_s()
-                train(cell_recipe(recipe_data, v, s, out), run_dir, resume=True, progress=progress, device=device)
-                wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
+                if name in trained:
+                    wall, cpu = trained[name]
+                else:
+                    _log(progress, f"cell {name}: training in {run_dir}")
+                    t0, c0 = time.perf_counter(), _cpu_s()
+                    train(cell_recipe(recipe_data, v, s, out), run_dir, resume=True, progress=progress, device=device)
+                    wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
                 cost = _cost(run_dir, wall, cpu)
                 cost["resumed"] = (run_dir / "metrics.jsonl").is_file() and _was_resumed(run_dir)
                 cell = cell_eval(path, f"cell:{name}", policy, {"variant": v, "train_seed": s, "cost": cost})
@@ -213,6 +236,32 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     with atomic_path(out / "summary.md") as tmp:
         tmp.write_text(format_summary(summary) + "\n")
     return summary
+
+
+def _collect_once(recipe: Any, out: Path, address: str | None) -> None:
+    """Collect the ladder's shared dataset (OUT/data) before cells train in parallel, as Ray tasks."""
+    from compact_agent.collect import collect, staging_dir
+    from compact_agent.train.cli import dataset_path
+
+    root, d = out / "data", recipe.dataset
+    for env_id in recipe.env:
+        path = dataset_path(recipe, out, env_id)
+        if not path.exists():
+            dataset_id = path.relative_to(root).as_posix()
+            collect(env_id, d.policy, d.episodes, d.seed, root, workers=d.workers, dataset_id=dataset_id,
+                    resume=staging_dir(root, dataset_id).exists(), progress=False, backend="ray", address=address)
+
+
+def _train_cell(job: tuple[Mapping[str, Any], str, int, str, str]) -> tuple[str, float, float]:
+    """One cell's training (a Ray task): returns its name, wall and CPU seconds."""
+    from compact_agent.train.cli import train
+
+    recipe_data, variant, seed, out, device = job
+    name = cell_name(variant, seed)
+    t0, c0 = time.perf_counter(), _cpu_s()
+    train(cell_recipe(recipe_data, variant, seed, Path(out)), Path(out) / "runs" / name, resume=True,
+          progress=False, device=device)
+    return name, time.perf_counter() - t0, _cpu_s() - c0
 
 
 def _was_resumed(run_dir: Path) -> bool:
@@ -363,6 +412,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="PATH", help="also write the summary JSON here")
     parser.add_argument("--resume", action="store_true", help="continue the ladder in DIR (same settings)")
     parser.add_argument("--no-progress", action="store_true", help="no progress output")
+    from compact_agent.ray_backend import add_backend_arguments
+
+    add_backend_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -370,7 +422,8 @@ def run(args: argparse.Namespace) -> int:
     summary = run_ladder(args.recipe, args.variants, args.train_seeds, args.episodes, args.seed, args.out,
                          workers=args.workers, resume=args.resume, baselines=args.baselines,
                          reference=args.reference, overrides=args.set, progress=not args.no_progress,
-                         batch=args.batch, interventions=args.interventions, device=args.device)
+                         batch=args.batch, interventions=args.interventions, device=args.device,
+                         backend=args.backend, address=args.address)
     if args.json:
         write_json(args.json, summary)
     print(format_summary(summary))

@@ -135,8 +135,15 @@ def run_suite(
     reference: str | None = None,
     json_path: str | Path | None = None,
     progress: bool = True,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
-    """Evaluate every (env, policy) cell on seeds seed..seed+episodes-1, then summarise; return the summary."""
+    """Evaluate every (env, policy) cell on seeds seed..seed+episodes-1, then summarise; return the summary.
+
+    `backend="ray"` runs each cell's episodes as Ray tasks (`address`: the cluster; default a local Ray)."""
+    from compact_agent.ray_backend import check_backend
+
+    check_backend(backend, address)
     require_int("episodes", episodes, 1)
     require_int("seed", seed, 0)
     require_int("workers", workers, 1)
@@ -161,7 +168,7 @@ def run_suite(
                 _log(progress, f"[{k}/{total}] {env_id} {policy}: complete cell kept ({path.name})")
             else:
                 res = evaluate(env_id, policy, episodes=episodes, seed=seed, workers=workers, expert=None,
-                               progress=progress)
+                               progress=progress, backend=backend, address=address)
                 cell = {"suite": settings, **res}
                 write_json(path, cell)
                 computed.append([env_id, policy])
@@ -280,6 +287,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="keep complete cells already in DIR")
     parser.add_argument("--reference", default=None, help="policy the others are paired against (default first)")
     parser.add_argument("--no-progress", action="store_true", help="no progress output")
+    from compact_agent.ray_backend import add_backend_arguments
+
+    add_backend_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -287,6 +297,7 @@ def run(args: argparse.Namespace) -> int:
     summary = run_suite(
         args.envs, args.policies, episodes=args.episodes, seed=args.seed, out=args.out, workers=args.workers,
         resume=args.resume, reference=args.reference, json_path=args.json, progress=not args.no_progress,
+        backend=args.backend, address=args.address,
     )
     print(format_summary(summary))
     t = summary["timing"]

@@ -68,6 +68,29 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
     return env
 
 
+def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_frames: int,
+                       kwargs: dict[str, Any]) -> Any:
+    """A torchrl RayCollector of `p.collectors` collectors, each on its own envs (seeded apart) with a copy
+    of the actor; batches are stacked, one row per collector and env. Joins the Ray at RAY_ADDRESS, or
+    starts a local one."""
+    from functools import partial
+
+    from compact_agent.ray_backend import require_ray
+
+    ray = require_ray()
+    from torchrl.collectors import Collector
+    from torchrl.collectors.distributed import RayCollector
+
+    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps)
+                 for i in range(p.collectors)]
+    init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
+                                               "log_to_driver": False}
+    return RayCollector(factories, actor, frames_per_batch=p.frames_per_batch, total_frames=total_frames,
+                        collector_class=Collector, collector_kwargs=kwargs, num_collectors=p.collectors,
+                        sync=True, ray_init_config=init, remote_configs={"num_cpus": 1},
+                        env_device="cpu", policy_device="cpu", storing_device="cpu")
+
+
 def _episode_stats(data: Any) -> dict[str, float]:
     """Returns and outcomes of the episodes that ended in this batch."""
     done = data["next", "done"].squeeze(-1)
@@ -150,15 +173,20 @@ def train_ppo(run: Run) -> None:
     loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy, critic_coeff=p.critic_coef,
                            normalize_advantage=True, loss_critic_type="smooth_l1")
 
-    n_envs = len(run.recipe.env)
     done_frames = run.state["ppo_frames"]
     it = run.state["ppo_iter"]
-    env = make_train_env(run.recipe.env, actor, seed=run.recipe.seed + 7919 * (it + 1),
-                         max_steps=p.max_episode_steps)
+    seed = run.recipe.seed + 7919 * (it + 1)
     dev = model.bos.device  # envs step on the CPU; the policy and the stored batch live with the model
-    collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
-                          auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM,
-                          policy_device=dev, env_device="cpu", storing_device=dev)
+    kwargs = dict(auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM)
+    if p.backend == "ray":
+        env = None
+        collector = make_ray_collector(run.recipe.env, actor, seed, p, p.frames - done_frames, kwargs)
+    else:
+        env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps)
+        collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
+                              policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
+    # Rows of a batch: one per env and collector (RayCollector stacks its collectors' batches).
+    n_rows = len(run.recipe.env) * p.collectors
     if p.val_episodes and "ppo_best" not in run.metrics:  # BC is the first candidate: PPO must beat it
         _select(run, run.out / "checkpoints" / "bc", 0, optimizers={"ppo": opt, "ppo_critic": critic_opt})
     bar = run.logger.bar(p.frames, f"ppo {run.recipe.variant}", initial=done_frames)
@@ -168,7 +196,7 @@ def train_ppo(run: Run) -> None:
             t0 = time.perf_counter()
             if data.batch_dims == 1:
                 data = data.unsqueeze(0)
-            data = data.reshape(n_envs, -1) if data.shape[0] != n_envs else data
+            data = data.reshape(n_rows, -1) if data.shape[0] != n_rows else data
             stats = _episode_stats(data)
             nxt = data["next"]
             truncs = int((nxt["done"] & ~nxt["terminated"]).reshape(data.shape[0], -1).sum(-1).max())
@@ -237,6 +265,7 @@ def train_ppo(run: Run) -> None:
     finally:
         bar.close()
         collector.shutdown()
-        env.close()
+        if env is not None:
+            env.close()
     run.logger.log("ppo", it, {"phase_wall_s": time.perf_counter() - t_phase,
                                "phase_cpu_s": time.process_time() - c_phase})

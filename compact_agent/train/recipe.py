@@ -102,6 +102,10 @@ class PPOSpec:
     val_episodes: int = 0
     val_every: int = 1
     val_seed: int = 200_000
+    # Collection: `local` (one torchrl Collector in this process) or `ray` (`collectors` torchrl RayCollector
+    # workers, each stepping its own envs with a copy of the policy; RAY_ADDRESS picks the cluster).
+    backend: str = "local"
+    collectors: int = 1
 
 
 @dataclass
@@ -359,6 +363,15 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.val_episodes", p.val_episodes, allow_zero=True)
     _positive("ppo.val_every", p.val_every)
     _positive("ppo.val_seed", p.val_seed, allow_zero=True)
+    if p.backend not in ("local", "ray"):
+        raise ValueError(f"ppo.backend: expected 'local' or 'ray', got {p.backend!r}")
+    _positive("ppo.collectors", p.collectors)
+    if p.collectors > 1 and p.backend != "ray":
+        raise ValueError(f"ppo.collectors: {p.collectors} collectors need ppo.backend 'ray' (got {p.backend!r})")
+    if (p.frames_per_batch // len(recipe.env)) % (p.collectors * p.slice_len):
+        raise ValueError(f"ppo.collectors: each of the {p.collectors} collectors gets a whole number of "
+                         f"ppo.slice_len ({p.slice_len}) steps per env only if they divide the "
+                         f"{p.frames_per_batch // len(recipe.env)} steps per env of a batch")
     e_seeds = range(recipe.eval.seed, recipe.eval.seed + recipe.eval.episodes)
     v_seeds = range(p.val_seed, p.val_seed + p.val_episodes)
     if p.val_episodes and recipe.eval.episodes and e_seeds.start < v_seeds.stop and v_seeds.start < e_seeds.stop:
