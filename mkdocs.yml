@@ -13,6 +13,7 @@ nav:
   - Benchmarks: benchmarks.md
   - Suite benchmark: benchmarks_suite.md
   - Reliability: reliability.md
+  - Scaling on Ray: scaling.md
 # `make docs` builds with --strict: every warning below fails the build (a page left out of nav, a link to
 # a missing page or anchor, a link mkdocs cannot check).
 # Raw result files (JSON and their generated Markdown summaries) are data, not pages.

@@ -15,12 +15,13 @@ _EXPORTS = {
     "make_actor": "compact_agent.policy",
     "CompactVAActor": "compact_agent.policy",
     "make_critic": "compact_agent.policy",
+    "get_model": "compact_agent.policy",
     "make_env_transforms": "compact_agent.policy",
     "wrap_env": "compact_agent.policy",
-    "save": "compact_agent.policy",
-    "load": "compact_agent.policy",
-    "load_stepper": "compact_agent.policy",
-    "load_pretrained": "compact_agent.policy",
+    "save": "compact_agent.saving",
+    "load": "compact_agent.saving",
+    "load_stepper": "compact_agent.stepper",
+    "load_pretrained": "compact_agent.saving",
 }
 
 __all__ = ["__version__", *_EXPORTS]

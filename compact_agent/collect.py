@@ -220,9 +220,12 @@ def _scenario_params(env: gym.Env, reset_info: dict) -> dict:
 
 
 def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) -> dict[str, np.ndarray]:
-    """Play one episode; return flat arrays: obs.* [T+1], action [T], reward/terminated/truncated [T], info.* [T+1]."""
-    obs, info = env.reset(seed=seed)
-    policy.reset()
+    """Play one episode (`rollout.play`); return flat arrays: obs.* [T+1], action [T],
+    reward/terminated/truncated [T], info.* [T+1]."""
+    from compact_agent.rollout import play
+
+    steps = play(env, policy, seed, max_steps)
+    _, obs, _, _, _, info = next(steps)
     missing = [k for k in POSE_INFO_KEYS if k not in info]
     if missing:
         raise ValueError(f"env info lacks the pose keys {missing}; the dataset needs {list(POSE_INFO_KEYS)}")
@@ -235,22 +238,16 @@ def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) 
     truncs: list[bool] = []
     params = _scenario_params(env, info)
     strings = {k: v for k, v in info.items() if isinstance(v, str)}
-    for _ in range(max_steps):
-        action = policy.act(obs)
-        obs, reward, terminated, truncated, info = env.step(action)
+    for action, obs, reward, terminated, truncated, info in steps:
         missing = [k for k in keys if k not in info]
         if missing:
             raise ValueError(f"info keys {missing} present at reset are missing at step {len(actions) + 1}")
         actions.append(np.asarray(action))
-        rewards.append(float(reward))
-        terms.append(bool(terminated))
-        truncs.append(bool(truncated))
+        rewards.append(reward)
+        terms.append(terminated)
+        truncs.append(truncated)
         observations.append(_flatten_obs(obs))
         infos.append({k: info[k] for k in keys})
-        if terminated or truncated:
-            break
-    else:
-        raise ValueError(f"episode with seed {seed} did not end within {max_steps} steps")
     out: dict[str, np.ndarray] = {}
     for k in observations[0]:
         out[k] = np.stack([o[k] for o in observations])

@@ -48,6 +48,7 @@ from compact_agent.rollout import (
     run_episode,
     set_intent_intervention,
     to_env_action,
+    torch_threads,
 )
 from compact_agent.rollout import policy_label as _policy_label
 
@@ -120,7 +121,7 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
     Each env runs its episodes exactly as `run_episode` does (reset with the episode's seed, the action
     space seeded, the memory emptied), so every per-seed record equals the one-env path's.
     """
-    from compact_agent.policy import BatchStepper
+    from compact_agent.stepper import BatchStepper
 
     envs = [make_env(env_id, env_kwargs) for _ in range(min(batch, len(tasks)))]
     try:
@@ -251,9 +252,12 @@ def evaluate(
         if not tasks:
             pass
         elif workers == 1 and backend == "local":
-            for task in tasks:
-                results.append(runner.run(task))
-                bar.update(step)
+            # One decision of batch 1 is too small to split: a second torch thread only spin-waits
+            # (measured: the same wall time, twice the CPU time).
+            with torch_threads(1):
+                for task in tasks:
+                    results.append(runner.run(task))
+                    bar.update(step)
         else:
             for role, spec in specs.items():
                 try:

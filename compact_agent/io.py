@@ -94,3 +94,24 @@ def verify_checksums(directory: Path, expected: Mapping[str, str] | None = None)
         if got != digest:
             raise ValueError(f"{p}: sha256 {got[:16]}... does not match the recorded {str(digest)[:16]}... "
                              "(the file was changed or corrupted after it was written)")
+
+
+def plain(value: Any, key: str = "value") -> Any:
+    """A plain-JSON copy of `value`: numpy/torch scalars become numbers, arrays and tensors lists, paths
+    strings, mappings dicts with string keys, tuples lists; anything else is a ValueError naming `key`.
+
+    The package's one JSON sanitiser (episode infos, training metadata, metrics records). Floats are kept as
+    they are, NaN included: writers that must not emit NaN say so themselves.
+    """
+    if value is None or isinstance(value, (bool, str, int, float)):
+        return value
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, Mapping):
+        return {str(k): plain(v, f"{key}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v, key) for v in value]
+    tolist = getattr(value, "tolist", None)  # numpy scalars and arrays, torch tensors (without importing torch)
+    if callable(tolist) and hasattr(value, "dtype"):
+        return plain(tolist(), key)
+    raise ValueError(f"{key}={value!r}: expected a JSON-representable value, got {type(value).__name__}")

@@ -1,4 +1,6 @@
-"""torchrl recurrent contract for COMPACT-VA: actor/critic modules, primer, save/load, numpy stepper.
+"""torchrl recurrent contract for COMPACT-VA: actor/critic modules, the state primer and env transforms.
+
+Checkpoints (save/load) live in `compact_agent.saving`, the numpy steppers in `compact_agent.stepper`.
 
 Recurrent state (per env, bounded): `mem_l{k}` the compressed FIFO of level k [C_k, tokens, d], `mem_ego` the
 raw past ego states [ego_history, ego_dim], `mem_step` frames seen this episode [1] (int64). Sequential mode
@@ -9,20 +11,10 @@ step (and at step 0), so SliceSampler slices starting mid-episode get their real
 
 from __future__ import annotations
 
-import ctypes
-import errno
-import json
-import os
-import shutil
-import tempfile
-import warnings
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Categorical, Unbounded
@@ -31,12 +23,6 @@ from torchrl.modules import ProbabilisticActor, recurrent_mode
 
 from compact_agent.backbone import OBS_KEYS, CompactVA
 from compact_agent.config import VARIANTS, CompactVAConfig
-from compact_agent.io import CHECKSUMS, verify_checksums, write_checksums
-
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
-# Files a checkpoint directory may also hold (written by the trainers); never read by `load`.
-_ALLOWED_EXTRA = {"metadata.json", "optimizer.safetensors", CHECKSUMS}
 
 
 def _under_vmap(x: torch.Tensor) -> bool:
@@ -230,209 +216,3 @@ def make_env_transforms(actor: Any) -> Compose:
 def wrap_env(env: Any, actor: Any) -> TransformedEnv:
     """A torchrl env with the transforms the recurrent actor needs."""
     return TransformedEnv(env, make_env_transforms(actor))
-
-
-# -------------------------------------------------------------------------------------- save / load
-def _exchange(a: Path, b: Path) -> None:
-    """Swap two existing directory entries in one atomic step (Linux renameat2 RENAME_EXCHANGE)."""
-    libc = ctypes.CDLL(None, use_errno=True)
-    fn = getattr(libc, "renameat2", None)
-    if fn is None:
-        raise OSError(errno.ENOSYS, "renameat2 is not available", str(b))
-    at_fdcwd, rename_exchange = -100, 2
-    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) != 0:
-        err = ctypes.get_errno()
-        raise OSError(err, os.strerror(err), str(b))
-
-
-def replace_dir(tmp: Path, dest: Path) -> None:
-    """Put the complete directory `tmp` at `dest` atomically; an existing `dest` ends up at `tmp`.
-
-    A new `dest` is one rename; an existing one is swapped in one atomic exchange, so a crash at any point
-    leaves either the old or the new complete directory at `dest`. The caller removes `tmp` afterwards.
-    """
-    if not dest.exists():
-        os.replace(tmp, dest)
-        return
-    try:
-        _exchange(tmp, dest)
-    except OSError as exc:
-        if exc.errno not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
-            raise
-        warnings.warn(f"{dest}: the filesystem cannot exchange directories atomically ({exc}); "
-                      "overwriting with two renames (a crash between them leaves no checkpoint)", stacklevel=3)
-        old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
-        os.replace(dest, old / dest.name)
-        os.replace(tmp, dest)
-        shutil.rmtree(old)
-
-
-def save(actor: Any, path: str | os.PathLike[str]) -> Path:
-    """Write `config.json` + `model.safetensors` (+ their sha256 in `checksums.json`) to `path` atomically.
-
-    The files go to a temporary sibling directory first; a new `path` is then created by one rename, an
-    existing one is swapped with the temporary directory in one atomic exchange, so a crash at any point
-    leaves either the old or the new complete checkpoint at `path` (at worst plus a hidden temporary dir).
-    """
-    model = get_model(actor)
-    dest = Path(path)
-    if dest.exists() and not dest.is_dir():
-        raise ValueError(f"{dest}: exists and is not a directory")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-    try:
-        (tmp / CONFIG_FILE).write_text(model.cfg.to_json())
-        tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
-        save_file(tensors, str(tmp / WEIGHTS_FILE))
-        write_checksums(tmp, [CONFIG_FILE, WEIGHTS_FILE])  # verified by every load
-        replace_dir(tmp, dest)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)  # after an exchange this is the previous version
-    return dest
-
-
-def load_model(path: str | os.PathLike[str]) -> CompactVA:
-    """Load a CompactVA network from a checkpoint directory (safetensors + JSON only, never pickles)."""
-    d = Path(path)
-    if not d.is_dir():
-        raise FileNotFoundError(f"{d}: checkpoint directory not found")
-    names = {p.name for p in d.iterdir()}
-    missing = {CONFIG_FILE, WEIGHTS_FILE} - names
-    if missing:
-        raise ValueError(f"{d}: missing {sorted(missing)}; a checkpoint is {CONFIG_FILE} + {WEIGHTS_FILE}")
-    extra = names - {CONFIG_FILE, WEIGHTS_FILE} - _ALLOWED_EXTRA
-    if extra:
-        raise ValueError(f"{d}: unexpected files {sorted(extra)}; refusing to load anything but "
-                         f"{CONFIG_FILE}, {WEIGHTS_FILE} (+ {sorted(_ALLOWED_EXTRA)})")
-    cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
-    verify_checksums(d)  # flipped bytes inside the tensor data would otherwise load silently
-    try:
-        cfg = CompactVAConfig.from_json(cfg_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{cfg_path}: not valid JSON ({exc})") from exc
-    except (ValueError, TypeError) as exc:  # TypeError: a field of the wrong kind reaches the dataclass
-        raise ValueError(f"{cfg_path}: {exc}") from exc
-    try:
-        tensors = load_file(str(w_path))
-    except SafetensorError as exc:
-        raise ValueError(f"{w_path}: not a readable safetensors file ({exc})") from exc
-    model = CompactVA(cfg)
-    try:
-        model.load_state_dict(tensors, strict=True)
-    except RuntimeError as exc:
-        # torch's message is multi-line; keep its first lines, which name the mismatching tensors.
-        detail = "; ".join(line.strip() for line in str(exc).splitlines()[1:4] if line.strip())
-        raise ValueError(f"{d}: weights in {WEIGHTS_FILE} do not match {CONFIG_FILE}: {detail}") from exc
-    return model.eval()
-
-
-def load(path: str | os.PathLike[str]) -> CompactVAActor:
-    """Load an actor saved by `save`."""
-    return actor_from_model(load_model(path))
-
-
-def load_pretrained(name: str) -> CompactVAActor:
-    """A shipped pretrained policy by name (`compact-agent pretrained` lists them)."""
-    from importlib.resources import as_file
-
-    from compact_agent.pretrained import pretrained_dir
-
-    with as_file(pretrained_dir(name)) as path:
-        return load(path)
-
-
-# -------------------------------------------------------------------------------------- numpy stepper
-class Stepper:
-    """Gymnasium-side policy: `reset()` then `act(obs) -> int` per step, carrying the memory itself."""
-
-    def __init__(self, model: CompactVA, deterministic: bool = True, seed: int | None = None) -> None:
-        self.model = model.eval()
-        self.deterministic = deterministic
-        self.gen = torch.Generator().manual_seed(seed) if seed is not None else None
-        self.module = CompactVAModule(model, role="actor")
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the episode (empty memory)."""
-        self.state = self.model.initial_state(1, 1)
-
-    def act(self, obs: dict[str, np.ndarray]) -> int:
-        """One decision from a numpy observation dict (argmax unless deterministic=False)."""
-        dev = self.model.bos.device
-        x = {k: v[None, None].to(dev) for k, v in obs_tensors(obs, self.model.cfg).items()}
-        with torch.no_grad():
-            out = self.model.steps(x, self.state, torch.zeros(1, 1, dtype=torch.bool, device=dev))
-        self.state = {k: out[f"next_{k}"] for k in self.state}
-        logits = out["accel_logits"][0, 0]
-        if self.deterministic:
-            return int(logits.argmax())
-        return int(torch.multinomial(torch.softmax(logits.cpu(), -1), 1, generator=self.gen))
-
-
-def obs_tensors(obs: Any, cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
-    """Check a numpy observation dict against the config's layout; return float32 tensors (no batch dims)."""
-    if not isinstance(obs, dict):
-        raise ValueError(f"obs: expected a dict with keys {OBS_KEYS}, got {type(obs).__name__}")
-    expected = {"ego": (cfg.ego_dim,), "objects": (cfg.n_objects, cfg.object_dim), "grid": cfg.grid_shape}
-    x = {}
-    for k, shape in expected.items():
-        if k not in obs:
-            raise ValueError(f"obs: missing {k!r}; expected keys {list(expected)}")
-        a = np.asarray(obs[k])
-        if a.shape != tuple(shape):
-            raise ValueError(f"obs[{k!r}]: shape {a.shape}, expected {tuple(shape)}")
-        if not np.issubdtype(a.dtype, np.floating):
-            raise ValueError(f"obs[{k!r}]: dtype {a.dtype}, expected float")
-        if not np.isfinite(a).all():
-            raise ValueError(f"obs[{k!r}]: contains NaN or inf")
-        x[k] = torch.as_tensor(a, dtype=torch.float32)
-    return x
-
-
-class BatchStepper:
-    """N episodes at once (deterministic): one batched forward per step over the slots that act.
-
-    Each slot carries its own memory; slot i's decisions are those a `Stepper` would take on its episode
-    (the model treats batch rows independently).
-    """
-
-    def __init__(self, model: CompactVA, n: int) -> None:
-        if n < 1:
-            raise ValueError(f"n={n!r}: expected >= 1 slots")
-        self.model = model.eval()
-        self.n = n
-        self.state = self.model.initial_state(n, 1)
-
-    def reset(self, slot: int) -> None:
-        """Forget slot `slot`'s episode (empty memory)."""
-        for k, v in self.model.initial_state(1, 1).items():
-            self.state[k][slot] = v[0]
-
-    def act(self, slots: list[int], obs: list[dict[str, np.ndarray]]) -> list[int]:
-        """One argmax decision for each slot in `slots`, from its observation."""
-        if len(slots) != len(obs) or not slots:
-            raise ValueError(f"act: {len(slots)} slots and {len(obs)} observations; expected the same, >= 1")
-        cfg = self.model.cfg
-        rows = [obs_tensors(o, cfg) for o in obs]
-        dev = self.model.bos.device
-        x = {k: torch.stack([r[k] for r in rows])[:, None].to(dev) for k in OBS_KEYS}
-        idx = torch.as_tensor(slots, device=dev)
-        state = {k: v[idx] for k, v in self.state.items()}
-        with torch.no_grad():
-            out = self.model.steps(x, state, torch.zeros(len(slots), 1, dtype=torch.bool, device=dev))
-        for k in self.state:
-            self.state[k][idx] = out[f"next_{k}"]
-        return [int(a) for a in out["accel_logits"][:, 0].argmax(-1).cpu()]
-
-
-def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True,
-                 device: str = "cpu") -> Stepper:
-    """A Stepper from a checkpoint (on `device`); with `env`, checks its observation/action layout matches."""
-    model = load_model(path).to(device)
-    if env is not None:
-        cfg = config_for_env(env, config=model.cfg)
-        if cfg != model.cfg:
-            raise ValueError(f"{path}: checkpoint observation layout {model.cfg.grid_shape}/{model.cfg.n_objects} "
-                             f"objects does not match the env's {cfg.grid_shape}/{cfg.n_objects}")
-    return Stepper(model, deterministic=deterministic)

@@ -19,11 +19,14 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+
+from compact_agent.io import plain
 
 
 class Policy(Protocol):
@@ -69,7 +72,7 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
             if prefix == "checkpoint:":
                 # Imported here so that evaluating rule policies never pays for importing torch.
                 from compact_agent.checks import resolve_device
-                from compact_agent.policy import load_stepper
+                from compact_agent.stepper import load_stepper
 
                 return load_stepper(checkpoint_dir(path), env, device=str(resolve_device(device)))
             try:
@@ -160,37 +163,41 @@ def to_env_action(action: Any, space: gym.Space) -> Any:
 
 
 def jsonable(value: Any, key: str = "info") -> Any:
-    """Plain-JSON copy of an info value (numpy scalars and arrays become Python numbers and lists)."""
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, (int, float)):
-        return value
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v, f"{key}.{k}") for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v, key) for v in value]
-    raise ValueError(f"{key}={value!r}: expected JSON-representable info values, got {type(value).__name__}")
+    """Plain-JSON copy of an info value (`io.plain`: numpy scalars and arrays become numbers and lists)."""
+    return plain(value, key)
+
+
+def play(env: gym.Env, policy: Policy, seed: int,
+         max_steps: int = 100_000) -> Iterator[tuple[Any, Any, float, bool, bool, dict[str, Any]]]:
+    """The package's one episode loop: reset with `seed`, then step `policy` until the episode ends.
+
+    Yields (action, obs, reward, terminated, truncated, info): first the reset (action None, reward 0),
+    then every step. An episode that has not ended after `max_steps` steps is a ValueError.
+    """
+    obs, info = env.reset(seed=seed)
+    # Seeding the action space makes `action_space.sample()` policies reproducible per episode.
+    env.action_space.seed(seed)
+    policy.reset()
+    yield None, obs, 0.0, False, False, info
+    for _ in range(max_steps):
+        action = to_env_action(policy.act(obs), env.action_space)
+        obs, reward, terminated, truncated, info = env.step(action)
+        yield action, obs, float(reward), bool(terminated), bool(truncated), info
+        if terminated or truncated:
+            return
+    raise ValueError(f"episode with seed {seed} did not end within {max_steps} steps")
 
 
 def run_episode(env: gym.Env, policy: Policy, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run one episode from `env.reset(seed=seed)`; return the per-step infos and its outcome."""
-    obs, _ = env.reset(seed=seed)
-    # Seeding the action space makes `action_space.sample()` policies reproducible per episode.
-    env.action_space.seed(seed)
-    policy.reset()
     infos: list[dict[str, Any]] = []
-    total = 0.0
-    while True:
-        action = to_env_action(policy.act(obs), env.action_space)
-        obs, reward, terminated, truncated, info = env.step(action)
-        total += float(reward)
-        infos.append({k: jsonable(v, k) for k, v in info.items()})
-        if terminated or truncated:
-            return infos, {"return": total, "terminated": bool(terminated), "truncated": bool(truncated)}
+    total, end = 0.0, (False, False)
+    for action, _, reward, terminated, truncated, info in play(env, policy, seed):
+        if action is not None:
+            total += reward
+            infos.append({k: jsonable(v, k) for k, v in info.items()})
+            end = (terminated, truncated)
+    return infos, {"return": total, "terminated": end[0], "truncated": end[1]}
 
 
 def set_intent_intervention(policy: Any, mode: str) -> None:
@@ -200,6 +207,19 @@ def set_intent_intervention(policy: Any, mode: str) -> None:
     if latent is None:
         raise ValueError(f"intent intervention {mode!r}: needs a 'checkpoint:' policy of variant 'compact'")
     latent.set_intervention(mode)
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with `n` torch intra-op threads, then restore the previous count."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 WORKER_THREADS_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")

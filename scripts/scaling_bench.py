@@ -10,7 +10,7 @@ The per-task overhead is the wall time per task of a pool that only returns its 
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import statistics
 import time
 
@@ -26,8 +26,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--tasks", type=int, default=400, help="no-op tasks for the per-task overhead")
+    ap.add_argument("--niceness", type=int, default=None,
+                    help="RAY_worker_niceness for the Ray workers (Ray's default is 15; local workers run at 0)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.niceness is not None:
+        os.environ["RAY_worker_niceness"] = str(args.niceness)  # read by the raylet that ray.init starts
 
     import ray
 
@@ -60,7 +64,9 @@ def main() -> None:
     eps = {b: args.episodes / statistics.median(v) for b, v in times.items()}
     out = {"episodes": args.episodes, "workers": args.workers, "rounds": args.rounds,
            "wall_s": times, "episodes_per_s": eps, "ratio_ray_vs_local": eps["ray"] / eps["local"],
-           "ms_per_noop_task": overhead, "ray_startup_s": startup}
+           "ms_per_noop_task": overhead, "ray_startup_s": startup,
+           "ray_worker_niceness": os.environ.get("RAY_worker_niceness", "15 (Ray's default)")}
+    print(f"Ray worker niceness: {out['ray_worker_niceness']}")
     print(f"episodes/s with {args.workers} workers: local {eps['local']:.2f}, ray {eps['ray']:.2f} "
           f"(ray / local x{out['ratio_ray_vs_local']:.2f}; wall s per round {times})")
     print(f"ms per no-op task: local {overhead['local']:.2f}, ray {overhead['ray']:.2f}; "

@@ -71,6 +71,22 @@ def test_resume_keeps_cells_and_refuses_other_settings(ladder: tuple[Path, Path,
                    overrides=["bc.steps=3"], progress=False)
 
 
+def test_no_train_summarises_only_complete_cells(ladder: tuple[Path, Path, dict], tmp_path: Path) -> None:
+    import shutil
+
+    recipe, shared, summary = ladder
+    out = tmp_path / "lad"
+    shutil.copytree(shared, out)  # the module's ladder stays as the other tests expect it
+    got = run_ladder(recipe, ["short", "compact", "dense"], [0, 1], episodes=3, seed=500, out=out,
+                     baselines=["rule-memoryless"], resume=True, progress=False, train_missing=False)
+    assert got["variants"] == ["short", "compact"]  # dense: no cell; seed 1: no cells
+    assert not (out / "runs" / "dense-s0").exists() and not (out / "runs" / "compact-s1").exists()
+    assert got["per_seed"]["compact"] == summary["per_seed"]["compact"]
+    with pytest.raises(ValueError, match="reference variant 'dense' has no complete cell"):
+        run_ladder(recipe, ["dense"], [0], episodes=3, seed=500, out=out, baselines=["rule-memoryless"],
+                   resume=True, progress=False, train_missing=False)
+
+
 def test_bad_arguments_are_one_line_errors(tmp_path: Path, ladder: tuple[Path, Path, dict]) -> None:
     recipe = ladder[0]
     assert cli_main(["bench", "ladder", str(recipe), "--variants", "bogus", "--out", str(tmp_path / "x")]) == 2

@@ -382,7 +382,7 @@ def test_memdrive_render(tmp_path: Path) -> None:
 
 
 def test_memdrive_checkpoint_policy(tmp_path: Path) -> None:
-    from compact_agent import policy as cp
+    import compact_agent as cp
 
     # An untrained "short" model over a 2 s time limit: this checks the plumbing, not the policy.
     env = ev.make_env(MEMDRIVE_ID)

@@ -122,7 +122,7 @@ def test_corrupt_checkpoints_are_value_errors_naming_the_file(corruption: str, t
 
 
 def test_overwrite_is_one_atomic_exchange(tmp_path, monkeypatch) -> None:
-    from compact_agent import policy as cp
+    from compact_agent import saving as cp
 
     ca.save(ca.make_actor(_env(), "dense", tiny_config("dense")), tmp_path / "ck")
     calls = []

@@ -34,6 +34,8 @@ def local_ray() -> object:
     old = os.environ.get("PYTHONPATH")
     # Inherited by the workers Ray starts (a runtime_env would make Ray start new ones for every job).
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(TESTS), old) if p)
+    # Ray runs its workers at nice 15: beside other jobs (a parallel test run) they would wait for the CPU.
+    os.environ.setdefault("RAY_worker_niceness", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
@@ -157,3 +159,38 @@ def test_ppo_recipe_refuses_collectors_without_ray_backend(tmp_path: Path) -> No
         parse_recipe(tiny_recipe(tmp_path, ppo={"collectors": 2}))
     with pytest.raises(ValueError, match="ppo.backend: expected 'local' or 'ray', got 'dask'"):
         parse_recipe(tiny_recipe(tmp_path, ppo={"backend": "dask"}))
+
+
+def test_ray_collectors_act_with_the_weights_of_the_last_update(tiny_config) -> None:  # noqa: ANN001
+    """After `update_policy_weights_()` every remote collector acts with the driver's weights: zeroed action
+    heads give uniform log-probabilities in the next batch, one row per collector."""
+    import math
+
+    import torch
+    from torchrl.envs import ExplorationType
+
+    import compact_agent as ca
+    from compact_agent.rollout import make_env
+    from compact_agent.train.ppo import make_ray_collector
+    from compact_agent.train.recipe import PPOSpec
+
+    env = make_env("memdrive/OccludedCrossing-v0")
+    actor = ca.make_actor(env, "compact", tiny_config())
+    spec = PPOSpec(frames=64, frames_per_batch=32, slice_len=8, minibatch=8, backend="ray", collectors=2)
+    col = make_ray_collector(["memdrive/OccludedCrossing-v0"], actor, 0, spec, 64,
+                             {"auto_register_policy_transforms": False, "exploration_type": ExplorationType.RANDOM})
+    batches = []
+    try:
+        for i, data in enumerate(col):
+            batches.append(data["action_log_prob"])
+            if i == 0:
+                with torch.no_grad():
+                    for name, prm in ca.get_model(actor).named_parameters():
+                        if "head" in name:
+                            prm.zero_()
+                col.update_policy_weights_()
+    finally:
+        col.shutdown()
+    assert [b.shape for b in batches] == [torch.Size([2, 16])] * 2
+    assert batches[0].std() > 0  # the trained-from-scratch heads are not uniform
+    torch.testing.assert_close(batches[1], torch.full_like(batches[1], -math.log(env.action_space.n)))

@@ -124,7 +124,7 @@ def _tiny() -> Any:
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from compact_agent import policy as cp
+    import compact_agent as cp
 
     env = gym.make(memdrive.ENV_IDS[0])
     return cp.save(cp.make_actor(env, "compact", _tiny()), tmp_path_factory.mktemp("ck") / "ck")
@@ -146,7 +146,7 @@ def _snapshot(d: Path) -> dict[str, bytes]:
 
 def test_latent_size_mismatch_between_config_and_weights(checkpoint: Path, tmp_path: Path) -> None:
     """config.json says d_latent=16, model.safetensors holds a d_latent=32 model."""
-    from compact_agent import policy as cp
+    import compact_agent as cp
 
     ck = _copy_ck(checkpoint, tmp_path)
     cfg = json.loads((ck / "config.json").read_text())
@@ -160,7 +160,7 @@ def test_latent_size_mismatch_between_config_and_weights(checkpoint: Path, tmp_p
 
 
 def test_latent_size_mismatch_is_a_value_error_naming_the_checkpoint(checkpoint: Path, tmp_path: Path) -> None:
-    from compact_agent import policy as cp
+    import compact_agent as cp
 
     ck = _copy_ck(checkpoint, tmp_path)
     cfg = json.loads((ck / "config.json").read_text())
@@ -196,7 +196,8 @@ BAD_OBS = [
 def test_stepper_rejects_bad_observations_and_keeps_its_memory(key: str, value: np.ndarray, match: str) -> None:
     import torch
 
-    from compact_agent.policy import CompactVA, Stepper
+    from compact_agent.backbone import CompactVA
+    from compact_agent.stepper import Stepper
 
     torch.manual_seed(0)
     stepper = Stepper(CompactVA(_tiny()))
@@ -216,7 +217,8 @@ def test_torchrl_module_rejects_bad_observations(key: str, value: np.ndarray, ma
     import torch
     from tensordict import TensorDict
 
-    from compact_agent.policy import CompactVA, CompactVAModule
+    from compact_agent.backbone import CompactVA
+    from compact_agent.policy import CompactVAModule
 
     model = CompactVA(_tiny())
     module = CompactVAModule(model)
@@ -234,7 +236,8 @@ def test_torchrl_module_rejects_bad_observations(key: str, value: np.ndarray, ma
 
 
 def test_stepper_rejects_non_dict_observation() -> None:
-    from compact_agent.policy import CompactVA, Stepper
+    from compact_agent.backbone import CompactVA
+    from compact_agent.stepper import Stepper
 
     with pytest.raises(ValueError, match="dict"):
         Stepper(CompactVA(_tiny())).act(np.zeros(6, np.float32))
@@ -352,7 +355,7 @@ CORRUPTIONS = _corruptions()
 @pytest.mark.parametrize(("name", "corrupt"), CORRUPTIONS, ids=[n for n, _ in CORRUPTIONS])
 def test_corrupted_checkpoint_refused_files_untouched(name: str, corrupt: Any, checkpoint: Path,
                                                       tmp_path: Path) -> None:
-    from compact_agent import policy as cp
+    import compact_agent as cp
 
     ck = _copy_ck(checkpoint, tmp_path)
     corrupt(ck)
@@ -367,7 +370,7 @@ def test_corrupted_checkpoint_refused_files_untouched(name: str, corrupt: Any, c
 @pytest.mark.parametrize(("name", "corrupt"), CORRUPTIONS, ids=[n for n, _ in CORRUPTIONS])
 def test_corrupted_checkpoint_value_error_naming_the_file(name: str, corrupt: Any, checkpoint: Path,
                                                           tmp_path: Path) -> None:
-    from compact_agent import policy as cp
+    import compact_agent as cp
 
     ck = _copy_ck(checkpoint, tmp_path)
     corrupt(ck)

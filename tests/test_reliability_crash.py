@@ -177,13 +177,13 @@ def test_sigkill_eval_mid_run_leaves_no_results_and_rerun_completes(tmp_path: Pa
 
 # ------------------------------------------------------------------------------ kill injected between fs steps
 
-_RENAMES = ("replace", "rename")  # os functions that publish a file system change; plus policy._exchange
+_RENAMES = ("replace", "rename")  # os functions that publish a file system change; plus saving._exchange
 
 
 def _sigkill_after(kill_after: int, os_functions: tuple[str, ...]) -> None:
     """In a forked child: SIGKILL this process right after the `kill_after`-th call of the named os functions
-    or of compact_agent.policy's atomic exchange."""
-    from compact_agent import policy as cp
+    or of compact_agent.saving's atomic exchange."""
+    from compact_agent import saving as cp
 
     calls = [0]
 
@@ -203,7 +203,7 @@ def _sigkill_after(kill_after: int, os_functions: tuple[str, ...]) -> None:
 
 def _inject(mode: str, dest: Path, kill_after: int) -> int:
     """Save once, then save again over it in a forked child that SIGKILLs itself right after its
-    `kill_after`-th rename (os.replace, os.rename or compact_agent.policy's atomic exchange); return the
+    `kill_after`-th rename (os.replace, os.rename or compact_agent.saving's atomic exchange); return the
     negative signal number if it was killed, else its exit code (3: it finished before that rename).
 
     A fork, not a fresh interpreter: the same kill, without paying torch's import for every kill point.
@@ -211,14 +211,15 @@ def _inject(mode: str, dest: Path, kill_after: int) -> int:
     import gymnasium as gym
     import torch
 
+    import compact_agent as ca
     import compact_agent.train.checkpoint as ck
-    from compact_agent import policy as cp
+    from compact_agent import saving as cp
     from compact_agent.config import CompactVAConfig
 
     cfg = CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
                                 levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
     torch.manual_seed(0)
-    actor = cp.make_actor(gym.make("memdrive/AllWayStop-v0"), "compact", cfg)
+    actor = ca.make_actor(gym.make("memdrive/AllWayStop-v0"), "compact", cfg)
 
     def save() -> None:
         if mode == "policy":
@@ -257,13 +258,13 @@ def _every_kill_point(mode: str, tmp_path: Path, check: object) -> list[str]:
 
 
 def test_policy_save_killed_after_any_rename_leaves_a_loadable_checkpoint(tmp_path: Path) -> None:
-    from compact_agent import policy as cp
+    from compact_agent import saving as cp
 
     assert _every_kill_point("policy", tmp_path, cp.load) == []
 
 
 def test_train_checkpoint_resave_killed_after_any_rename_is_resumable(tmp_path: Path) -> None:
-    from compact_agent import policy as cp
+    from compact_agent import saving as cp
     from compact_agent.train.checkpoint import latest_checkpoint, read_metadata
 
     def check(out: Path) -> None:

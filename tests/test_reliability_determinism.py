@@ -112,7 +112,7 @@ def one_thread() -> Any:
 
 
 def test_checkpoint_evaluation_is_deterministic_given_the_seed(tmp_path: Path, one_thread: None) -> None:
-    from compact_agent import policy as cp
+    import compact_agent as cp
     from compact_agent.cli import main
     from compact_agent.config import CompactVAConfig
 

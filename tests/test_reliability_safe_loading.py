@@ -85,7 +85,7 @@ def _tiny() -> Any:
 @pytest.fixture(scope="module")
 def train_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real training checkpoint (config.json, model.safetensors, optimizer.safetensors, metadata.json)."""
-    from compact_agent import policy as cp
+    import compact_agent as cp
     from compact_agent.train.checkpoint import save_checkpoint
 
     actor = cp.make_actor(gym.make(memdrive.ENV_IDS[0]), "compact", _tiny())
@@ -105,7 +105,7 @@ def _copy(src: Path, tmp_path: Path) -> Path:
 
 
 def _loaders(ck: Path) -> dict[str, Any]:
-    from compact_agent import policy as cp
+    import compact_agent as cp
     from compact_agent.train.checkpoint import load_actor_weights, load_training_state
 
     def eval_cli() -> None:

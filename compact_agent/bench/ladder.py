@@ -104,7 +104,7 @@ def decision_latency_ms(model: Any, reps: int = 30) -> float:
 
 
 def _cost(run_dir: Path, wall: float, cpu: float) -> dict[str, Any]:
-    from compact_agent.policy import load_model
+    from compact_agent.saving import load_model
     from compact_agent.train.bc import codebook_stats
 
     model = load_model(run_dir / "checkpoints" / "final")
@@ -127,14 +127,15 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
                overrides: Sequence[str] = (), progress: bool = True, batch: int = 1,
                interventions: Sequence[str] = (), device: str = "cpu", backend: str = "local",
-               address: str | None = None) -> dict[str, Any]:
+               address: str | None = None, train_missing: bool = True) -> dict[str, Any]:
     """Train and evaluate every (variant, training seed) cell; return the summary.
 
     `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results).
     `interventions` (mean, shuffle, randomize, remove) are also evaluated on every trained `compact` cell, on
     the same seeds, as cells `compact-s<seed>-intent-<mode>`. `backend="ray"` trains the missing cells as
     parallel Ray tasks (`workers` at a time; OUT must be a directory every Ray node sees) after collecting
-    the dataset once, and evaluates episodes as Ray tasks."""
+    the dataset once, and evaluates episodes as Ray tasks. `train_missing=False` trains nothing: the summary
+    covers the complete cells only (a variant without any is left out)."""
     from compact_agent.latent import INTERVENTIONS
     from compact_agent.ray_backend import check_backend
 
@@ -191,7 +192,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     cells: dict[str, dict[int, dict[str, Any]]] = {v: {} for v in variants}
     intervened: dict[str, dict[int, dict[str, Any]]] = {}
     trained: dict[str, tuple[float, float]] = {}
-    if backend == "ray":
+    if backend == "ray" and train_missing:
         todo = [(v, s) for v in variants for s in train_seeds
                 if not (out / "cells" / f"{cell_name(v, s)}.json").is_file()]
         if todo:
@@ -210,6 +211,9 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
             run_dir = out / "runs" / name
             policy = f"checkpoint:{run_dir / 'checkpoints' / 'final'}"
             cell = load_cell(path, {**eval_settings, "policy": f"cell:{name}"}) if path.is_file() else None
+            if cell is None and not train_missing:
+                _log(progress, f"cell {name}: not trained (--no-train), left out")
+                continue
             if cell is None:
                 if name in trained:
                     wall, cpu = trained[name]
@@ -229,6 +233,9 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                     icell = cell_eval(out / "cells" / f"{iname}.json", f"cell:{iname}", policy,
                                       {"variant": v, "train_seed": s, "intent": mode}, intent=mode)
                     intervened.setdefault(mode, {})[s] = icell
+    cells = {v: row for v, row in cells.items() if row}
+    if ref not in cells:
+        raise ValueError(f"--no-train: the reference variant {ref!r} has no complete cell in {out}")
     summary = summarise(cells, base_cells, ref, env_id, episodes, seed)
     summary["interventions"] = summarise_interventions(cells.get("compact", {}), intervened, base_cells)
     summary["settings"] = settings
@@ -412,6 +419,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="PATH", help="also write the summary JSON here")
     parser.add_argument("--resume", action="store_true", help="continue the ladder in DIR (same settings)")
     parser.add_argument("--no-progress", action="store_true", help="no progress output")
+    parser.add_argument("--no-train", action="store_true",
+                        help="train nothing: summarise the complete cells (with --resume), evaluating only "
+                             "the interventions of complete compact cells")
     from compact_agent.ray_backend import add_backend_arguments
 
     add_backend_arguments(parser)
@@ -423,7 +433,7 @@ def run(args: argparse.Namespace) -> int:
                          workers=args.workers, resume=args.resume, baselines=args.baselines,
                          reference=args.reference, overrides=args.set, progress=not args.no_progress,
                          batch=args.batch, interventions=args.interventions, device=args.device,
-                         backend=args.backend, address=args.address)
+                         backend=args.backend, address=args.address, train_missing=not args.no_train)
     if args.json:
         write_json(args.json, summary)
     print(format_summary(summary))

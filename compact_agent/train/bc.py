@@ -300,8 +300,8 @@ def dagger_rollouts(run: Run, round_: int) -> tuple[TensorDict, dict[str, float]
     import memdrive
 
     from compact_agent.data import future_pose_windows
-    from compact_agent.policy import Stepper
     from compact_agent.rollout import make_env
+    from compact_agent.stepper import Stepper
     from compact_agent.trajectory import poses_to_controls
 
     g = run.recipe.dagger

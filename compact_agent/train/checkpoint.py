@@ -7,7 +7,7 @@ Layout of `<out>/checkpoints/<phase>-<counter>/`:
   actor's network, and the frozen BC reference is the run's `bc` checkpoint, so nothing else holds weights);
 - `optimizer.safetensors`: every optimizer's tensors and the torch RNG state; the non-tensor part of the
   state dicts (param groups, hyper-parameters) is JSON in the safetensors header. Plain tensors only, so
-  nothing is unpickled (`compact_agent.policy.load` accepts exactly these file names);
+  nothing is unpickled (`compact_agent.saving.load` accepts exactly these file names);
 - `metadata.json`: recipe, data, git commit, metrics at save, step counters, numpy and Python RNG states.
 
 `<out>/latest` is a relative symlink to the newest complete checkpoint, replaced atomically.
@@ -31,8 +31,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from compact_agent.io import CHECKSUMS, sha256_file, verify_checksums
-from compact_agent.policy import replace_dir
+from compact_agent.io import CHECKSUMS, plain, sha256_file, verify_checksums
+from compact_agent.saving import replace_dir
 
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
@@ -136,20 +136,10 @@ def _write_checkpoint_files(tmp: Path, actor: torch.nn.Module, metadata: Mapping
     meta["rng"] = js_rng
     # sha256 of every file (weights, config, optimizer): `load_training_state` and `checkpoint check` verify.
     meta["files"] = {f.name: sha256_file(f) for f in sorted(tmp.iterdir()) if f.name != CHECKSUMS}
-    (tmp / METADATA).write_text(json.dumps(meta, indent=1, default=_json_default))
+    (tmp / METADATA).write_text(json.dumps(plain(meta, "metadata"), indent=1))
     for f in tmp.iterdir():  # a checkpoint must survive a power cut, not only a killed process
         with open(f, "rb") as fh:
             os.fsync(fh.fileno())
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, (np.integer, np.floating)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"metadata value {obj!r} of type {type(obj).__name__} is not JSON-serialisable")
 
 
 def _point_latest(out: Path, target: Path) -> None:

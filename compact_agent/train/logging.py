@@ -11,6 +11,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from compact_agent.io import plain
+
 METRICS_FILE = "metrics.jsonl"
 
 
@@ -43,7 +45,7 @@ class RunLogger:
         """Write one record: `{"phase", "step", "time", **values}`; non-finite floats are written as null."""
         record: dict[str, Any] = {"phase": phase, "step": int(step), "time": time.time()}
         for key, value in values.items():
-            value = _plain(value)
+            value = plain(value, key)
             if isinstance(value, float) and not math.isfinite(value):
                 value = None
             record[key] = value
@@ -70,14 +72,6 @@ class RunLogger:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _plain(value: Any) -> Any:
-    if hasattr(value, "item") and getattr(value, "numel", lambda: 1)() == 1:
-        return value.item()  # torch / numpy scalars
-    if isinstance(value, Mapping):
-        return {k: _plain(v) for k, v in value.items()}
-    return value
 
 
 def read_metrics(out: str | Path, phase: str | None = None) -> list[dict[str, Any]]:

@@ -1,0 +1,136 @@
+"""Policy checkpoints: `config.json` + `model.safetensors` (+ `checksums.json`), written atomically, loaded
+without unpickling anything; the atomic directory swap the training checkpoints use too."""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from compact_agent.backbone import CompactVA
+from compact_agent.config import CompactVAConfig
+from compact_agent.io import CHECKSUMS, verify_checksums, write_checksums
+from compact_agent.policy import CompactVAActor, actor_from_model, get_model
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+# Files a checkpoint directory may also hold (written by the trainers); never read by `load`.
+_ALLOWED_EXTRA = {"metadata.json", "optimizer.safetensors", CHECKSUMS}
+
+
+def _exchange(a: Path, b: Path) -> None:
+    """Swap two existing directory entries in one atomic step (Linux renameat2 RENAME_EXCHANGE)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    fn = getattr(libc, "renameat2", None)
+    if fn is None:
+        raise OSError(errno.ENOSYS, "renameat2 is not available", str(b))
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err), str(b))
+
+
+def replace_dir(tmp: Path, dest: Path) -> None:
+    """Put the complete directory `tmp` at `dest` atomically; an existing `dest` ends up at `tmp`.
+
+    A new `dest` is one rename; an existing one is swapped in one atomic exchange, so a crash at any point
+    leaves either the old or the new complete directory at `dest`. The caller removes `tmp` afterwards.
+    """
+    if not dest.exists():
+        os.replace(tmp, dest)
+        return
+    try:
+        _exchange(tmp, dest)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+            raise
+        warnings.warn(f"{dest}: the filesystem cannot exchange directories atomically ({exc}); "
+                      "overwriting with two renames (a crash between them leaves no checkpoint)", stacklevel=3)
+        old = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
+        os.replace(dest, old / dest.name)
+        os.replace(tmp, dest)
+        shutil.rmtree(old)
+
+
+def save(actor: Any, path: str | os.PathLike[str]) -> Path:
+    """Write `config.json` + `model.safetensors` (+ their sha256 in `checksums.json`) to `path` atomically.
+
+    The files go to a temporary sibling directory first; a new `path` is then created by one rename, an
+    existing one is swapped with the temporary directory in one atomic exchange, so a crash at any point
+    leaves either the old or the new complete checkpoint at `path` (at worst plus a hidden temporary dir).
+    """
+    model = get_model(actor)
+    dest = Path(path)
+    if dest.exists() and not dest.is_dir():
+        raise ValueError(f"{dest}: exists and is not a directory")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
+    try:
+        (tmp / CONFIG_FILE).write_text(model.cfg.to_json())
+        tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+        save_file(tensors, str(tmp / WEIGHTS_FILE))
+        write_checksums(tmp, [CONFIG_FILE, WEIGHTS_FILE])  # verified by every load
+        replace_dir(tmp, dest)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)  # after an exchange this is the previous version
+    return dest
+
+
+def load_model(path: str | os.PathLike[str]) -> CompactVA:
+    """Load a CompactVA network from a checkpoint directory (safetensors + JSON only, never pickles)."""
+    d = Path(path)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: checkpoint directory not found")
+    names = {p.name for p in d.iterdir()}
+    missing = {CONFIG_FILE, WEIGHTS_FILE} - names
+    if missing:
+        raise ValueError(f"{d}: missing {sorted(missing)}; a checkpoint is {CONFIG_FILE} + {WEIGHTS_FILE}")
+    extra = names - {CONFIG_FILE, WEIGHTS_FILE} - _ALLOWED_EXTRA
+    if extra:
+        raise ValueError(f"{d}: unexpected files {sorted(extra)}; refusing to load anything but "
+                         f"{CONFIG_FILE}, {WEIGHTS_FILE} (+ {sorted(_ALLOWED_EXTRA)})")
+    cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
+    verify_checksums(d)  # flipped bytes inside the tensor data would otherwise load silently
+    try:
+        cfg = CompactVAConfig.from_json(cfg_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{cfg_path}: not valid JSON ({exc})") from exc
+    except (ValueError, TypeError) as exc:  # TypeError: a field of the wrong kind reaches the dataclass
+        raise ValueError(f"{cfg_path}: {exc}") from exc
+    try:
+        tensors = load_file(str(w_path))
+    except SafetensorError as exc:
+        raise ValueError(f"{w_path}: not a readable safetensors file ({exc})") from exc
+    model = CompactVA(cfg)
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        # torch's message is multi-line; keep its first lines, which name the mismatching tensors.
+        detail = "; ".join(line.strip() for line in str(exc).splitlines()[1:4] if line.strip())
+        raise ValueError(f"{d}: weights in {WEIGHTS_FILE} do not match {CONFIG_FILE}: {detail}") from exc
+    return model.eval()
+
+
+def load(path: str | os.PathLike[str]) -> CompactVAActor:
+    """Load an actor saved by `save`."""
+    return actor_from_model(load_model(path))
+
+
+def load_pretrained(name: str) -> CompactVAActor:
+    """A shipped pretrained policy by name (`compact-agent pretrained` lists them)."""
+    from importlib.resources import as_file
+
+    from compact_agent.pretrained import pretrained_dir
+
+    with as_file(pretrained_dir(name)) as path:
+        return load(path)
