@@ -72,6 +72,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"compact-agent {args.command}: interrupted", file=sys.stderr)
         return 130
+    except (ImportError, RuntimeError) as exc:
+        # A missing extra and a worker pool that lost its workers are reported in one line; other errors
+        # of these types are bugs and keep their traceback.
+        from compact_agent.ray_backend import MissingExtraError
+        from compact_agent.rollout import WorkerDied
+
+        if isinstance(exc, (MissingExtraError, WorkerDied)):
+            print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":

@@ -19,6 +19,10 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 _LAST_JOB: dict[str, str] = {}  # per worker process: the job whose init ran last
 
 
+class MissingExtraError(ImportError):
+    """An optional dependency that the requested feature needs is not installed."""
+
+
 def check_backend(backend: str, address: str | None = None) -> None:
     """Refuse an unknown backend, or an address without the Ray backend, naming the value."""
     if backend not in BACKENDS:
@@ -34,7 +38,7 @@ def require_ray() -> Any:
     try:
         import ray
     except ImportError:
-        raise RuntimeError("--backend ray needs Ray, which is not installed: pip install 'compact-agent[ray]'") from None
+        raise MissingExtraError("--backend ray needs Ray, which is not installed: pip install 'compact-agent[ray]'") from None
     return ray
 
 

@@ -90,3 +90,29 @@ def test_eval_with_two_workers_survives_a_sigkilled_worker(tmp_path: Path) -> No
     res = json.loads(js.read_text())
     assert [r["seed"] for r in res["records"]] == list(range(7, 47))
     assert res["metrics"] == json.loads(json.dumps(ref["metrics"]))
+
+
+def test_backend_ray_without_ray_is_a_one_line_error_naming_the_extra(monkeypatch: pytest.MonkeyPatch,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    from compact_agent.cli import main
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError, as when not installed
+    assert main(["eval", "--env", ENV, "--policy", "rule-history", "--episodes", "1", "--backend", "ray"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "pip install 'compact-agent[ray]'" in err
+    with pytest.raises(ValueError, match="--address 'auto' is for --backend ray"):
+        list(run_tasks(_threads, [1], 1, address="auto"))
+
+
+def test_cli_reports_dead_workers_in_one_line(monkeypatch: pytest.MonkeyPatch,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    import compact_agent.evaluate as ev
+    from compact_agent.cli import main
+
+    def dead(*args: object, **kwargs: object) -> None:
+        raise WorkerDied("a evaluation worker process died 3 times (killed or out of memory); 2 task(s) unfinished")
+
+    monkeypatch.setattr(ev, "evaluate", dead)
+    assert main(["eval", "--env", ENV, "--policy", "rule-history", "--episodes", "1"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "died 3 times" in err
