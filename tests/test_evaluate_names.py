@@ -10,6 +10,7 @@ import memdrive
 import numpy as np
 import pytest
 import torch
+from conftest import TINY
 
 from compact_agent import evaluate as ev
 from compact_agent.cli import main as cli_main
@@ -23,8 +24,7 @@ def test_checkpoint_of_a_run_directory_resolves_to_its_latest(tmp_path: Path) ->
 
     env = gym.make(ENV)
     torch.manual_seed(0)
-    cfg = ca.CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
-                                   levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    cfg = ca.CompactVAConfig.small("compact", **TINY)
     actor = ca.make_actor(env, config=cfg)
     run = tmp_path / "run"
     save_checkpoint(run, "bc-0000001", actor, {"phase": "bc"}, np_rng=np.random.default_rng(0))
@@ -52,8 +52,7 @@ def test_batched_evaluation_equals_the_one_env_path_per_seed(tmp_path: Path) -> 
     import compact_agent as ca
 
     torch.manual_seed(1)
-    cfg = ca.CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
-                                   levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    cfg = ca.CompactVAConfig.small("compact", **TINY)
     path = ca.save(ca.make_actor(gym.make(ENV), config=cfg), tmp_path / "ck")
     one = ev.evaluate(ENV, f"checkpoint:{path}", episodes=6, seed=40, expert=None, progress=False)
     many = ev.evaluate(ENV, f"checkpoint:{path}", episodes=6, seed=40, expert=None, progress=False, batch=4)
@@ -68,8 +67,7 @@ def test_device_cpu_works_and_cuda_without_cuda_is_one_line(tmp_path: Path, caps
     import compact_agent as ca
 
     torch.manual_seed(1)
-    cfg = ca.CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
-                                   levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    cfg = ca.CompactVAConfig.small("compact", **TINY)
     path = ca.save(ca.make_actor(gym.make(ENV), config=cfg), tmp_path / "ck")
     for device in ("cpu", "auto"):
         assert cli_main(["eval", "--env", ENV, "--policy", f"checkpoint:{path}", "--episodes", "1",

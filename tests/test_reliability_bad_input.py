@@ -19,6 +19,7 @@ import gymnasium as gym
 import memdrive
 import numpy as np
 import pytest
+from conftest import TINY
 
 # ------------------------------------------------------------------------------------------- env configs
 
@@ -118,8 +119,7 @@ def test_model_config_rejects(changes: dict, match: str) -> None:
 def _tiny() -> Any:
     from compact_agent.config import CompactVAConfig
 
-    return CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
-                                 levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    return CompactVAConfig.small("compact", **TINY)
 
 
 @pytest.fixture(scope="module")

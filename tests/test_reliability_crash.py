@@ -21,6 +21,7 @@ from pathlib import Path
 import memdrive
 import numpy as np
 import pytest
+from conftest import TINY
 
 ENV = memdrive.ENV_IDS[1]
 CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -216,8 +217,7 @@ def _inject(mode: str, dest: Path, kill_after: int) -> int:
     from compact_agent import saving as cp
     from compact_agent.config import CompactVAConfig
 
-    cfg = CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
-                                levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    cfg = CompactVAConfig.small("compact", **TINY)
     torch.manual_seed(0)
     actor = ca.make_actor(gym.make("memdrive/AllWayStop-v0"), "compact", cfg)
 

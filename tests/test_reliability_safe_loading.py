@@ -21,6 +21,7 @@ import memdrive
 import numpy as np
 import pytest
 import torch
+from conftest import TINY
 
 
 class Payload:
@@ -78,8 +79,7 @@ def test_payloads_really_execute_when_unpickled(tmp_path: Path) -> None:
 def _tiny() -> Any:
     from compact_agent.config import CompactVAConfig
 
-    return CompactVAConfig.small("compact", d_model=32, n_heads=2, n_layers=1, history=8,
-                                 levels=((2, 16), (2, 4), (4, 1)), ego_history=4)
+    return CompactVAConfig.small("compact", **TINY)
 
 
 @pytest.fixture(scope="module")

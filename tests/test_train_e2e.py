@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import TINY
 from safetensors.torch import load_file
 
 import compact_agent
@@ -30,8 +31,7 @@ from compact_agent.train.recipe import load_recipe, parse_recipe
 ENV = "memdrive/OccludedCrossing-v0"
 ROOT = Path(__file__).resolve().parents[1]
 # The model tests' CPU-sized configuration (8 frames of history).
-TINY_MODEL = {"d_model": 32, "n_heads": 2, "n_layers": 1, "history": 8, "levels": [[2, 16], [2, 4], [4, 1]],
-              "ego_history": 4}
+TINY_MODEL = {**TINY, "levels": [list(x) for x in TINY["levels"]]}
 
 
 def tiny_recipe(root: Path, **sections: dict) -> dict:
