@@ -161,7 +161,8 @@ def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool
     if not episodes:
         return tables
     for env_id in envs:
-        names = [n for n, rec in sorted(index().items()) if rec["env"] == env_id]
+        # Training seed 0 of each variant: one row per variant keeps the quickstart to a minute or two.
+        names = [n for n, rec in sorted(index().items()) if rec["env"] == env_id and rec["train_seed"] == 0]
         if not names:
             continue
         rows = {f"pretrained:{n}": evaluate(env_id, f"pretrained:{n}", episodes=episodes, seed=seed, batch=16,

@@ -35,7 +35,7 @@ def test_pretrained_table_evaluates_the_shipped_policies(capsys: pytest.CaptureF
 
     env_id = next(iter(index().values()))["env"]
     tables = quickstart._pretrained_tables([env_id], 2, 100_000, progress=False)
-    names = {f"pretrained:{n}" for n, r in index().items() if r["env"] == env_id}
+    names = {f"pretrained:{n}" for n, r in index().items() if r["env"] == env_id and r["train_seed"] == 0}
     assert set(tables[env_id]) == names | {"rule-memoryless"}
     assert "shipped pretrained policies" in capsys.readouterr().out
     assert quickstart._pretrained_tables([env_id], 0, 100_000, progress=False) == {}
