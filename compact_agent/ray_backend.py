@@ -1,21 +1,20 @@
 """The Ray backend of `rollout.run_tasks`: the same picklable tasks as Ray tasks, on a local Ray or a cluster.
 
 Ray is optional (the `ray` extra) and imported only here and by the PPO collector (`train/ppo.py`). A task
-runs `init(*initargs)` once per worker process and job, then `fn(task)`, exactly as a local pool worker does,
+runs `init(*initargs)` once per worker process and job (`rollout.run_tasks` passes the same worker set-up the
+local pool runs: one torch thread, then the job's init), then `fn(task)`,
 so every caller of `run_tasks` (eval, collect, bench suite, the ladder) gets the same results on both backends.
 """
 
 from __future__ import annotations
 
 import hashlib
-import os
 import pickle
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
-_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 _LAST_JOB: dict[str, str] = {}  # per worker process: the job whose init ran last
 
 
@@ -64,11 +63,6 @@ def ray_session(address: str | None, num_cpus: int) -> Iterator[Any]:
 def _call(fn: Callable[[Any], Any], init: Callable[..., None] | None, initargs: Sequence[Any], job: str,
           task: Any) -> Any:
     if _LAST_JOB.get("job") != job:  # Ray reuses worker processes across jobs: re-run this job's init
-        for name in _THREAD_VARS:
-            os.environ[name] = "1"
-        import torch
-
-        torch.set_num_threads(1)
         if init is not None:
             init(*initargs)
         _LAST_JOB["job"] = job

@@ -229,16 +229,21 @@ class WorkerDied(RuntimeError):
     """A worker process died more often than the pool may restart."""
 
 
-def _init_worker(init: Callable[..., None] | None, initargs: Sequence[Any]) -> None:
+def _prepare_worker(init: Callable[..., None] | None, initargs: Sequence[Any]) -> None:
+    """A worker's start, on either backend: one torch thread, then the job's own init."""
     for name in WORKER_THREADS_ENV:
         os.environ[name] = "1"
     import torch  # set before any torch op of this process starts the intra-op pool
 
     torch.set_num_threads(1)
-    # A SIGKILLed parent cannot stop its workers; without this they would wait forever on its queue.
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     if init is not None:
         init(*initargs)
+
+
+def _init_worker(init: Callable[..., None] | None, initargs: Sequence[Any]) -> None:
+    # A SIGKILLed parent cannot stop its workers; without this they would wait forever on its queue.
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+    _prepare_worker(init, initargs)
 
 
 def _exit_with_parent(parent: int, period: float = 0.5) -> None:
@@ -263,7 +268,8 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Iterable[Any], workers: int,
 
     check_backend(backend, address)
     if backend == "ray":
-        yield from run_tasks_ray(fn, tasks, workers, init, initargs, restarts, what, address, died=WorkerDied)
+        yield from run_tasks_ray(fn, tasks, workers, _prepare_worker, (init, tuple(initargs)), restarts, what, address,
+                                 died=WorkerDied)
         return
     items = list(tasks)
     todo = list(range(len(items)))  # indices: equal tasks stay distinct

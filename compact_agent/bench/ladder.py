@@ -144,7 +144,6 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     for mode in interventions:
         if mode not in INTERVENTIONS or mode == "none":
             raise ValueError(f"--interventions: {mode!r} is not one of {[m for m in INTERVENTIONS if m != 'none']}")
-    from compact_agent.train.cli import train
     from compact_agent.train.recipe import VARIANTS, load_recipe, resolve_recipe
 
     require_int("episodes", episodes, 1)
@@ -196,10 +195,14 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         todo = [(v, s) for v in variants for s in train_seeds
                 if not (out / "cells" / f"{cell_name(v, s)}.json").is_file()]
         if todo:
-            _collect_once(cell_recipe(recipe_data, todo[0][0], todo[0][1], out), out, address)
+            # Once, before the cells train in parallel: they would race to collect the shared OUT/data.
+            from compact_agent.train.cli import collect_datasets
+
+            collect_datasets(cell_recipe(recipe_data, *todo[0], out), out, progress=False, backend="ray",
+                             address=address)
             from compact_agent.rollout import run_tasks
 
-            jobs = [(recipe_data, v, s, str(out), device) for v, s in todo]
+            jobs = [(recipe_data, v, s, str(out), device, False) for v, s in todo]
             for _, (name, wall, cpu) in run_tasks(_train_cell, jobs, workers, what="ladder cell", backend=backend,
                                                   address=address):
                 _log(progress, f"cell {name}: trained on Ray in {wall:.0f} s")
@@ -215,13 +218,10 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                 _log(progress, f"cell {name}: not trained (--no-train), left out")
                 continue
             if cell is None:
-                if name in trained:
-                    wall, cpu = trained[name]
-                else:
+                if name not in trained:
                     _log(progress, f"cell {name}: training in {run_dir}")
-                    t0, c0 = time.perf_counter(), _cpu_s()
-                    train(cell_recipe(recipe_data, v, s, out), run_dir, resume=True, progress=progress, device=device)
-                    wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
+                    trained[name] = _train_cell((recipe_data, v, s, str(out), device, progress))[1:]
+                wall, cpu = trained[name]
                 cost = _cost(run_dir, wall, cpu)
                 cost["resumed"] = (run_dir / "metrics.jsonl").is_file() and _was_resumed(run_dir)
                 cell = cell_eval(path, f"cell:{name}", policy, {"variant": v, "train_seed": s, "cost": cost})
@@ -245,29 +245,15 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     return summary
 
 
-def _collect_once(recipe: Any, out: Path, address: str | None) -> None:
-    """Collect the ladder's shared dataset (OUT/data) before cells train in parallel, as Ray tasks."""
-    from compact_agent.collect import collect, staging_dir
-    from compact_agent.train.cli import dataset_path
-
-    root, d = out / "data", recipe.dataset
-    for env_id in recipe.env:
-        path = dataset_path(recipe, out, env_id)
-        if not path.exists():
-            dataset_id = path.relative_to(root).as_posix()
-            collect(env_id, d.policy, d.episodes, d.seed, root, workers=d.workers, dataset_id=dataset_id,
-                    resume=staging_dir(root, dataset_id).exists(), progress=False, backend="ray", address=address)
-
-
-def _train_cell(job: tuple[Mapping[str, Any], str, int, str, str]) -> tuple[str, float, float]:
-    """One cell's training (a Ray task): returns its name, wall and CPU seconds."""
+def _train_cell(job: tuple[Mapping[str, Any], str, int, str, str, bool]) -> tuple[str, float, float]:
+    """One cell's training (in the driver, or as a Ray task): returns its name, wall and CPU seconds."""
     from compact_agent.train.cli import train
 
-    recipe_data, variant, seed, out, device = job
+    recipe_data, variant, seed, out, device, progress = job
     name = cell_name(variant, seed)
     t0, c0 = time.perf_counter(), _cpu_s()
     train(cell_recipe(recipe_data, variant, seed, Path(out)), Path(out) / "runs" / name, resume=True,
-          progress=False, device=device)
+          progress=progress, device=device)
     return name, time.perf_counter() - t0, _cpu_s() - c0
 
 

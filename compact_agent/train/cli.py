@@ -74,24 +74,34 @@ def dataset_path(recipe: Any, out: Path, env_id: str) -> Path:
     return path
 
 
-def ensure_datasets(run: Run) -> dict[str, str]:
-    """Collect each env's expert dataset unless it already exists (resuming an interrupted collection)."""
+def collect_datasets(recipe: Any, out: Path, progress: bool = True, backend: str = "local",
+                     address: str | None = None) -> tuple[dict[str, str], dict[str, float]]:
+    """Collect each env's expert dataset unless it already exists (resuming an interrupted collection);
+    return every env's dataset path and the wall seconds of those collected now."""
     from compact_agent.collect import collect, staging_dir
 
-    d = run.recipe.dataset
-    root = dataset_root(run.recipe, run.out)
-    paths = {}
-    for env_id in run.recipe.env:
-        path = dataset_path(run.recipe, run.out, env_id)
+    d = recipe.dataset
+    root = dataset_root(recipe, out)
+    paths, walls = {}, {}
+    for env_id in recipe.env:
+        path = dataset_path(recipe, out, env_id)
         if not path.exists():
             # The id is the path under the root: nested (memdrive/occluded-crossing/expert-v0) or flat.
             dataset_id = path.relative_to(root).as_posix()
             t0 = time.perf_counter()
             collect(env_id, d.policy, d.episodes, d.seed, root, workers=d.workers,
-                    resume=staging_dir(root, dataset_id).exists(), dataset_id=dataset_id, progress=run.progress)
-            run.logger.log("collect", 0, {"env": env_id, "episodes": d.episodes,
-                                          "wall_s": time.perf_counter() - t0})
+                    resume=staging_dir(root, dataset_id).exists(), dataset_id=dataset_id, progress=progress,
+                    backend=backend, address=address)
+            walls[env_id] = time.perf_counter() - t0
         paths[env_id] = str(path)
+    return paths, walls
+
+
+def ensure_datasets(run: Run) -> dict[str, str]:
+    """Collect each env's expert dataset unless it already exists (resuming an interrupted collection)."""
+    paths, walls = collect_datasets(run.recipe, run.out, run.progress)
+    for env_id, wall in walls.items():
+        run.logger.log("collect", 0, {"env": env_id, "episodes": run.recipe.dataset.episodes, "wall_s": wall})
     return paths
 
 
