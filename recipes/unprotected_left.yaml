@@ -1,8 +1,8 @@
 # BC (+ DAgger) on expert rollouts, then PPO fine-tuning, on the unprotected-left-turn scenario.
-# Sized for the goal of issue 4, BC in <= 30 CPU-minutes: a CPU-sized model (d_model 32, 1 layer) with a
-# 10 s / 40-frame hierarchical memory (116 tokens): in OccludedCrossing the car seen on the approach is
-# hidden for a median 5 s and up to 7 s before it reappears, so the 5 s memory of session 1 lost it.
-# ~1 CPU-s per BC step. Results and what each setting is for: docs/training.md.
+# The OccludedCrossing recipe's model and training settings (d_model 32, 1 layer, 10 s / 40-frame memory of
+# 116 tokens; 2,000 expert episodes; DAgger driven by the student alone), so that the ablation ladder trains
+# every scenario the same way. The session-2 recipe (300 episodes, DAgger beta 0.5) reached 46-54% success.
+# Results and what each setting is for: docs/training.md and docs/ladder.md.
 name: unprotected_left
 env: memdrive/UnprotectedLeft-v0
 variant: compact
@@ -14,11 +14,11 @@ model:
   levels: [[4, 4], [6, 2], [30, 1]]   # 10 s / 40 frames; 116 memory tokens
 dataset:
   policy: expert
-  episodes: 300
+  episodes: 2000
   seed: 0
   workers: 2
 bc:
-  steps: 1200
+  steps: 1100
   batch: 16
   lr: 1.0e-3
   weight_decay: 0.01
@@ -33,12 +33,12 @@ bc:
   action_weight: 1.0   # + CE of the executed action token
   change_weight: 3.0   # key frames (the expert changes its action) weigh 4x: counters the copycat shortcut
   start_frac: 0.5      # half the slices start at an episode start (all their steps have exact memory)
-dagger:
+dagger:              # driven by the student alone (beta 0), as on OccludedCrossing
   rounds: 2
-  episodes: 40
-  beta: 0.5
+  episodes: 50
+  beta: 0.0
   beta_decay: 0.5
-  steps: 250
+  steps: 200
   seed: 50000
 ppo:
   frames: 8192
