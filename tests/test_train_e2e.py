@@ -269,3 +269,47 @@ def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path
     assert {"final", "bc", "ppo_best"} <= set(ev) and "ppo_best - bc" in ev["paired"]
     with pytest.raises(ValueError, match="overlap the evaluation seeds"):
         parse_recipe({**rec, "ppo": {**rec["ppo"], "val_seed": 1000}})
+
+
+def test_ppo_from_init_weights_needs_no_dataset(tmp_path: Path) -> None:
+    """init=checkpoint:PATH with bc.steps 0 and no DAgger: PPO starts from those weights, no data collected;
+    a checkpoint of another model is refused before the run directory is written."""
+    from compact_agent.saving import save
+    from compact_agent.train.cli import build_actor
+
+    base = parse_recipe(tiny_recipe(tmp_path / "no-data", eval={"episodes": 0}))
+    torch.manual_seed(123)  # weights unlike the run's own seeded init
+    src = save(build_actor(base), tmp_path / "init")
+    rec = tiny_recipe(tmp_path / "no-data", init=f"checkpoint:{src}", bc={"steps": 0}, eval={"episodes": 0})
+    out = tmp_path / "run"
+    summary = train(parse_recipe(rec), out, progress=False)
+    assert not (tmp_path / "no-data").exists()  # nothing was collected
+    assert summary["counters"]["bc_step"] == 0 and summary["counters"]["ppo_frames"] == 32
+    start, final = _weights(out / "checkpoints" / "bc"), _weights(out / "checkpoints" / "final")
+    assert all(torch.equal(v, start[k]) for k, v in _weights(src).items())  # BC alone == the init weights
+    assert any(not torch.equal(v, start[k]) for k, v in final.items())  # and PPO moved them
+
+    other = tiny_recipe(tmp_path / "no-data", init=f"checkpoint:{src}", bc={"steps": 0},
+                        model={**TINY_MODEL, "d_model": 16})
+    with pytest.raises(ValueError, match="d_model: recipe 16 vs init 32"):
+        train(parse_recipe(other), tmp_path / "refused", progress=False)
+    assert not (tmp_path / "refused").exists()
+    for bad in ("checkpoint:", "weights.pt", "pretrained"):
+        with pytest.raises(ValueError, match="init: expected 'pretrained:NAME' or 'checkpoint:PATH'"):
+            parse_recipe({**rec, "init": bad})
+    with pytest.raises(ValueError, match="unknown pretrained policy 'nope'"):
+        train(parse_recipe({**rec, "init": "pretrained:nope"}), tmp_path / "nope", progress=False)
+
+
+def test_batched_final_evaluation_equals_one_env(tmp_path: Path, data_root: Path) -> None:
+    """eval.batch steps the checkpoints' evaluation envs in lockstep; the per-seed results are the same."""
+    runs = {}
+    for batch in (1, 3):
+        rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 0},
+                          eval={"episodes": 3, "batch": batch, "baselines": []})
+        train(parse_recipe(rec), tmp_path / f"b{batch}", progress=False)
+        ev = json.loads((tmp_path / f"b{batch}" / "eval" / ENV.replace("/", "_") / "final.json").read_text())
+        runs[batch] = [(e["seed"], e["success"], e["steps"], e["return"]) for e in ev["records"]]
+    assert runs[1] == runs[3]
+    with pytest.raises(ValueError, match="eval.batch"):
+        parse_recipe(tiny_recipe(data_root, eval={"batch": 0}))

@@ -147,8 +147,6 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
                                  "resume with the same recipe and --set values, or use another --out")
     elif latest is not None or recipe_file.is_file():
         raise ValueError(f"--out {str(out)!r} already holds a run; pass --resume to continue it or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(recipe_file, json.dumps(recipe.to_dict(), indent=1))  # a torn one would break --resume
 
     if recipe.threads:
         torch.set_num_threads(recipe.threads)
@@ -158,6 +156,15 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
     np.random.seed(recipe.seed)
     torch.manual_seed(recipe.seed)
     np_rng = np.random.default_rng(recipe.seed)
+    # The model is built right after seeding, as before datasets existed in the run, so inits are unchanged.
+    from compact_agent.policy import get_model
+    from compact_agent.train.checkpoint import load_actor_weights
+
+    actor = build_actor(recipe)
+    if latest is None and recipe.init:  # a wrong init is refused before the run directory is written
+        load_init_weights(get_model(actor), recipe.init)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(recipe_file, json.dumps(recipe.to_dict(), indent=1))  # a torn one would break --resume
     meta = read_metadata(latest) if latest is not None else {}
     state = RunState.from_dict(meta["counters"]) if meta else RunState()
 
@@ -166,17 +173,15 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
                    resume_from=latest, resume_meta=meta, metrics=dict(meta.get("metrics", {})))
         if latest is not None:
             logger.log("resume", 0, {"checkpoint": str(latest), **state.to_dict()})
-        run_.data = ensure_datasets(run_)
-        run_.actor = build_actor(recipe)
-        from compact_agent.policy import get_model
-
-        get_model(run_.actor).to(dev)
+        run_.actor = actor
         if latest is not None:
-            from compact_agent.train.checkpoint import load_actor_weights
-
             load_actor_weights(get_model(run_.actor), latest)
+        get_model(run_.actor).to(dev)
+        if recipe.bc.steps or recipe.dagger.rounds:  # PPO from `init` alone needs no dataset
+            run_.data = ensure_datasets(run_)
         if "bc" not in state.phases_done:
-            bc.train_bc(run_)
+            if recipe.bc.steps:
+                bc.train_bc(run_)
             state.phases_done.append("bc")
         if recipe.dagger.rounds and "dagger" not in state.phases_done:
             bc.train_dagger(run_)
@@ -200,6 +205,31 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
                    "checkpoint": str(out / "checkpoints" / "final"), "metrics": run_.metrics}
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
+
+
+def load_init_weights(model: Any, init: str) -> None:
+    """Load the weights of `init` ("pretrained:NAME" or "checkpoint:PATH") into `model`, whose config must match."""
+    from importlib.resources import as_file
+
+    from compact_agent.config import CompactVAConfig
+    from compact_agent.pretrained import pretrained_dir
+    from compact_agent.saving import CONFIG_FILE
+    from compact_agent.train.checkpoint import load_actor_weights
+
+    kind, ref = init.split(":", 1)
+    source = pretrained_dir(ref) if kind == "pretrained" else Path(ref)  # pretrained_dir names the valid names
+    with as_file(source) as path:
+        cfg_file = Path(path) / CONFIG_FILE
+        if not cfg_file.is_file():
+            raise FileNotFoundError(f"init={init!r}: {cfg_file} not found; expected a checkpoint directory")
+        theirs = CompactVAConfig.from_json(cfg_file.read_text()).to_dict()
+        ours = model.cfg.to_dict()
+        diff = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
+        if diff:
+            detail = ", ".join(f"{k}: recipe {ours.get(k)!r} vs init {theirs.get(k)!r}" for k in diff)
+            raise ValueError(f"init={init!r}: its model differs from the recipe's ({detail}); set the recipe's "
+                             "variant and model: to those of the init checkpoint")
+        load_actor_weights(model, path)
 
 
 def evaluate_run(run_: Run) -> dict[str, Any]:
@@ -229,8 +259,9 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
             # The full results (every episode's record) are kept so that any pair can be compared later.
             path = run_.out / "eval" / env_id.replace("/", "_") / f"{label}.json"
             path.parent.mkdir(parents=True, exist_ok=True)
+            batch = r.eval.batch if policy.startswith("checkpoint:") else 1
             res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers,
-                           json_path=path, progress=run_.progress)
+                           json_path=path, progress=run_.progress, batch=batch)
             full[label] = res
             results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
             run_.logger.log("eval", 0, {"env": env_id, "policy": label, **res["metrics"]})

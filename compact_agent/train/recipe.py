@@ -115,6 +115,7 @@ class EvalSpec:
     episodes: int = 20
     seed: int = 100_000
     workers: int = 1
+    batch: int = 1  # envs stepped in lockstep with one batched forward when evaluating checkpoints (same results)
     baselines: list[str] = field(default_factory=lambda: ["rule-memoryless"])
 
 
@@ -135,6 +136,9 @@ class Recipe:
     checkpoint_every: int = 200  # BC/DAgger steps between checkpoints; PPO checkpoints every iteration
     keep_checkpoints: int = 3
     threads: int = 0  # 0: leave torch's thread count alone
+    # Start from trained weights instead of a fresh model: "pretrained:NAME" or "checkpoint:PATH", whose model
+    # configuration must equal the recipe's. With bc.steps 0 and no DAgger, no dataset is needed (PPO only).
+    init: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         """The recipe as plain JSON-able data (what metadata.json records)."""
@@ -382,6 +386,7 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("eval.episodes", e.episodes, allow_zero=True)
     _positive("eval.seed", e.seed, allow_zero=True)
     _positive("eval.workers", e.workers)
+    _positive("eval.batch", e.batch)
     for i, name in enumerate(e.baselines):
         if name not in ("expert", "rule-history", "rule-memoryless", "random") and not name.startswith(
             ("checkpoint:", "sb3:")
@@ -404,6 +409,8 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("checkpoint_every", recipe.checkpoint_every)
     _positive("keep_checkpoints", recipe.keep_checkpoints)
     _positive("threads", recipe.threads, allow_zero=True)
+    if recipe.init and not (recipe.init.startswith(("pretrained:", "checkpoint:")) and recipe.init.split(":", 1)[1]):
+        raise ValueError(f"init: expected 'pretrained:NAME' or 'checkpoint:PATH' (or empty), got {recipe.init!r}")
     model_config(recipe)  # builds (and so validates) the model configuration
     return recipe
 
