@@ -123,3 +123,17 @@ def test_model_config_takes_bc_values() -> None:
     assert (cfg.variant, cfg.d_model, cfg.lambda_kl, cfg.horizon) == ("short", 32, 0.3, 6)
     with pytest.raises(ValueError, match="bc.T"):
         parse_recipe({"bc": {"T": 4}})
+
+
+def test_shipped_ppo_recipes_start_from_a_matching_pretrained_policy() -> None:
+    """The *_ppo recipes fine-tune a shipped policy on the -v1 reward: their init loads into their model."""
+    from compact_agent.policy import get_model
+    from compact_agent.train.cli import build_actor, load_init_weights
+
+    files = sorted(RECIPES.glob("*_ppo.yaml"))
+    assert files
+    for f in files:
+        r = load_recipe(f)
+        assert r.init.startswith("pretrained:") and all(e.endswith("-v1") for e in r.env)
+        assert (r.bc.steps, r.dagger.rounds) == (0, 0) and r.ppo.frames > 0 and r.ppo.val_episodes > 0
+        load_init_weights(get_model(build_actor(r)), r.init)  # raises if the models differ
