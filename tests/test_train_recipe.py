@@ -137,3 +137,22 @@ def test_shipped_ppo_recipes_start_from_a_matching_pretrained_policy() -> None:
         assert r.init.startswith("pretrained:") and all(e.endswith("-v1") for e in r.env)
         assert (r.bc.steps, r.dagger.rounds) == (0, 0) and r.ppo.frames > 0 and r.ppo.val_episodes > 0
         load_init_weights(get_model(build_actor(r)), r.init)  # raises if the models differ
+
+
+def test_ppo_reward_overrides_are_validated_and_reach_the_training_envs() -> None:
+    """ppo.reward overrides terms of PPO's training envs only; unknown terms and non-numbers are refused."""
+    from compact_agent.train.ppo import _gym_env
+
+    r = parse_recipe({"env": "memdrive/OccludedCrossing-v1", "ppo": {"frames": 64, "frames_per_batch": 32,
+                                                                     "minibatch": 16, "reward": {"wait": "-0.1"}}})
+    assert r.ppo.reward == {"wait": -0.1}
+    env = _gym_env(r.env[0], r.ppo.reward)
+    terms = env._env.unwrapped.reward_terms
+    assert terms["wait"] == -0.1 and terms["violation"] == -2.5  # the rest stays version 1
+    assert _gym_env(r.env[0])._env.unwrapped.reward_terms["wait"] == -0.03
+    with pytest.raises(ValueError, match=r"ppo.reward.waiting: unknown reward term; expected one of \["):
+        parse_recipe({"ppo": {"reward": {"waiting": -0.1}}})
+    with pytest.raises(ValueError, match="ppo.reward.wait: expected a number, got 'slow'"):
+        parse_recipe({"ppo": {"reward": {"wait": "slow"}}})
+    with pytest.raises(ValueError, match="ppo.reward.wait: expected a finite number"):
+        parse_recipe({"ppo": {"reward": {"wait": "nan"}}})

@@ -20,6 +20,7 @@ The critic shares the actor's network (`compact_agent.make_critic`): one memory,
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -32,7 +33,7 @@ if TYPE_CHECKING:
 INFO_KEYS = ("arrived", "crashed", "violation")
 
 
-def _gym_env(env_id: str) -> Any:
+def _gym_env(env_id: str, reward: Mapping[str, float] | None = None) -> Any:
     import numpy as np
     from torchrl.envs import GymWrapper
     from torchrl.envs.gym_like import default_info_dict_reader
@@ -46,21 +47,23 @@ def _gym_env(env_id: str) -> Any:
             return super().__call__({k: np.asarray(info_dict[k]) for k in INFO_KEYS}, tensordict)
 
     # GymWrapper over gym.make: GymEnv would pass a `frameskip` kwarg the memdrive configs refuse.
-    env = GymWrapper(make_env(env_id), categorical_action_encoding=True)
+    env = GymWrapper(make_env(env_id, {"reward": dict(reward)} if reward else None), categorical_action_encoding=True)
     env.set_info_dict_reader(_OutcomeReader(list(INFO_KEYS)))
     return env
 
 
-def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0) -> Any:
-    """A torchrl env over the recipe's env ids (one sub-env each) with the actor's state transforms."""
+def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0,
+                   reward: Mapping[str, float] | None = None) -> Any:
+    """A torchrl env over the recipe's env ids (one sub-env each) with the actor's state transforms;
+    `reward` overrides reward terms of every sub-env."""
     from functools import partial
 
     from torchrl.envs import SerialEnv, StepCounter, TransformedEnv
 
     from compact_agent.policy import make_env_transforms
 
-    base = _gym_env(env_ids[0]) if len(env_ids) == 1 else SerialEnv(
-        len(env_ids), [partial(_gym_env, e) for e in env_ids])
+    base = _gym_env(env_ids[0], reward) if len(env_ids) == 1 else SerialEnv(
+        len(env_ids), [partial(_gym_env, e, reward) for e in env_ids])
     env = TransformedEnv(base, make_env_transforms(actor))
     if max_steps:
         env.append_transform(StepCounter(max_steps))
@@ -81,7 +84,7 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors import Collector
     from torchrl.collectors.distributed import RayCollector
 
-    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps)
+    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps, p.reward)
                  for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
                                                "log_to_driver": False}
@@ -182,7 +185,7 @@ def train_ppo(run: Run) -> None:
         env = None
         collector = make_ray_collector(run.recipe.env, actor, seed, p, p.frames - done_frames, kwargs)
     else:
-        env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps)
+        env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps, reward=p.reward)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env and collector (RayCollector stacks its collectors' batches).

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import math
 import os
 import types
 import typing
@@ -106,6 +107,9 @@ class PPOSpec:
     # workers, each stepping its own envs with a copy of the policy; RAY_ADDRESS picks the cluster).
     backend: str = "local"
     collectors: int = 1
+    # Reward terms overriding those of the env ids' reward version in PPO's training envs only
+    # (docs/scenarios.md, "Reward"), e.g. {wait: -0.1}; validation and evaluation never read the reward.
+    reward: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -364,6 +368,17 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.critic_lr", p.critic_lr)
     _positive("ppo.grad_clip", p.grad_clip)
     _positive("ppo.max_episode_steps", p.max_episode_steps, allow_zero=True)
+    from memdrive.scenario import REWARD_TERMS
+
+    for term, value in p.reward.items():
+        if term not in REWARD_TERMS:
+            raise ValueError(f"ppo.reward.{term}: unknown reward term; expected one of {list(REWARD_TERMS)}")
+        try:
+            p.reward[term] = _coerce(f"ppo.reward.{term}", value, float)
+        except ValueError:
+            raise ValueError(f"ppo.reward.{term}: expected a number, got {value!r}") from None
+        if not math.isfinite(p.reward[term]):
+            raise ValueError(f"ppo.reward.{term}: expected a finite number, got {value!r}")
     _positive("ppo.val_episodes", p.val_episodes, allow_zero=True)
     _positive("ppo.val_every", p.val_every)
     _positive("ppo.val_seed", p.val_seed, allow_zero=True)
