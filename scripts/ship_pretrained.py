@@ -1,6 +1,10 @@
 """Copy trained ladder cells into the package as pretrained policies (weights + config only).
 
     python scripts/ship_pretrained.py --ladder runs/ladder-oc --prefix oc [--cells compact-s0 short-s0 ...]
+    python scripts/ship_pretrained.py --run runs/oc-ppo --checkpoint ppo-best --name oc-compact-ppo-s0
+
+The second form ships one checkpoint of a `compact-agent train` run (e.g. the PPO iterate chosen on
+validation seeds) with the held-out results of its final evaluation (`eval/<env>/<label>.json`).
 
 For each cell, `<ladder>/runs/<cell>/checkpoints/final/{config.json, model.safetensors}` goes to
 `compact_agent/pretrained/<prefix>-<cell>/` with its sha256 manifest, and `index.json` gets the cell's
@@ -22,13 +26,22 @@ DEST = ROOT / "compact_agent" / "pretrained"
 
 def main(argv: list[str] | None = None) -> int:
     """Ship the cells; print what was written and the total size."""
-    from compact_agent.io import write_checksums, write_json
+    from compact_agent.io import write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--ladder", required=True, type=Path, help="a `bench ladder` output directory")
-    p.add_argument("--prefix", required=True, help="name prefix, e.g. oc for OccludedCrossing")
+    p.add_argument("--ladder", type=Path, help="a `bench ladder` output directory")
+    p.add_argument("--prefix", help="name prefix, e.g. oc for OccludedCrossing")
     p.add_argument("--cells", nargs="*", default=None, help="cell names (default: every trained cell)")
+    p.add_argument("--run", type=Path, help="a `compact-agent train` run directory (instead of --ladder)")
+    p.add_argument("--checkpoint", default="final", help="--run: checkpoint tag (final, ppo-best, bc)")
+    p.add_argument("--name", help="--run: the pretrained name")
     args = p.parse_args(argv)
+    if args.run is not None:
+        if not args.name:
+            p.error("--run needs --name")
+        return ship_run(args.run, args.checkpoint, args.name)
+    if args.ladder is None or not args.prefix:
+        p.error("give --ladder and --prefix, or --run, --checkpoint and --name")
     settings = json.loads((args.ladder / "ladder.json").read_text())
     cells = args.cells or sorted(f.stem for f in (args.ladder / "cells").glob("*-s*.json") if "-intent-" not in f.stem)
     index_file = DEST / "index.json"
@@ -39,16 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         src = args.ladder / "runs" / cell / "checkpoints" / "final"
         meta = json.loads((src / "metadata.json").read_text())
         name = f"{args.prefix}-{cell}"
-        out = DEST / name
-        tmp = DEST / f".{name}.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        for f in ("config.json", "model.safetensors"):
-            shutil.copy2(src / f, tmp / f)
-        write_checksums(tmp, ["config.json", "model.safetensors"])
-        shutil.rmtree(out, ignore_errors=True)
-        tmp.rename(out)
-        size = sum(f.stat().st_size for f in out.iterdir())
+        size = _copy_weights(src, name)
         total += size
         index[name] = {
             "env": rec["env"], "variant": rec["variant"], "train_seed": rec["train_seed"],
@@ -61,6 +65,46 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {size / 1e6:.2f} MB, success {100 * rec['metrics']['success_rate']:.1f}%")
     write_json(index_file, dict(sorted(index.items())))
     print(f"{len(cells)} policies, {total / 1e6:.2f} MB")
+    return 0
+
+
+def _copy_weights(src: Path, name: str) -> int:
+    """Copy config + weights of checkpoint `src` to DEST/name (via a temporary dir); return the bytes."""
+    from compact_agent.io import write_checksums
+
+    out, tmp = DEST / name, DEST / f".{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for f in ("config.json", "model.safetensors"):
+        shutil.copy2(src / f, tmp / f)
+    write_checksums(tmp, ["config.json", "model.safetensors"])
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return sum(f.stat().st_size for f in out.iterdir())
+
+
+def ship_run(run: Path, tag: str, name: str) -> int:
+    """Ship checkpoint `tag` of a train run with the results its final evaluation recorded for it."""
+    from compact_agent.io import write_json
+
+    recipe = json.loads((run / "recipe.json").read_text())
+    src = run / "checkpoints" / tag
+    meta = json.loads((src / "metadata.json").read_text())
+    label = {"ppo-best": "ppo_best"}.get(tag, tag)
+    env_id = recipe["env"][0]
+    rec = json.loads((run / "eval" / env_id.replace("/", "_") / f"{label}.json").read_text())
+    size = _copy_weights(src, name)
+    index_file = DEST / "index.json"
+    index = json.loads(index_file.read_text()) if index_file.is_file() else {}
+    index[name] = {
+        "env": env_id, "variant": recipe["variant"], "train_seed": recipe["seed"], "recipe": recipe,
+        "commit": meta.get("git_commit") or "unknown", "checkpoint": tag,
+        "results": {k: rec[k] for k in ("episodes", "seed", "metrics", "ci95", "counts")},
+        "outcomes": {"seeds": [rec["records"][0]["seed"], rec["records"][-1]["seed"]],
+                     "success": "".join("1" if r["success"] else "0" for r in rec["records"])},
+    }
+    write_json(index_file, dict(sorted(index.items())))
+    print(f"{name}: {size / 1e6:.2f} MB, success {100 * rec['metrics']['success_rate']:.1f}%")
     return 0
 
 
