@@ -3,8 +3,9 @@
 # 10 s / 40-frame hierarchical memory (116 tokens): in OccludedCrossing the car seen on the approach is
 # hidden for a median 5 s and up to 7 s before it reappears, so the 5 s memory of session 1 lost it.
 # ~1.2 CPU-s per BC step; BC + DAgger ~31 CPU-minutes. Results and what each setting is for: docs/training.md.
-# Measured: BC+DAgger 92.6% success (rule-history 99.4%); the PPO phase then LOWERS it to 70.4%, so use
-# checkpoints/bc as the policy (docs/training.md).
+# Measured: BC+DAgger 92.6% success (rule-history 99.4%); this recipe's PPO phase (on the -v0 reward) then
+# LOWERS it to 70.4%, so use checkpoints/bc, or fine-tune it with occluded_crossing_ppo.yaml (the -v1 reward:
+# +15.6 and +22.4 points on two training seeds; docs/training.md).
 name: occluded_crossing
 env: memdrive/OccludedCrossing-v0
 variant: compact
