@@ -24,8 +24,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'name':<28}{'env':<30}{'variant':<14}{'seed':>5}  {'success':>8} {'Go SR':>7}  commit")
     for name, e in sorted(entries.items()):
         m = e["results"]["metrics"]
+        go = "-" if m.get("go_sr") is None else f"{100 * m['go_sr']:.1f}%"  # no stop sign: no Go SR
         print(f"{name:<28}{e['env']:<30}{e['variant']:<14}{e['train_seed']:>5}  {100 * m['success_rate']:>7.1f}% "
-              f"{100 * m['go_sr']:>6.1f}%  {e['commit'][:10]}")
+              f"{go:>7}  {e['commit'][:10]}")
     print(f"({len(entries)} policies; evaluate one: compact-agent eval --env ENV --policy pretrained:NAME "
           "--episodes 500 --seed 100000 --batch 16)")
     return 0
