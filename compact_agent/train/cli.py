@@ -209,27 +209,19 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
 
 def load_init_weights(model: Any, init: str) -> None:
     """Load the weights of `init` ("pretrained:NAME" or "checkpoint:PATH") into `model`, whose config must match."""
-    from importlib.resources import as_file
-
-    from compact_agent.config import CompactVAConfig
-    from compact_agent.pretrained import pretrained_dir
-    from compact_agent.saving import CONFIG_FILE
-    from compact_agent.train.checkpoint import load_actor_weights
+    from compact_agent.policy import get_model
+    from compact_agent.saving import load_model, load_pretrained
 
     kind, ref = init.split(":", 1)
-    source = pretrained_dir(ref) if kind == "pretrained" else Path(ref)  # pretrained_dir names the valid names
-    with as_file(source) as path:
-        cfg_file = Path(path) / CONFIG_FILE
-        if not cfg_file.is_file():
-            raise FileNotFoundError(f"init={init!r}: {cfg_file} not found; expected a checkpoint directory")
-        theirs = CompactVAConfig.from_json(cfg_file.read_text()).to_dict()
-        ours = model.cfg.to_dict()
-        diff = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
-        if diff:
-            detail = ", ".join(f"{k}: recipe {ours.get(k)!r} vs init {theirs.get(k)!r}" for k in diff)
-            raise ValueError(f"init={init!r}: its model differs from the recipe's ({detail}); set the recipe's "
-                             "variant and model: to those of the init checkpoint")
-        load_actor_weights(model, path)
+    # The package's loaders: checksums verified, safetensors only; pretrained_dir names the valid names.
+    source = get_model(load_pretrained(ref)) if kind == "pretrained" else load_model(ref)
+    theirs, ours = source.cfg.to_dict(), model.cfg.to_dict()
+    diff = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
+    if diff:
+        detail = ", ".join(f"{k}: recipe {ours.get(k)!r} vs init {theirs.get(k)!r}" for k in diff)
+        raise ValueError(f"init={init!r}: its model differs from the recipe's ({detail}); set the recipe's "
+                         "variant and model: to those of the init checkpoint")
+    model.load_state_dict(source.state_dict())
 
 
 def evaluate_run(run_: Run) -> dict[str, Any]:
