@@ -245,6 +245,29 @@ def test_ppo_two_iterations_memdrive(env_id: str) -> None:
     _ppo_iterations(env, actor, ca.make_critic(actor), frames=12)
 
 
+def test_parallel_train_envs_collect_what_serial_envs_collect() -> None:
+    """`ppo.envs` copies stepped in worker processes give the batch the same copies give stepped in turn
+    (same seeding), one row per copy, and the copies play different episodes."""
+    from compact_agent.train.ppo import make_train_env
+
+    env_id = "memdrive/OccludedCrossing-v0"
+    _, actor = _memdrive_setup(env_id)
+    par = make_train_env([env_id], actor, seed=5, envs=2)
+    ser = make_train_env([env_id, env_id], actor, seed=5)  # the same two copies, a SerialEnv
+    try:
+        assert torch.get_num_threads() == 1  # the workers did not change this process's threads
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            a = par.rollout(40, actor, break_when_any_done=False)
+            b = ser.rollout(40, actor, break_when_any_done=False)
+    finally:
+        par.close()
+        ser.close()
+    assert a.shape == b.shape == (2, 40)
+    for key in [("next", "reward"), ("next", "done"), "action", ("next", "objects"), ("next", "ego"), ("next", "mem_l2")]:
+        assert torch.equal(a[key], b[key]), key
+    assert not torch.equal(a["next", "ego"][0], a["next", "ego"][1])
+
+
 def test_streaming_equals_recurrent_on_memdrive() -> None:
     env, actor = _memdrive_setup("memdrive/OccludedCrossing-v0")
     data = collect(env, actor, 30)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -127,6 +128,23 @@ def test_critic_warmup_moves_only_the_value_head(tmp_path: Path, data_root: Path
     assert changed and all(k.startswith("backbone.value_head.") for k in changed), changed
     ppo = [r for r in read_metrics(out, "ppo") if "frames" in r]
     assert ppo[0]["episodes"] >= 2  # the truncations happened
+
+
+def test_ppo_with_parallel_env_copies(tmp_path: Path, data_root: Path) -> None:
+    """`ppo.envs: 2`: two env copies in worker processes, one row each; episodes cut at 6 steps end in both
+    rows and GAE budgets their truncations. Bad `ppo.envs` values are refused by name."""
+    rec = tiny_recipe(data_root, ppo={"frames": 32, "frames_per_batch": 32, "slice_len": 8, "envs": 2,
+                                      "max_episode_steps": 6}, eval={"episodes": 0})
+    summary = train(parse_recipe(rec), tmp_path / "run", progress=False)
+    assert summary["counters"]["ppo_frames"] == 32 and summary["counters"]["ppo_iter"] == 1
+    row = [r for r in read_metrics(tmp_path / "run", "ppo") if "frames" in r][0]
+    assert row["episodes"] >= 4 and math.isfinite(row["loss_critic"])
+    with pytest.raises(ValueError, match="ppo.envs: expected"):
+        parse_recipe(tiny_recipe(data_root, ppo={"envs": 0}))
+    with pytest.raises(ValueError, match="ppo.envs: 2 env copies need ppo.backend 'local'"):
+        parse_recipe(tiny_recipe(data_root, ppo={"envs": 2, "backend": "ray", "frames_per_batch": 32}))
+    with pytest.raises(ValueError, match="ppo.envs: each of the 4 env copies"):
+        parse_recipe(tiny_recipe(data_root, ppo={"envs": 4}))
 
 
 def _spawn(recipe_file: Path, out: Path, resume: bool) -> subprocess.Popen:

@@ -103,9 +103,10 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
     return {"step_s": sec, "gflop": flops / 1e9, "gflops": flops / sec / 1e9}
 
 
-def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int) -> dict[str, float]:
-    """PPO throughput of the recipe's model: Collector frames/s (streaming: one new frame compressed per step)
-    and frames/s of one ClipPPOLoss epoch in recurrent mode over that batch (slices of `ppo.slice_len`)."""
+def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int, envs: int = 1) -> dict[str, float]:
+    """PPO throughput of the recipe's model: Collector frames/s over `envs` env copies (streaming: one new frame
+    compressed per step), frames/s of one ClipPPOLoss epoch in recurrent mode over that batch (slices of
+    `ppo.slice_len`), and frames/s of an iteration as the recipe runs it (collection + `ppo.epochs` epochs)."""
     from torchrl.collectors import Collector
     from torchrl.envs import ExplorationType
     from torchrl.modules import set_recurrent_mode
@@ -115,17 +116,19 @@ def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int) -> dict[str,
     from compact_agent.train.ppo import _slices, make_train_env
 
     torch.set_num_threads(threads)
-    env = make_train_env(recipe.env, actor, seed=0)
+    env = make_train_env(recipe.env, actor, seed=0, envs=envs)
     col = Collector(env, actor, frames_per_batch=frames, total_frames=frames, auto_register_policy_transforms=False,
                     exploration_type=ExplorationType.RANDOM)
     t0 = time.perf_counter()
     data = next(iter(col))
     collect_s = time.perf_counter() - t0
     col.shutdown()
+    torch.set_num_threads(threads)  # a ParallelEnv may have changed it when it started
     data = data.unsqueeze(0) if data.batch_dims == 1 else data
     data["advantage"] = torch.randn(*data.shape, 1)
     data["value_target"] = torch.randn(*data.shape, 1)
-    slice_len = recipe.ppo.slice_len if frames % recipe.ppo.slice_len == 0 else frames
+    steps = data.shape[-1]
+    slice_len = recipe.ppo.slice_len if steps % recipe.ppo.slice_len == 0 else steps
     slices = _slices(data, slice_len)
     loss_mod = ClipPPOLoss(actor, make_critic(actor), normalize_advantage=True)
     t0 = time.perf_counter()
@@ -135,7 +138,9 @@ def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int) -> dict[str,
             losses = loss_mod(slices[start:start + per_mb].clone())
         (losses["loss_objective"] + losses["loss_critic"]).backward()
     update_s = time.perf_counter() - t0
-    return {"collect_frames_per_s": frames / collect_s, "update_frames_per_s": frames / update_s}
+    n = data.numel()
+    return {"envs": envs, "collect_frames_per_s": n / collect_s, "update_frames_per_s": n / update_s,
+            "iteration_frames_per_s": n / (collect_s + recipe.ppo.epochs * update_s)}
 
 
 def eval_figures(checkpoint: str, env_id: str, episodes: int, batch: int) -> dict[str, float]:
@@ -159,6 +164,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ppo-frames", type=int, default=256, help="frames collected for the PPO figures (0: skip)")
+    p.add_argument("--ppo-envs", type=int, nargs="+", default=[1, 2],
+                   help="env copies (ppo.envs) to measure PPO collection with")
     p.add_argument("--eval-episodes", type=int, default=32, help="episodes for the evaluation figures (0: skip)")
     p.add_argument("--eval-batch", type=int, default=16, help="envs in lockstep for the batched evaluation")
     p.add_argument("--json", default=None, help="write the figures here")
@@ -172,6 +179,8 @@ def run(args: argparse.Namespace) -> int:
     from compact_agent.train.recipe import load_recipe, model_config, resolve_recipe
 
     require_int("--steps", args.steps, 1)
+    for n in args.ppo_envs:
+        require_int("--ppo-envs", n, 1)
     for t in args.threads:
         require_int("--threads", t, 1)
     overrides = [f"variant={args.variant}"] if args.variant else []
@@ -200,9 +209,17 @@ def run(args: argparse.Namespace) -> int:
 
     actor = actor_from_model(model)
     if args.ppo_frames:
-        result["ppo"] = ppo_figures(actor, recipe, args.ppo_frames, 1)
-        print(f"PPO (1 thread): collection {result['ppo']['collect_frames_per_s']:.0f} frames/s, "
-              f"update {result['ppo']['update_frames_per_s']:.0f} frames/s")
+        result["ppo"] = []
+        for n in args.ppo_envs:
+            fig = ppo_figures(actor, recipe, args.ppo_frames, 1, envs=n)
+            result["ppo"].append(fig)
+            print(f"PPO (1 thread, ppo.envs {n}): collection {fig['collect_frames_per_s']:.0f} frames/s, "
+                  f"update {fig['update_frames_per_s']:.0f} frames/s, iteration with {recipe.ppo.epochs} epochs "
+                  f"{fig['iteration_frames_per_s']:.0f} frames/s")
+        if len(result["ppo"]) > 1:
+            a, b = result["ppo"][0], result["ppo"][-1]
+            print(f"PPO iteration ppo.envs {a['envs']} -> {b['envs']}: "
+                  f"x{b['iteration_frames_per_s'] / a['iteration_frames_per_s']:.2f}")
     if args.eval_episodes:
         import tempfile
 

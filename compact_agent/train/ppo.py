@@ -53,17 +53,26 @@ def _gym_env(env_id: str, reward: Mapping[str, float] | None = None) -> Any:
 
 
 def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0,
-                   reward: Mapping[str, float] | None = None) -> Any:
-    """A torchrl env over the recipe's env ids (one sub-env each) with the actor's state transforms;
-    `reward` overrides reward terms of every sub-env."""
+                   reward: Mapping[str, float] | None = None, envs: int = 1) -> Any:
+    """A torchrl env over the recipe's env ids (`envs` sub-envs each, env id major) with the actor's state
+    transforms; `reward` overrides reward terms of every sub-env. With `envs > 1` every sub-env steps in its
+    own worker process (ParallelEnv) and the transforms and the policy run batched in this one."""
     from functools import partial
 
-    from torchrl.envs import SerialEnv, StepCounter, TransformedEnv
+    from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
     from compact_agent.policy import make_env_transforms
 
-    base = _gym_env(env_ids[0], reward) if len(env_ids) == 1 else SerialEnv(
-        len(env_ids), [partial(_gym_env, e, reward) for e in env_ids])
+    fns = [partial(_gym_env, e, reward) for e in env_ids for _ in range(envs)]
+    if len(fns) == 1:
+        base = fns[0]()
+    elif envs > 1:
+        # The workers only step highway-env; num_threads keeps this process's torch threads as configured
+        # (ParallelEnv would otherwise set workers + 1).
+        base = ParallelEnv(len(fns), fns, num_threads=torch.get_num_threads(), num_sub_threads=1,
+                           mp_start_method="spawn")
+    else:
+        base = SerialEnv(len(fns), fns)
     env = TransformedEnv(base, make_env_transforms(actor))
     if max_steps:
         env.append_transform(StepCounter(max_steps))
@@ -185,11 +194,12 @@ def train_ppo(run: Run) -> None:
         env = None
         collector = make_ray_collector(run.recipe.env, actor, seed, p, p.frames - done_frames, kwargs)
     else:
-        env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps, reward=p.reward)
+        env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps, reward=p.reward,
+                             envs=p.envs)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
-    # Rows of a batch: one per env and collector (RayCollector stacks its collectors' batches).
-    n_rows = len(run.recipe.env) * p.collectors
+    # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).
+    n_rows = len(run.recipe.env) * p.envs * p.collectors
     if p.val_episodes and "ppo_best" not in run.metrics:  # BC is the first candidate: PPO must beat it
         _select(run, run.out / "checkpoints" / "bc", 0, optimizers={"ppo": opt, "ppo_critic": critic_opt})
     bar = run.logger.bar(p.frames, f"ppo {run.recipe.variant}", initial=done_frames)
@@ -268,7 +278,7 @@ def train_ppo(run: Run) -> None:
     finally:
         bar.close()
         collector.shutdown()
-        if env is not None:
+        if env is not None and not env.is_closed:  # the collector closes a ParallelEnv itself
             env.close()
     run.logger.log("ppo", it, {"phase_wall_s": time.perf_counter() - t_phase,
                                "phase_cpu_s": time.process_time() - c_phase})

@@ -107,6 +107,9 @@ class PPOSpec:
     # workers, each stepping its own envs with a copy of the policy; RAY_ADDRESS picks the cluster).
     backend: str = "local"
     collectors: int = 1
+    # Copies of each env id stepped together, each in its own worker process (torchrl ParallelEnv), with one
+    # batched policy forward per step; copy i is seeded `i` after copy 0. Local backend only.
+    envs: int = 1
     # Reward terms overriding those of the env ids' reward version in PPO's training envs only
     # (docs/scenarios.md, "Reward"), e.g. {wait: -0.1}; validation and evaluation never read the reward.
     reward: dict[str, float] = field(default_factory=dict)
@@ -387,6 +390,14 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.collectors", p.collectors)
     if p.collectors > 1 and p.backend != "ray":
         raise ValueError(f"ppo.collectors: {p.collectors} collectors need ppo.backend 'ray' (got {p.backend!r})")
+    _positive("ppo.envs", p.envs)
+    if p.envs > 1 and p.backend != "local":
+        raise ValueError(f"ppo.envs: {p.envs} env copies need ppo.backend 'local' (got {p.backend!r}); "
+                         "with 'ray', ppo.collectors parallelises the collection")
+    if (p.frames_per_batch // len(recipe.env)) % (p.envs * p.slice_len):
+        raise ValueError(f"ppo.envs: each of the {p.envs} env copies gets a whole number of ppo.slice_len "
+                         f"({p.slice_len}) steps only if they divide the {p.frames_per_batch // len(recipe.env)} "
+                         "steps per env id of a batch")
     if (p.frames_per_batch // len(recipe.env)) % (p.collectors * p.slice_len):
         raise ValueError(f"ppo.collectors: each of the {p.collectors} collectors gets a whole number of "
                          f"ppo.slice_len ({p.slice_len}) steps per env only if they divide the "
