@@ -39,6 +39,7 @@ from compact_agent.io import atomic_write_text, sha256_file
 POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
 STAGING_PREFIX = ".staging-"
 BUILD_PREFIX = ".build-"
+LOCK_PREFIX = ".lock-"
 COLLECTION_FILE = "collection.json"
 FORMAT_VERSION = 1
 NAMESPACE_METADATA_FILE = "namespace_metadata.json"  # minari.namespace.NAMESPACE_METADATA_FILENAME
@@ -167,6 +168,59 @@ def namespace_levels(dataset_id: str) -> list[str]:
 def staging_dir(out: str | os.PathLike, dataset_id: str) -> Path:
     """Where an unfinished collection of `dataset_id` under the datasets root `out` keeps its episodes."""
     return Path(out) / f"{STAGING_PREFIX}{dataset_id.replace('/', '__')}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def _stale_builds(out: Path) -> list[Path]:
+    """Build directories under `out` whose collecting process is gone (a live one belongs to a collection
+    of another dataset in the same root, and is left alone)."""
+    stale = []
+    for d in out.glob(f"{BUILD_PREFIX}*"):
+        pid = d.name[len(BUILD_PREFIX):]
+        if not (pid.isdigit() and _pid_alive(int(pid))) or int(pid) == os.getpid():
+            stale.append(d)
+    return stale
+
+
+class _CollectionLock:
+    """An exclusive lock on one dataset id under a datasets root, held while it is collected: a second
+    collection of the same dataset fails at once instead of deleting the first one's files."""
+
+    def __init__(self, out: Path, dataset_id: str) -> None:
+        self.path = out / f"{LOCK_PREFIX}{dataset_id.replace('/', '__')}"
+        self.fd: int | None = None
+
+    def __enter__(self) -> _CollectionLock:
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise ValueError(f"{self.path.parent}: another collection of this dataset is running (pid {holder}); "
+                             "wait for it, or use another --out") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self.fd is not None
+        self.path.unlink(missing_ok=True)
+        os.close(self.fd)  # closing releases the lock
+        self.fd = None
 
 
 def make_policy(name: str, env: gym.Env) -> Any:
@@ -498,6 +552,15 @@ def collect(
     probe = make_env(env_id)
     make_policy(policy, probe)
     probe.close()
+    with _CollectionLock(out, dataset_id):
+        return _collect_locked(cfg, out, workers, resume, progress, backend, address)
+
+
+def _collect_locked(cfg: RunConfig, out: Path, workers: int, resume: bool, progress: bool, backend: str,
+                    address: str | None) -> Path:
+    dataset_id, episodes, seed = cfg.dataset_id, cfg.episodes, cfg.seed
+    if (out / dataset_id).exists():  # finished by a collection that held the lock before this one
+        raise ValueError(f"dataset {out / dataset_id} already exists; choose another --dataset-id or --out")
     staging = staging_dir(out, dataset_id)
     run_file = staging / "run.json"
     if staging.exists():
@@ -509,7 +572,7 @@ def collect(
     else:
         staging.mkdir(parents=True)
         atomic_write_text(run_file, json.dumps(cfg.to_dict(), indent=2))
-    for stale in out.glob(f"{BUILD_PREFIX}*"):
+    for stale in _stale_builds(out):
         shutil.rmtree(stale, ignore_errors=True)
     for tmp in staging.glob(".*.tmp"):
         tmp.unlink()

@@ -395,6 +395,37 @@ def test_sigkill_then_resume_gives_complete_dataset(tmp_path) -> None:
         np.testing.assert_array_equal(e1.observations["ego"], e2.observations["ego"])
 
 
+def test_a_second_collection_of_a_dataset_is_refused_and_live_builds_are_kept(tmp_path) -> None:
+    """Two collections into one root: the second of the same dataset fails at once and writes nothing; a
+    build directory of another live collection survives a collection, a dead one's is removed."""
+    import fcntl
+
+    from compact_agent.collect import BUILD_PREFIX, LOCK_PREFIX
+
+    out = tmp_path / "root"
+    out.mkdir()
+    fd = os.open(out / f"{LOCK_PREFIX}same-v0", os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    os.write(fd, b"4242")
+    try:
+        with pytest.raises(ValueError, match=r"another collection of this dataset is running \(pid 4242\)"):
+            collect(FAKE_ID, POLICY, 2, 0, out, dataset_id="same-v0", progress=False)
+    finally:
+        os.close(fd)
+    assert not (out / "same-v0").exists() and not list(out.glob(".staging-*"))
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        live, dead = out / f"{BUILD_PREFIX}{sleeper.pid}", out / f"{BUILD_PREFIX}999999999"
+        live.mkdir()
+        dead.mkdir()
+        path = collect(FAKE_ID, POLICY, 2, 0, out, dataset_id="other-v0", progress=False)
+        assert path.is_dir() and live.is_dir() and not dead.exists()
+        assert not (out / f"{LOCK_PREFIX}other-v0").exists()  # released and removed
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
 def test_bad_env_or_policy_writes_nothing(tmp_path) -> None:
     with pytest.raises(ValueError, match="NoSuchEnv"):
         collect("NoSuchEnv-v0", POLICY, 1, 0, tmp_path / "a")
