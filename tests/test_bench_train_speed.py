@@ -16,7 +16,8 @@ def test_train_speed_writes_bc_ppo_and_eval_figures(tmp_path: Path) -> None:
     recipe.write_text(yaml.safe_dump(tiny_recipe(tmp_path / "data", ppo={"slice_len": 8})))
     out = tmp_path / "speed.json"
     assert cli_main(["bench", "train-speed", "--recipe", str(recipe), "--steps", "1", "--threads", "1",
-                     "--ppo-frames", "16", "--ppo-envs", "1", "2", "--eval-episodes", "2", "--eval-batch", "2", "--json", str(out)]) == 0
+                     "--ppo-frames", "16", "--ppo-envs", "1", "2", "--eval-episodes", "4", "--eval-batch", "2", "--eval-workers", "2", "--json",
+                     str(out)]) == 0
     res = json.loads(out.read_text())
     row = res["rows"][0]
     assert row["threads"] == 1 and row["gflop"] > 0 and 0 < row["fraction_of_matmul"] < 1
@@ -24,6 +25,7 @@ def test_train_speed_writes_bc_ppo_and_eval_figures(tmp_path: Path) -> None:
     for fig in res["ppo"]:
         assert set(fig) == {"envs", "collect_frames_per_s", "update_frames_per_s", "iteration_frames_per_s"}
         assert 0 < fig["iteration_frames_per_s"] < fig["collect_frames_per_s"]
-    assert set(res["eval"]) == {"episodes_per_s_batch1", "episodes_per_s_batch2", "batched_speedup"}
+    assert set(res["eval"]) == {"episodes_per_s_batch1", "episodes_per_s_batch2", "batched_speedup",
+                                "episodes_per_s_batch2_workers2", "batched_workers_speedup"}
     assert cli_main(["bench", "train-speed", "--recipe", str(recipe), "--steps", "0"]) == 2
     assert cli_main(["bench", "train-speed", "--recipe", str(recipe), "--ppo-envs", "0"]) == 2

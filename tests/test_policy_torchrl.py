@@ -246,14 +246,14 @@ def test_ppo_two_iterations_memdrive(env_id: str) -> None:
 
 
 def test_parallel_train_envs_collect_what_serial_envs_collect() -> None:
-    """`ppo.envs` copies stepped in worker processes give the batch the same copies give stepped in turn
-    (same seeding), one row per copy, and the copies play different episodes."""
+    """`ppo.envs` copies stepped in worker processes (`ppo.env_workers`) give the batch the same copies give
+    stepped in turn in this process (same seeding), one row per copy, and the copies play different episodes."""
     from compact_agent.train.ppo import make_train_env
 
     env_id = "memdrive/OccludedCrossing-v0"
     _, actor = _memdrive_setup(env_id)
-    par = make_train_env([env_id], actor, seed=5, envs=2)
-    ser = make_train_env([env_id, env_id], actor, seed=5)  # the same two copies, a SerialEnv
+    par = make_train_env([env_id], actor, seed=5, envs=2, workers=True)
+    ser = make_train_env([env_id], actor, seed=5, envs=2)  # the same two copies, a SerialEnv
     try:
         assert torch.get_num_threads() == 1  # the workers did not change this process's threads
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():

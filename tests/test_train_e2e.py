@@ -131,14 +131,17 @@ def test_critic_warmup_moves_only_the_value_head(tmp_path: Path, data_root: Path
 
 
 def test_ppo_with_parallel_env_copies(tmp_path: Path, data_root: Path) -> None:
-    """`ppo.envs: 2`: two env copies in worker processes, one row each; episodes cut at 6 steps end in both
-    rows and GAE budgets their truncations. Bad `ppo.envs` values are refused by name."""
+    """`ppo.envs: 2`: two env copies (in this process, and in worker processes), one row each; episodes cut
+    at 6 steps end in both rows and GAE budgets their truncations. Bad `ppo.envs` values are refused by name."""
     rec = tiny_recipe(data_root, ppo={"frames": 32, "frames_per_batch": 32, "slice_len": 8, "envs": 2,
                                       "max_episode_steps": 6}, eval={"episodes": 0})
-    summary = train(parse_recipe(rec), tmp_path / "run", progress=False)
-    assert summary["counters"]["ppo_frames"] == 32 and summary["counters"]["ppo_iter"] == 1
-    row = [r for r in read_metrics(tmp_path / "run", "ppo") if "frames" in r][0]
-    assert row["episodes"] >= 4 and math.isfinite(row["loss_critic"])
+    for workers in (False, True):
+        rec["ppo"]["env_workers"] = workers
+        out = tmp_path / f"run-{workers}"
+        summary = train(parse_recipe(rec), out, progress=False)
+        assert summary["counters"]["ppo_frames"] == 32 and summary["counters"]["ppo_iter"] == 1
+        row = [r for r in read_metrics(out, "ppo") if "frames" in r][0]
+        assert row["episodes"] >= 4 and math.isfinite(row["loss_critic"])
     with pytest.raises(ValueError, match="ppo.envs: expected"):
         parse_recipe(tiny_recipe(data_root, ppo={"envs": 0}))
     with pytest.raises(ValueError, match="ppo.envs: 2 env copies need ppo.backend 'local'"):

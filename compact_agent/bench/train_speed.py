@@ -143,16 +143,20 @@ def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int, envs: int = 
             "iteration_frames_per_s": n / (collect_s + recipe.ppo.epochs * update_s)}
 
 
-def eval_figures(checkpoint: str, env_id: str, episodes: int, batch: int) -> dict[str, float]:
-    """Closed-loop episodes/s of a checkpoint policy: the one-env path and `batch` envs in lockstep."""
+def eval_figures(checkpoint: str, env_id: str, episodes: int, batch: int, workers: int = 1) -> dict[str, float]:
+    """Closed-loop episodes/s of a checkpoint policy: the one-env path, `batch` envs in lockstep, and (with
+    `workers > 1`) `workers` processes each running batches of `batch` envs (one torch thread each)."""
     from compact_agent.evaluate import evaluate
 
     out = {}
-    for b in (1, batch):
+    for b, w in [(1, 1), (batch, 1)] + ([(batch, workers)] if workers > 1 else []):
         t0 = time.perf_counter()
-        evaluate(env_id, checkpoint, episodes=episodes, seed=300_000, expert=None, progress=False, batch=b)
-        out[f"episodes_per_s_batch{b}"] = episodes / (time.perf_counter() - t0)
+        evaluate(env_id, checkpoint, episodes=episodes, seed=300_000, expert=None, progress=False, batch=b,
+                 workers=w)
+        out[f"episodes_per_s_batch{b}" + (f"_workers{w}" if w > 1 else "")] = episodes / (time.perf_counter() - t0)
     out["batched_speedup"] = out[f"episodes_per_s_batch{batch}"] / out["episodes_per_s_batch1"]
+    if workers > 1:
+        out["batched_workers_speedup"] = out[f"episodes_per_s_batch{batch}_workers{workers}"] / out["episodes_per_s_batch1"]
     return out
 
 
@@ -164,10 +168,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ppo-frames", type=int, default=256, help="frames collected for the PPO figures (0: skip)")
-    p.add_argument("--ppo-envs", type=int, nargs="+", default=[1, 2],
-                   help="env copies (ppo.envs) to measure PPO collection with")
+    p.add_argument("--ppo-envs", type=int, nargs="+", default=[1, 8],
+                   help="env copies (ppo.envs, in this process) to measure PPO collection with")
     p.add_argument("--eval-episodes", type=int, default=32, help="episodes for the evaluation figures (0: skip)")
     p.add_argument("--eval-batch", type=int, default=16, help="envs in lockstep for the batched evaluation")
+    p.add_argument("--eval-workers", type=int, default=2,
+                   help="also time batched evaluation in this many worker processes (1: skip)")
     p.add_argument("--json", default=None, help="write the figures here")
 
 
@@ -181,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
     require_int("--steps", args.steps, 1)
     for n in args.ppo_envs:
         require_int("--ppo-envs", n, 1)
+    require_int("--eval-workers", args.eval_workers, 1)
     for t in args.threads:
         require_int("--threads", t, 1)
     overrides = [f"variant={args.variant}"] if args.variant else []
@@ -227,11 +234,16 @@ def run(args: argparse.Namespace) -> int:
 
         with tempfile.TemporaryDirectory() as tmp:
             path = compact_agent.save(actor, Path(tmp) / "ck")
-            result["eval"] = eval_figures(f"checkpoint:{path}", recipe.env[0], args.eval_episodes, args.eval_batch)
+            result["eval"] = eval_figures(f"checkpoint:{path}", recipe.env[0], args.eval_episodes, args.eval_batch,
+                                          args.eval_workers)
         e = result["eval"]
         print(f"eval (1 thread, untrained model): {e['episodes_per_s_batch1']:.2f} episodes/s one env, "
               f"{e[f'episodes_per_s_batch{args.eval_batch}']:.2f} with {args.eval_batch} envs in lockstep "
               f"(x{e['batched_speedup']:.2f})")
+        if args.eval_workers > 1:
+            print(f"eval, {args.eval_workers} workers x {args.eval_batch} envs in lockstep: "
+                  f"{e[f'episodes_per_s_batch{args.eval_batch}_workers{args.eval_workers}']:.2f} episodes/s "
+                  f"(x{e['batched_workers_speedup']:.2f} the one-env path)")
     if args.json:
         from compact_agent.evaluate import write_json
 

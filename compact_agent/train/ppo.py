@@ -53,10 +53,11 @@ def _gym_env(env_id: str, reward: Mapping[str, float] | None = None) -> Any:
 
 
 def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0,
-                   reward: Mapping[str, float] | None = None, envs: int = 1) -> Any:
+                   reward: Mapping[str, float] | None = None, envs: int = 1, workers: bool = False) -> Any:
     """A torchrl env over the recipe's env ids (`envs` sub-envs each, env id major) with the actor's state
-    transforms; `reward` overrides reward terms of every sub-env. With `envs > 1` every sub-env steps in its
-    own worker process (ParallelEnv) and the transforms and the policy run batched in this one."""
+    transforms; `reward` overrides reward terms of every sub-env. The sub-envs step in turn in this process
+    (SerialEnv), or with `workers` each in its own process (ParallelEnv); the transforms and the policy run
+    batched here either way, and both give the same batch."""
     from functools import partial
 
     from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
@@ -66,7 +67,7 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
     fns = [partial(_gym_env, e, reward) for e in env_ids for _ in range(envs)]
     if len(fns) == 1:
         base = fns[0]()
-    elif envs > 1:
+    elif workers:
         # The workers only step highway-env; num_threads keeps this process's torch threads as configured
         # (ParallelEnv would otherwise set workers + 1).
         base = ParallelEnv(len(fns), fns, num_threads=torch.get_num_threads(), num_sub_threads=1,
@@ -195,7 +196,7 @@ def train_ppo(run: Run) -> None:
         collector = make_ray_collector(run.recipe.env, actor, seed, p, p.frames - done_frames, kwargs)
     else:
         env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps, reward=p.reward,
-                             envs=p.envs)
+                             envs=p.envs, workers=p.env_workers)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).

@@ -107,9 +107,11 @@ class PPOSpec:
     # workers, each stepping its own envs with a copy of the policy; RAY_ADDRESS picks the cluster).
     backend: str = "local"
     collectors: int = 1
-    # Copies of each env id stepped together, each in its own worker process (torchrl ParallelEnv), with one
-    # batched policy forward per step; copy i is seeded `i` after copy 0. Local backend only.
+    # Copies of each env id stepped together with one batched policy forward per step (torchrl SerialEnv in
+    # this process; `env_workers: true`: each copy in its own worker process, ParallelEnv). Local backend only.
+    # The per-step cost is mostly the policy's, so batching pays and worker IPC does not (docs/benchmarks.md).
     envs: int = 1
+    env_workers: bool = False
     # Reward terms overriding those of the env ids' reward version in PPO's training envs only
     # (docs/scenarios.md, "Reward"), e.g. {wait: -0.1}; validation and evaluation never read the reward.
     reward: dict[str, float] = field(default_factory=dict)
