@@ -53,6 +53,37 @@ def test_spaces_and_info_keys(env_id: str) -> None:
     assert info["time"] == pytest.approx(5 * 0.25)
 
 
+@pytest.mark.parametrize("env_id", memdrive.ENV_IDS_V2)
+def test_v2_objects_add_their_velocity_and_keep_the_v0_columns(env_id: str) -> None:
+    """-v2: the same episode as -v0 (same seed, same actions), each object row adding [vx, vy] in the ego frame:
+    along the object's heading (the cos/sin columns), with the speed of a vehicle of the scene."""
+    v0, v2 = gym.make(env_id.replace("-v2", "-v0")), gym.make(env_id)
+    assert v2.observation_space["objects"].shape == (8, 9)
+    assert v2.unwrapped.config["observation_version"] == 1 and v2.unwrapped.config["reward_version"] == 1
+    moving = 0
+    for seed in (5, 6, 7, 8):  # some episodes show no moving vehicle before they end
+        a, _ = v0.reset(seed=seed)
+        b, _ = v2.reset(seed=seed)
+        for t in range(200):
+            assert v2.observation_space.contains(b)
+            np.testing.assert_array_equal(a["objects"], b["objects"][:, :7])
+            np.testing.assert_array_equal(a["grid"], b["grid"])
+            rows = b["objects"][b["objects"][:, 0] > 0]
+            speeds = {round(float(v.v), 3) for v in v2.unwrapped.vehicles[1:]}
+            for row in rows:
+                vx, vy = row[7:9]
+                assert abs(vx * row[4] - vy * row[3]) < 1e-4  # parallel to the heading
+                assert vx * row[3] + vy * row[4] >= -1e-4  # not backwards
+                assert round(float(np.hypot(vx, vy)), 3) in {round(s, 3) for s in speeds} or np.hypot(vx, vy) < 1e-3
+                moving += bool(np.hypot(vx, vy) > 0.5)
+            a, _, term_a, trunc_a, _ = v0.step(t % 3 + 2)
+            b, _, term_b, trunc_b, _ = v2.step(t % 3 + 2)
+            assert (term_a, trunc_a) == (term_b, trunc_b)
+            if term_a or trunc_a:
+                break
+    assert moving > 0
+
+
 def test_make_policy_names() -> None:
     env = gym.make(memdrive.ENV_IDS[0])
     for name in memdrive.POLICY_NAMES:

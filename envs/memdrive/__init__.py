@@ -15,7 +15,9 @@ ENV_IDS: tuple[str, ...] = (
 )
 # The same scenarios with reward version 1 (docs/scenarios.md, "Reward"): -v0 keeps the published reward.
 ENV_IDS_V1: tuple[str, ...] = tuple(e.replace("-v0", "-v1") for e in ENV_IDS)
-ALL_ENV_IDS: tuple[str, ...] = ENV_IDS + ENV_IDS_V1
+# Reward version 1 and observation version 1: every object row adds its velocity in the ego frame.
+ENV_IDS_V2: tuple[str, ...] = tuple(e.replace("-v0", "-v2") for e in ENV_IDS)
+ALL_ENV_IDS: tuple[str, ...] = ENV_IDS + ENV_IDS_V1 + ENV_IDS_V2
 _ENTRY_POINTS = {
     "memdrive/AllWayStop-v0": "memdrive.all_way_stop:AllWayStopEnv",
     "memdrive/OccludedCrossing-v0": "memdrive.occluded_crossing:OccludedCrossingEnv",
@@ -31,15 +33,19 @@ def register_envs() -> None:
         v1 = env_id.replace("-v0", "-v1")
         if v1 not in gymnasium.registry:
             gymnasium.register(id=v1, entry_point=entry, disable_env_checker=False, kwargs={"reward_version": 1})
+        v2 = env_id.replace("-v0", "-v2")  # the -v1 reward, and object rows with their velocities
+        if v2 not in gymnasium.registry:
+            gymnasium.register(id=v2, entry_point=entry, disable_env_checker=False,
+                               kwargs={"reward_version": 1, "observation_version": 1})
 
 
 register_envs()
 
-# gymnasium calls an id "out of date" once a higher version exists. Here -v0 is not deprecated: it keeps the
-# published reward, -v1 is the other reward version, and both stay supported.
-warnings.filterwarnings("ignore", message=r".*memdrive/\w+-v0 is out of date", category=DeprecationWarning)
+# gymnasium calls an id "out of date" once a higher version exists. Here no id is deprecated: -v0 keeps the
+# published reward, -v1 is the other reward version, -v2 adds object velocities, and all stay supported.
+warnings.filterwarnings("ignore", message=r".*memdrive/\w+-v[01] is out of date", category=DeprecationWarning)
 
 from memdrive.experts import POLICY_NAMES, make_policy  # noqa: E402
 
-__all__ = ["ACCEL_BINS", "ALL_ENV_IDS", "ENV_IDS", "ENV_IDS_V1", "INFO_KEYS", "POLICY_NAMES", "make_policy",
+__all__ = ["ACCEL_BINS", "ALL_ENV_IDS", "ENV_IDS", "ENV_IDS_V1", "ENV_IDS_V2", "INFO_KEYS", "POLICY_NAMES", "make_policy",
            "register_envs"]

@@ -128,9 +128,10 @@ def build_grid(ego_xy: np.ndarray, ego_h: float, sensor: np.ndarray, xy: np.ndar
 
 
 def build_objects(ego_xy: np.ndarray, ego_h: float, xy: np.ndarray, heading: np.ndarray, length: np.ndarray,
-                  width: np.ndarray) -> np.ndarray:
-    """(N_OBJ, 7) float32 rows [present, x, y, cos h, sin h, length, width] in the ego frame, nearest first."""
-    out = np.zeros((N_OBJ, 7), dtype=np.float32)
+                  width: np.ndarray, speed: np.ndarray | None = None) -> np.ndarray:
+    """(N_OBJ, 7) float32 rows [present, x, y, cos h, sin h, length, width] in the ego frame, nearest first;
+    with `speed` (m/s along each heading), (N_OBJ, 9) rows that add the velocity [vx, vy] in the ego frame."""
+    out = np.zeros((N_OBJ, 7 if speed is None else 9), dtype=np.float32)
     n = xy.shape[0]
     if n == 0:
         return out
@@ -148,4 +149,7 @@ def build_objects(ego_xy: np.ndarray, ego_h: float, xy: np.ndarray, heading: np.
     out[:k, 4] = np.sin(rel)
     out[:k, 5] = length[order]
     out[:k, 6] = width[order]
+    if speed is not None:
+        out[:k, 7] = speed[order] * out[:k, 3]
+        out[:k, 8] = speed[order] * out[:k, 4]
     return out

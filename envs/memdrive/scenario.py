@@ -72,6 +72,9 @@ COMMON_SPEC: dict[str, tuple[type, float, float, Any]] = {
     "sensor_range": (float, 10.0, 300.0, 100.0),
     "render_size": (int, 64, 2048, 256),
     "reward_version": (int, 0, 1, 0),
+    # 1 (the -v2 ids): each object row adds its velocity [vx, vy] in the ego frame (9 columns instead of 7), as
+    # a tracker would estimate it; 0 keeps the -v0/-v1 observation bit for bit.
+    "observation_version": (int, 0, 1, 0),
 }
 ACTION_TYPES = ("discrete", "continuous")
 # Where the reference policies are validated (expert >= 98% success, rule-history within 5 points of it;
@@ -205,11 +208,14 @@ class MemDriveEnv(gym.Env, abc.ABC):
             self.action_space = spaces.Box(-6.0, 3.0, (1,), dtype=np.float32)
         big = 1000.0
         r = config["sensor_range"] + 20.0
+        vel = int(config["observation_version"] >= 1)
         self.observation_space = spaces.Dict({
             "ego": spaces.Box(np.array([0, -10, -1, -1, -big, 0], np.float32),
                               np.array([V_MAX, 10, 1, 1, big, 1], np.float32), dtype=np.float32),
-            "objects": spaces.Box(np.tile(np.array([0, -r, -r, -1, -1, 0, 0], np.float32), (P.N_OBJ, 1)),
-                                  np.tile(np.array([1, r, r, 1, 1, 30, 6], np.float32), (P.N_OBJ, 1)),
+            "objects": spaces.Box(np.tile(np.array([0, -r, -r, -1, -1, 0, 0] + [-V_MAX] * 2 * vel, np.float32),
+                                          (P.N_OBJ, 1)),
+                                  np.tile(np.array([1, r, r, 1, 1, 30, 6] + [V_MAX] * 2 * vel, np.float32),
+                                          (P.N_OBJ, 1)),
                                   dtype=np.float32),
             "grid": spaces.Box(0.0, 1.0, (2, P.GRID, P.GRID), dtype=np.float32),
         })
@@ -563,7 +569,8 @@ class MemDriveEnv(gym.Env, abc.ABC):
         segs = seg_owner[0]
         grid = P.build_grid(ex, eh, self.sensor_point(), self.xy[idx], self.heading[idx], self.length[idx],
                             self.width[idx], segs, self.config["sensor_range"])
-        objects = P.build_objects(ex, eh, self.xy[idx], self.heading[idx], self.length[idx], self.width[idx])
+        speed = np.array([self.vehicles[j].v for j in idx]) if self.config["observation_version"] >= 1 else None
+        objects = P.build_objects(ex, eh, self.xy[idx], self.heading[idx], self.length[idx], self.width[idx], speed)
         progress = float(np.clip(ego.front / self.s_arrive, 0.0, 1.0))
         ego_obs = np.array([ego.v, np.clip(ego.a, -10, 10), np.sin(eh), np.cos(eh),
                             np.clip(self.ego_line_offset(), -999, 999), progress], dtype=np.float32)
