@@ -123,16 +123,27 @@ def _policy_name(policy: str) -> str:
     return _kebab(tail) or "policy"
 
 
+def _observation_version(env_id: str) -> int:
+    """The `observation_version` a registered id passes its env (memdrive's -v2 ids: 1), else 0."""
+    import memdrive  # noqa: F401  (registers the memdrive/* ids)
+
+    spec = gym.registry.get(env_id)
+    return int(spec.kwargs.get("observation_version", 0)) if spec is not None else 0
+
+
 def default_dataset_id(env_id: str, policy: str) -> str:
     """Default Minari id `<env namespace>/<scenario>/<policy>-v0`, e.g. memdrive/occluded-crossing/expert-v0.
 
     Nested like Minari's own ids (`D4RL/door/human-v2`); an env without a namespace gives `<scenario>/<policy>-v0`.
+    Ids whose observations differ get their own name: `<policy>-obs1-v0` for observation version 1 (-v2 ids),
+    so a shared datasets root never hands one layout's data to a model of the other.
     """
     namespace_parts, _ = _split_env_id(env_id)
     namespace = "/".join([*(_kebab(p) or "env" for p in namespace_parts), scenario_name(env_id)])
     if not NAMESPACE_RE.fullmatch(namespace):  # Minari wants 2+ characters: a one-letter env name alone
         namespace = f"gym/{namespace}"
-    return f"{namespace}/{_policy_name(policy)}-v0"
+    obs = _observation_version(env_id)
+    return f"{namespace}/{_policy_name(policy)}{f'-obs{obs}' if obs else ''}-v0"
 
 
 def legacy_dataset_id(env_id: str, policy: str) -> str:

@@ -145,6 +145,9 @@ def test_names() -> None:
     assert default_dataset_id("ALE/Pong-v5", "checkpoint:runs/x/checkpoints/final") == "ale/pong/final-v0"
     assert default_dataset_id("X-v0", "expert") == "gym/x/expert-v0"  # Minari refuses a 1-letter namespace
     assert legacy_dataset_id("memdrive/AllWayStop-v0", "expert") == "allwaystop-expert-v0"  # the old default
+    # -v1 has the -v0 observations (its data is interchangeable); -v2's object rows are wider: their own name.
+    assert default_dataset_id("memdrive/OccludedCrossing-v1", "expert") == "memdrive/occluded-crossing/expert-v0"
+    assert default_dataset_id("memdrive/UnprotectedLeft-v2", "expert") == "memdrive/unprotected-left/expert-obs1-v0"
 
 
 # (id, accepted): Minari 0.5's grammar, checked against minari's own parser below.

@@ -18,14 +18,6 @@ import yaml
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
-ENV_IDS: tuple[str, ...] = (
-    "memdrive/AllWayStop-v0",
-    "memdrive/OccludedCrossing-v0",
-    "memdrive/UnprotectedLeft-v0",
-    "memdrive/AllWayStop-v1",  # reward version 1 (docs/scenarios.md)
-    "memdrive/OccludedCrossing-v1",
-    "memdrive/UnprotectedLeft-v1",
-)
 VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont")
 DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
 
@@ -305,9 +297,11 @@ def validate(recipe: Recipe) -> Recipe:
     """Check every value's range and cross-field constraints; raise ValueError naming the key."""
     if not recipe.env:
         raise ValueError("env: expected at least one env id")
+    from memdrive import ALL_ENV_IDS  # -v0, the -v1 reward, the -v2 observation (docs/scenarios.md)
+
     for i, env_id in enumerate(recipe.env):
-        if env_id not in ENV_IDS:
-            raise ValueError(f"env[{i}]: unknown env id {env_id!r}; expected one of {list(ENV_IDS)}")
+        if env_id not in ALL_ENV_IDS:
+            raise ValueError(f"env[{i}]: unknown env id {env_id!r}; expected one of {list(ALL_ENV_IDS)}")
     if recipe.variant not in VARIANTS:
         raise ValueError(f"variant: unknown variant {recipe.variant!r}; expected one of {list(VARIANTS)}")
     if not recipe.name or "/" in recipe.name:
