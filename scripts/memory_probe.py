@@ -28,12 +28,17 @@ from compact_agent.pretrained import index
 from compact_agent.saving import load_model
 from compact_agent.stepper import BatchStepper
 
+ENV = "memdrive/OccludedCrossing-v0"
+
 
 def _model(name: str) -> Any:
+    """A pretrained policy's network by name, or a checkpoint's (`checkpoint:PATH`)."""
     from importlib.resources import as_file
 
     from compact_agent.pretrained import pretrained_dir
 
+    if name.startswith("checkpoint:"):
+        return load_model(name.removeprefix("checkpoint:"))
     with as_file(pretrained_dir(name)) as path:
         return load_model(path)
 
@@ -54,7 +59,7 @@ def memory_tokens(model: Any, state: dict[str, torch.Tensor], i: int) -> torch.T
 
 def stop_states(name: str, episodes: int, seed: int, batch: int = 16) -> tuple[np.ndarray, np.ndarray, int]:
     """(memory tokens [n, M, d], hidden labels [n], episodes that never stopped) for one pretrained policy."""
-    rec = index()[name]
+    env_id = ENV if name.startswith("checkpoint:") else index()[name]["env"]
     model = _model(name)
     feats: list[np.ndarray] = []
     labels: list[bool] = []
@@ -62,7 +67,7 @@ def stop_states(name: str, episodes: int, seed: int, batch: int = 16) -> tuple[n
     seeds = list(range(seed, seed + episodes))
     for start in range(0, episodes, batch):
         chunk = seeds[start:start + batch]
-        envs = [gym.make(rec["env"]) for _ in chunk]
+        envs = [gym.make(env_id) for _ in chunk]
         stepper = BatchStepper(model, len(chunk))
         obs, live, case = {}, set(range(len(chunk))), {}
         for i, (env, s) in enumerate(zip(envs, chunk, strict=True)):
@@ -128,7 +133,8 @@ def fit_probe(x: np.ndarray, y: np.ndarray, train_frac: float = 0.6) -> dict[str
 def main() -> None:
     """Probe each policy and print one row each."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policies", nargs="+", default=["oc-compact-s0", "oc-dense-s0", "oc-short-s0"])
+    ap.add_argument("--policies", nargs="+", default=["oc-compact-s0", "oc-dense-s0", "oc-short-s0"],
+                    help="pretrained OccludedCrossing policy names, or checkpoint:PATH")
     ap.add_argument("--episodes", type=int, default=600)
     ap.add_argument("--seed", type=int, default=400_000)
     ap.add_argument("--json", default=None)
