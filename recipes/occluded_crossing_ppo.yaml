@@ -24,8 +24,9 @@ bc:
 dagger:
   rounds: 0
 ppo:
-  frames: 24576      # 24 iterations of 1,024 frames; ~20 CPU-minutes on one core
+  frames: 24576      # 24 iterations of 1,024 frames; ~6 CPU-minutes on one core with 8 env copies
   frames_per_batch: 1024
+  envs: 8            # 8 env copies, one batched forward per step: a third of the CPU time of envs: 1 (docs/training.md)
   epochs: 4
   minibatch: 256
   slice_len: 16
