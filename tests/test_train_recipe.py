@@ -33,6 +33,7 @@ def test_defaults_validate() -> None:
         ({"ppo": {"minibatch": 10, "slice_len": 4}}, "ppo.minibatch"),
         ({"ppo": {"frames_per_batch": 100, "slice_len": 16, "minibatch": 32}}, "ppo.slice_len"),
         ({"dagger": {"beta": 2}}, "dagger.beta"),
+        ({"dagger": {"teacher": "oracle"}}, "dagger.teacher"),
         ({"variant": "huge"}, "variant"),
         ({"env": ["memdrive/Nope-v0"]}, "env[0]"),
         ({"env": 3}, "env"),

@@ -109,7 +109,8 @@ def test_dagger_labels_are_the_experts_next_h_actions_and_the_student_drives(mon
                                       env="memdrive/OccludedCrossing-v0"))
     torch.manual_seed(0)
     actor = build_actor(recipe)
-    monkeypatch.setattr(memdrive, "make_policy", lambda name, env: _CountingExpert(env))
+    teachers: list[str] = []
+    monkeypatch.setattr(memdrive, "make_policy", lambda name, env: teachers.append(name) or _CountingExpert(env))
     executed: list[int] = []
     step = memdrive.scenario.MemDriveEnv.step
 
@@ -123,6 +124,7 @@ def test_dagger_labels_are_the_experts_next_h_actions_and_the_student_drives(mon
               actor=actor, cache={"tokenizer": tok})
     rows, stats = bc.dagger_rollouts(run, 0)
     assert stats["episodes"] == 2 and stats["expert_executed_frac"] == 0.0
+    assert teachers == ["expert", "expert"]  # the default teacher, one per episode
     h = recipe.bc.H
     for ep in range(2):
         fut = rows["future_tokens"][rows["episode"] == ep]
@@ -135,3 +137,10 @@ def test_dagger_labels_are_the_experts_next_h_actions_and_the_student_drives(mon
     assert len(executed) == rows.shape[0]
     assert executed != [int(x) for x in (torch.cat([torch.arange(int((rows["episode"] == e).sum())) % 7
                                                      for e in range(2)]))]
+    # `dagger.teacher: rule-history` labels with the non-privileged rule policy instead.
+    teachers.clear()
+    run.recipe = parse_recipe(tiny_recipe(tmp_path, dagger={"rounds": 1, "episodes": 1, "beta": 0.0, "steps": 1,
+                                                            "teacher": "rule-history"},
+                                          env="memdrive/OccludedCrossing-v0"))
+    bc.dagger_rollouts(run, 0)
+    assert teachers == ["rule-history"]

@@ -296,7 +296,8 @@ def train_dagger(run: Run) -> None:
 
 
 def dagger_rollouts(run: Run, round_: int) -> tuple[TensorDict, dict[str, float]]:
-    """Episodes driven by the student (expert executed with probability beta_r), labelled by the expert."""
+    """Episodes driven by the student (the teacher executed with probability beta_r), labelled by the teacher
+    (`dagger.teacher`: the privileged expert by default)."""
     import memdrive
 
     from compact_agent.data import future_pose_windows
@@ -318,7 +319,7 @@ def dagger_rollouts(run: Run, round_: int) -> tuple[TensorDict, dict[str, float]
             for i in range(g.episodes):
                 seed = g.seed + round_ * g.episodes + i
                 obs, info = env.reset(seed=seed)
-                expert = memdrive.make_policy("expert", env)
+                expert = memdrive.make_policy(g.teacher, env)
                 expert.reset()
                 student = Stepper(model, deterministic=True)
                 frames, labels, poses = [], [], [_pose(info)]

@@ -68,6 +68,9 @@ class DaggerSpec:
     beta_decay: float = 0.5
     steps: int = 200  # BC steps on the aggregated data after each round
     seed: int = 50_000
+    # Who labels the student's states: the privileged `expert`, or `rule-history`, which sees only what the
+    # student sees (its own track memory of the observations) and so never acts on what cannot be observed.
+    teacher: str = "expert"
 
 
 @dataclass
@@ -340,6 +343,8 @@ def validate(recipe: Recipe) -> Recipe:
     _unit("dagger.beta_decay", g.beta_decay)
     _positive("dagger.steps", g.steps, allow_zero=True)
     _positive("dagger.seed", g.seed, allow_zero=True)
+    if g.teacher not in DATA_POLICIES:
+        raise ValueError(f"dagger.teacher: expected one of {list(DATA_POLICIES)}, got {g.teacher!r}")
 
     p = recipe.ppo
     _positive("ppo.frames", p.frames, allow_zero=True)
