@@ -197,7 +197,8 @@ def _stale_builds(out: Path) -> list[Path]:
     stale = []
     for d in out.glob(f"{BUILD_PREFIX}*"):
         pid = d.name[len(BUILD_PREFIX):]
-        if not (pid.isdigit() and _pid_alive(int(pid))) or int(pid) == os.getpid():
+        own = pid == str(os.getpid())
+        if own or not (pid.isdigit() and _pid_alive(int(pid))):
             stale.append(d)
     return stale
 

@@ -123,7 +123,6 @@ def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int, envs: int = 
     data = next(iter(col))
     collect_s = time.perf_counter() - t0
     col.shutdown()
-    torch.set_num_threads(threads)  # a ParallelEnv may have changed it when it started
     data = data.unsqueeze(0) if data.batch_dims == 1 else data
     data["advantage"] = torch.randn(*data.shape, 1)
     data["value_target"] = torch.randn(*data.shape, 1)
