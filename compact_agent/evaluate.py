@@ -174,6 +174,19 @@ def _write_atomic(path: Path, write: Callable[[Any], None]) -> None:
         write(f)
 
 
+def _check_expert_records(records: Sequence[Mapping[str, Any]], expert: PolicySpec | None, episodes: int,
+                          seed: int) -> None:
+    """Refuse reused expert records that are not one per seed `seed .. seed + episodes - 1`, in order."""
+    if expert is None:
+        raise ValueError("expert_records were given with expert=None: there is no expert to pair with")
+    seeds = [r.get("seed") for r in records]
+    want = list(range(seed, seed + episodes))
+    if seeds != want:
+        shown = seeds if len(seeds) <= 4 else [*seeds[:2], "...", *seeds[-2:]]
+        raise ValueError(f"expert_records cover seeds {shown} ({len(seeds)} records); this evaluation runs "
+                         f"seeds {seed}..{seed + episodes - 1} ({episodes} episodes)")
+
+
 def evaluate(
     env_id: str,
     policy_name: PolicySpec,
@@ -191,6 +204,7 @@ def evaluate(
     device: str = "cpu",
     backend: str = "local",
     address: str | None = None,
+    expert_records: Sequence[Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy for `episodes` episodes (episode i uses seed `seed + i`); return the results dict.
 
@@ -201,6 +215,8 @@ def evaluate(
     policy (none | mean | shuffle | randomize | remove; docs/model.md). `device` runs a `checkpoint:` model
     on `cpu`, `cuda` or `auto`. `backend="ray"` runs the episodes as Ray tasks (on the cluster at `address`, or
     a local Ray with `workers` CPUs); the per-seed records are the same as with the local backend.
+    `expert_records`: the expert's records on these env settings and seeds from an earlier evaluation (its
+    `"expert_records"`), reused instead of running the expert again; they must cover exactly these seeds.
     """
     check_backend(backend, address)
     require_int("episodes", episodes, 1)
@@ -216,7 +232,9 @@ def evaluate(
                          f"policies, got {policy_name!r}")
     specs: dict[str, PolicySpec] = {"policy": policy_name}
     expert_is_policy = expert is not None and policy_name == expert
-    if expert is not None and not expert_is_policy:
+    if expert_records is not None:
+        _check_expert_records(expert_records, expert, episodes, seed)
+    if expert is not None and not expert_is_policy and expert_records is None:
         specs["expert"] = expert
     keep_infos = trace_path is not None
     tasks = [(role, i, seed + i) for role in specs for i in range(episodes)]
@@ -276,7 +294,12 @@ def evaluate(
         runner.close()
     results.sort(key=lambda r: (r[0] != "policy", r[1]))
     records = [r[2] for r in results if r[0] == "policy"]
-    expert_records = records if expert_is_policy else [r[2] for r in results if r[0] == "expert"] or None
+    if expert_is_policy:
+        expert_records = records
+    elif expert_records is not None:
+        expert_records = [dict(r) for r in expert_records]
+    else:
+        expert_records = [r[2] for r in results if r[0] == "expert"] or None
     agg = aggregate(records, expert_records, config)
     out: dict[str, Any] = {
         "env": env_id,

@@ -211,6 +211,22 @@ def test_same_seed_pairs_across_policies() -> None:
         ev.compare(a, c)
 
 
+def test_reused_expert_records_give_the_results_of_running_the_expert_again() -> None:
+    kw = dict(episodes=4, seed=31, expert=fake_expert, progress=False)
+    first = ev.evaluate(FAKE_ID, fake_roller, **kw)
+    fresh = ev.evaluate(FAKE_ID, fake_random, **kw)
+    reused = ev.evaluate(FAKE_ID, fake_random, expert_records=first["expert_records"], **kw)
+    for key in ("records", "expert_records", "metrics", "ci95", "counts"):
+        assert reused[key] == fresh[key], key
+    with pytest.raises(ValueError, match=r"cover seeds \[31, 32, 33, 34\] \(4 records\); this evaluation runs "
+                                         r"seeds 32\.\.35"):
+        ev.evaluate(FAKE_ID, fake_random, episodes=4, seed=32, expert=fake_expert, progress=False,
+                    expert_records=first["expert_records"])
+    with pytest.raises(ValueError, match="expert=None"):
+        ev.evaluate(FAKE_ID, fake_random, episodes=4, seed=31, expert=None, progress=False,
+                    expert_records=first["expert_records"])
+
+
 def test_trace_recomputes_metrics(tmp_path: Path) -> None:
     trace = tmp_path / "trace.jsonl"
     res = ev.evaluate(FAKE_ID, fake_random, episodes=4, seed=3, expert=None, trace_path=trace, progress=False)

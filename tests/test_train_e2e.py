@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -85,10 +86,23 @@ def _check_all_checkpoints_load(out: Path) -> None:
         assert meta["recipe"]["name"] == "tiny" and "counters" in meta and "git_commit" in meta
 
 
-def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path) -> None:
+def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    import compact_agent.evaluate as evaluate_mod
+
     recipe = parse_recipe(tiny_recipe(data_root, dagger={"rounds": 1, "episodes": 1, "steps": 2, "seed": 500}))
     out = tmp_path / "run"
+    calls: list[bool] = []  # per final evaluation: did it run the expert itself?
+    real = evaluate_mod.evaluate
+
+    def spy(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        if kwargs.get("json_path"):
+            calls.append(kwargs.get("expert_records") is None)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate_mod, "evaluate", spy)
     summary = train(recipe, out, progress=False)
+    assert calls == [True, False, False]  # the expert's reference episodes run once, for the first policy
     c = summary["counters"]
     assert (c["bc_step"], c["dagger_round"], c["ppo_iter"], c["ppo_frames"]) == (4, 1, 2, 32)
     phases = {r["phase"] for r in read_metrics(out)}
@@ -108,6 +122,8 @@ def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path) -
     assert row["n_pairs"] == 1 and row["diff"] == pytest.approx(row["a"] - row["b"])
     saved = json.loads((out / "eval" / ENV.replace("/", "_") / "bc.json").read_text())
     assert len(saved["records"]) == 1  # every episode's record is kept for later comparisons
+    first = json.loads((out / "eval" / ENV.replace("/", "_") / "final.json").read_text())
+    assert saved["expert_records"] == first["expert_records"] and first["expert_records"]
     # After the warm-up iteration the actor itself moves too (PPO updates reach the shared trunk).
     before, after = _weights(out / "checkpoints" / "bc"), _weights(out / "checkpoints" / "final")
     assert any(not torch.equal(before[k], after[k]) for k in before if not k.startswith("backbone.value_head."))

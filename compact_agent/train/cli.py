@@ -247,13 +247,16 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
     for env_id in r.env:
         results[env_id] = {}
         full = {}
+        expert_records = None  # the expert's reference episodes, run once per env and reused by every policy
         for label, policy in policies.items():
             # The full results (every episode's record) are kept so that any pair can be compared later.
             path = run_.out / "eval" / env_id.replace("/", "_") / f"{label}.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             batch = r.eval.batch if policy.startswith("checkpoint:") else 1
             res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers,
-                           json_path=path, progress=run_.progress, batch=batch)
+                           json_path=path, progress=run_.progress, batch=batch, expert_records=expert_records)
+            if expert_records is None:
+                expert_records = res["expert_records"] or (res["records"] if res["expert"] == res["policy"] else None)
             full[label] = res
             results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
             run_.logger.log("eval", 0, {"env": env_id, "policy": label, **res["metrics"]})
