@@ -165,9 +165,13 @@ def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool
         names = [n for n, rec in sorted(index().items()) if rec["env"] == env_id and rec["train_seed"] == 0]
         if not names:
             continue
-        rows = {f"pretrained:{n}": evaluate(env_id, f"pretrained:{n}", episodes=episodes, seed=seed, batch=16,
-                                            progress=progress) for n in names}
-        rows["rule-memoryless"] = evaluate(env_id, "rule-memoryless", episodes=episodes, seed=seed, progress=progress)
+        rows, ref = {}, None  # the expert's reference episodes run once per env, reused by every row
+        for n in names:
+            rows[f"pretrained:{n}"] = res = evaluate(env_id, f"pretrained:{n}", episodes=episodes, seed=seed,
+                                                     batch=32, progress=progress, expert_records=ref)
+            ref = res["expert_records"]
+        rows["rule-memoryless"] = evaluate(env_id, "rule-memoryless", episodes=episodes, seed=seed, progress=progress,
+                                           expert_records=ref)
         tables[env_id] = rows
         print(format_table(rows, f"\n{env_id}: the shipped pretrained policies, trained with the full recipe "
                                  f"(docs/ladder.md), on {episodes} held-out episodes (seeds {seed}.."

@@ -170,7 +170,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ppo-envs", type=int, nargs="+", default=[1, 8],
                    help="env copies (ppo.envs, in this process) to measure PPO collection with")
     p.add_argument("--eval-episodes", type=int, default=32, help="episodes for the evaluation figures (0: skip)")
-    p.add_argument("--eval-batch", type=int, default=16, help="envs in lockstep for the batched evaluation")
+    p.add_argument("--eval-batch", type=int, default=32, help="envs in lockstep for the batched evaluation")
     p.add_argument("--eval-workers", type=int, default=2,
                    help="also time batched evaluation in this many worker processes (1: skip)")
     p.add_argument("--json", default=None, help="write the figures here")
