@@ -68,9 +68,52 @@ def _attention_flops() -> dict[Any, Any]:
             aten._scaled_dot_product_flash_attention_for_cpu_backward.default: bwd}
 
 
+def gemm_shapes(fn: Any) -> dict[tuple[int, int, int, int], int]:
+    """Every matrix product `fn()` runs (forward and backward), as (batch, m, k, n) -> count."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    aten = torch.ops.aten
+    shapes: dict[tuple[int, int, int, int], int] = {}
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+            key = None
+            if func in (aten.mm.default, aten.addmm.default):
+                a, b = args[-2], args[-1]
+                key = (1, a.shape[0], a.shape[1], b.shape[1])
+            elif func is aten.bmm.default:
+                a, b = args
+                key = (a.shape[0], a.shape[1], a.shape[2], b.shape[2])
+            if key is not None:
+                shapes[key] = shapes.get(key, 0) + 1
+            return func(*args, **(kwargs or {}))
+
+    with Record():
+        fn()
+    return shapes
+
+
+def gemm_ceiling(shapes: dict[tuple[int, int, int, int], int], threads: int, reps: int = 3) -> dict[str, float]:
+    """GFLOP/s of the step's own matrix products, each timed alone at its shape: what the step would reach if
+    everything else (attention, norms, elementwise work, bookkeeping) were free."""
+    torch.set_num_threads(threads)
+    flops = seconds = 0.0
+    for (bt, m, k, n), count in shapes.items():
+        a, b = torch.randn(bt, m, k), torch.randn(bt, k, n)
+        torch.bmm(a, b)
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            torch.bmm(a, b)
+            times.append(time.perf_counter() - t0)
+        flops += count * 2 * bt * m * k * n
+        seconds += count * statistics.median(times)
+    return {"gemm_gflop": flops / 1e9, "gemm_alone_s": seconds, "gemm_ceiling_gflops": flops / seconds / 1e9}
+
+
 def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: int = 2,
                     action_weight: float = 1.0) -> dict[str, float]:
-    """Median wall time of one BC update and its FLOPs (counted once)."""
+    """Median wall time of one BC update, its FLOPs (counted once) and the GEMM ceiling of its shapes."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from compact_agent.backbone import compute_bc_loss, update_codebook
@@ -92,6 +135,7 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
     with FlopCounterMode(display=False, custom_mapping=_attention_flops()) as fc:
         step()
     flops = fc.get_total_flops()
+    ceiling = gemm_ceiling(gemm_shapes(step), threads)
     for _ in range(warmup):
         step()
     times = []
@@ -100,7 +144,7 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
         step()
         times.append(time.perf_counter() - t0)
     sec = statistics.median(times)
-    return {"step_s": sec, "gflop": flops / 1e9, "gflops": flops / sec / 1e9}
+    return {"step_s": sec, "gflop": flops / 1e9, "gflops": flops / sec / 1e9, **ceiling}
 
 
 def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int, envs: int = 1) -> dict[str, float]:
@@ -202,10 +246,14 @@ def run(args: argparse.Namespace) -> int:
     for t in args.threads:
         mm = matmul_gflops(t)
         fig = bc_step_figures(model, batch, t, args.steps, action_weight=recipe.bc.action_weight)
-        row = {"threads": t, **fig, "matmul_gflops": mm, "fraction_of_matmul": fig["gflops"] / mm}
+        row = {"threads": t, **fig, "matmul_gflops": mm, "fraction_of_matmul": fig["gflops"] / mm,
+               "gemm_ceiling_fraction": fig["gemm_ceiling_gflops"] / mm}
         rows.append(row)
         print(f"threads {t}: BC step {fig['step_s'] * 1e3:7.1f} ms  {fig['gflop']:.2f} GFLOP  "
               f"{fig['gflops']:6.1f} GFLOP/s  matmul {mm:6.1f} GFLOP/s  ratio {row['fraction_of_matmul']:.1%}")
+        print(f"  the step's own GEMMs ({fig['gemm_gflop']:.2f} GFLOP, {fig['gemm_gflop'] / fig['gflop']:.0%} of its "
+              f"FLOPs), each timed alone at its shape: {fig['gemm_ceiling_gflops']:.1f} GFLOP/s "
+              f"({row['gemm_ceiling_fraction']:.1%} of the matmul), {fig['gemm_alone_s'] * 1e3:.0f} ms")
     if len(rows) > 1:
         print(f"speed-up {rows[0]['threads']} -> {rows[-1]['threads']} threads: "
               f"x{rows[0]['step_s'] / rows[-1]['step_s']:.2f}")
