@@ -1,5 +1,8 @@
-# Every target creates .venv if missing; torch is pinned first so the CPU build is used.
+# Every target creates .venv if missing; torch is pinned first so that its pinned build is used.
+# Where the pip index serves CUDA wheels, `make venv TORCH_INDEX=https://download.pytorch.org/whl/cpu` takes the
+# CPU-only build instead (several GB less).
 PY ?= python3
+TORCH_INDEX ?=
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -11,7 +14,7 @@ $(BIN)/python:
 	$(BIN)/pip install --upgrade pip
 
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/pip install torch==2.13.0
+	$(BIN)/pip install torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install -e ".[dev,ray]"
 	touch $(STAMP)
 

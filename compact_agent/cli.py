@@ -17,7 +17,7 @@ _COMMANDS: list[tuple[str, str, str]] = [
     ("checkpoint", "compact_agent.checkpoint_cli", "verify checkpoints by sha256 without loading (`checkpoint check DIR`)"),
     ("pretrained", "compact_agent.pretrained_cli", "list the shipped pretrained policies (`pretrained NAME` shows one)"),
     ("eval", "compact_agent.evaluate", "closed-loop evaluation of a policy on a memdrive env"),
-    ("bench", "compact_agent.bench.cli", "benchmarks: `bench env`, `bench efficiency`, `bench suite`"),
+    ("bench", "compact_agent.bench.cli", "benchmarks: `bench env | efficiency | suite | ladder | reward | train-speed`"),
     ("render", "compact_agent.render", "render episodes of a policy to a GIF"),
 ]
 

@@ -423,7 +423,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `compact-agent eval`."""
     parser.add_argument("--env", required=True, help="env id, e.g. memdrive/AllWayStop-v0")
     parser.add_argument(
-        "--policy", required=True, help="expert | rule-history | rule-memoryless | random | checkpoint:PATH | sb3:PATH"
+        "--policy", required=True, help="expert | rule-history | rule-memoryless | random | checkpoint:PATH | pretrained:NAME | sb3:PATH | "
+             "module:factory"
     )
     parser.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i (default 0)")

@@ -69,7 +69,7 @@ def write_gif(path: str | os.PathLike, frames: list[np.ndarray], fps: float) -> 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `compact-agent render`."""
     parser.add_argument("--env", required=True, help="env id, e.g. memdrive/AllWayStop-v0")
-    parser.add_argument("--policy", required=True, help="policy name, checkpoint:PATH or sb3:PATH")
+    parser.add_argument("--policy", required=True, help="policy name, checkpoint:PATH, pretrained:NAME, sb3:PATH or module:factory")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes, one after another (default 1)")
     parser.add_argument("--out", required=True, metavar="FILE.gif", help="GIF to write")

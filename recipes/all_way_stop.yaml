@@ -1,8 +1,7 @@
 # BC + DAgger on the all-way stop, with the occluded_crossing recipe's model, memory and training settings,
 # so the two scenarios' ablation ladders are trained alike (only env differs). The ego must remember who had
 # stopped before it: it waits up to several seconds while earlier arrivals cross, so the memory keeps 10 s /
-# 40 frames (116 tokens). The previous version of this recipe (300 episodes, 5 s memory, DAgger beta 0.5)
-# reached 7% success at 500 BC steps (docs/training.md). Results: docs/ladder.md.
+# 40 frames (116 tokens). Results: docs/ladder.md.
 name: all_way_stop
 env: memdrive/AllWayStop-v0
 variant: compact

@@ -1,7 +1,7 @@
 """BC step time and PPO frames/s of whichever compact_agent is first on the path: before/after in one run.
 
-    git worktree add /tmp/before <old commit>
-    for tree in /tmp/before .; do PYTHONPATH=$tree:$tree/envs python scripts/compare_speed.py $tree; done
+    git worktree add ../before <old commit>
+    for tree in ../before .; do PYTHONPATH=$tree:$tree/envs python scripts/compare_speed.py $tree; done
 
 Uses only APIs that the releases before and after the training-speed changes share: the recipe's model, a
 synthetic BC batch of its shape, one PPO batch of 256 frames and one recurrent-mode ClipPPOLoss pass over it.
