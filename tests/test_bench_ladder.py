@@ -69,6 +69,9 @@ def test_resume_keeps_cells_and_refuses_other_settings(ladder: tuple[Path, Path,
     with pytest.raises(ValueError, match=r"recipe.bc.steps"):
         run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, resume=True,
                    overrides=["bc.steps=3"], progress=False)
+    # How the evaluation is spread (envs in lockstep, processes) is not a setting: the records are equal.
+    run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out, baselines=["rule-memoryless"],
+               resume=True, overrides=["eval.batch=4", "eval.workers=2"], progress=False, interventions=["remove", "mean"])
 
 
 def test_no_train_summarises_only_complete_cells(ladder: tuple[Path, Path, dict], tmp_path: Path) -> None:

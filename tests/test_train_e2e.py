@@ -220,6 +220,8 @@ def test_resume_refuses_a_changed_recipe_and_fresh_run_refuses_old_out(tmp_path:
         train(parse_recipe(rec), out, progress=False)
     with pytest.raises(ValueError, match="bc.lr"):
         train(parse_recipe({**rec, "bc": {**rec["bc"], "lr": 1e-2}}), out, resume=True, progress=False)
+    # The evaluation's envs in lockstep and processes are not part of what the run computes.
+    train(parse_recipe({**rec, "eval": {**rec["eval"], "batch": 4, "workers": 2}}), out, resume=True, progress=False)
 
 
 def test_cli_eval_on_the_trained_checkpoint(tmp_path: Path, data_root: Path) -> None:

@@ -391,7 +391,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=500, help="held-out episodes per cell (default 500)")
     parser.add_argument("--seed", type=int, default=100_000, help="first held-out episode seed (default 100000)")
     parser.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
-    parser.add_argument("--batch", type=int, default=1, help="envs in lockstep when evaluating trained cells")
+    parser.add_argument("--batch", type=int, default=32,
+                        help="envs in lockstep when evaluating trained cells (default 32; the same results as 1)")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
                         help="where the cells train (not a setting: cells may resume on another device)")
     parser.add_argument("--interventions", nargs="*", default=[], metavar="MODE",

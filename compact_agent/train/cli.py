@@ -46,11 +46,18 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+# How the held-out evaluation is spread over envs and processes, not what it computes (the per-seed records
+# are equal, tested): a resumed run or ladder may change them.
+RESULT_NEUTRAL_KEYS = ("eval.batch", "eval.workers")
+
+
 def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted paths where two settings trees differ, leaving out `RESULT_NEUTRAL_KEYS`."""
     if isinstance(a, dict) and isinstance(b, dict):
         keys = sorted(set(a) | set(b))
         return [d for k in keys for d in _diff(a.get(k), b.get(k), f"{prefix}{k}.")]
-    return [prefix.rstrip(".")] if a != b else []
+    path = prefix.rstrip(".")
+    return [path] if a != b and not path.endswith(RESULT_NEUTRAL_KEYS) else []
 
 
 def dataset_root(recipe: Any, out: Path) -> Path:

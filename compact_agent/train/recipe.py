@@ -119,7 +119,9 @@ class EvalSpec:
     episodes: int = 20
     seed: int = 100_000
     workers: int = 1
-    batch: int = 1  # envs stepped in lockstep with one batched forward when evaluating checkpoints (same results)
+    # Envs stepped in lockstep with one batched forward when evaluating checkpoints: the same per-seed results as
+    # 1, x5.4-5.9 the episodes/s at 32 (docs/benchmarks.md).
+    batch: int = 32
     baselines: list[str] = field(default_factory=lambda: ["rule-memoryless"])
 
 
