@@ -53,6 +53,10 @@ def test_summary_tables(ladder: tuple[Path, Path, dict]) -> None:
     assert "| short | 0 | 1 / 4 |" in md and "| rule-memoryless |" in md and "compact - variant" in md
     pooled = summary["pooled"]["compact"]["success_rate"]
     assert pooled["n_seeds"] == 1 and pooled["std"] is None
+    # The pooled row counts the trained seeds, also where Go SR is undefined (UnprotectedLeft has no stop sign).
+    no_go = json.loads(json.dumps(summary))
+    no_go["pooled"]["compact"]["go_sr"] = {"mean": None, "std": None, "n_seeds": 0}
+    assert "| compact | 1 |" in format_summary(no_go).split("Pooled over training seeds")[1]
 
 
 def test_resume_keeps_cells_and_refuses_other_settings(ladder: tuple[Path, Path, dict]) -> None:

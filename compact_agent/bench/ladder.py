@@ -277,7 +277,7 @@ def summarise(cells: Mapping[str, Mapping[int, Mapping[str, Any]]], base_cells: 
     baselines = {n: aggregate(c["records"], expert) for n, c in base_cells.items()}
     pooled: dict[str, dict[str, Any]] = {}
     for v, row in per_seed.items():
-        pooled[v] = {}
+        pooled[v] = {"n_seeds": len(row)}  # training seeds; a metric's own n_seeds counts those where it is defined
         for m, _ in COLUMNS:
             vals = [a["metrics"][m] for a in row.values() if a["metrics"][m] is not None]
             pooled[v][m] = {"mean": statistics.fmean(vals) if vals else None,
@@ -358,7 +358,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
     for v, p in summary["pooled"].items():
         c = p["cost"]
         lat = f"{c['decision_latency_ms']:.1f}" if "decision_latency_ms" in c else "-"
-        lines.append(f"| {v} | {p['go_sr']['n_seeds']} | {c.get('memory_tokens', '-')} | {c.get('parameters', '-')} | "
+        lines.append(f"| {v} | {p['n_seeds']} | {c.get('memory_tokens', '-')} | {c.get('parameters', '-')} | "
                      f"{lat} | " + " | ".join(_pooled(p[m], m) for m, _ in COLUMNS) + " |")
     if summary["paired"]:
         dheads = [m for m in PAIRED_METRICS]
