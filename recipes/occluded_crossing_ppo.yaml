@@ -45,7 +45,7 @@ eval:
   episodes: 500
   seed: 100000
   workers: 1
-  batch: 16
+  batch: 32
   baselines: []
 seed: 0
 threads: 1
