@@ -1,5 +1,6 @@
 # The README's `make quickstart`: a small expert dataset, BC, one DAgger round, a short PPO phase, evaluation.
-# Sized for <= 10 minutes on 2 CPU cores (measured in docs/training.md): a CPU-sized model with 6 s of
+# Its training is sized for <= 10 minutes on 2 CPU cores (7 min 22 s measured in docs/training.md, before
+# `make quickstart` also evaluated the shipped pretrained policies; --pretrained-episodes 0 skips those): a CPU-sized model with 6 s of
 # history (24 frames) and a few minutes of training, far too little for good driving (it reaches about the
 # memoryless rule's success). The full recipes are the per-scenario ones.
 name: quickstart
