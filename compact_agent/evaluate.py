@@ -187,6 +187,14 @@ def _check_expert_records(records: Sequence[Mapping[str, Any]], expert: PolicySp
                          f"seeds {seed}..{seed + episodes - 1} ({episodes} episodes)")
 
 
+def reference_records(result: Mapping[str, Any]) -> list[dict[str, Any]] | None:
+    """The expert's records of an `evaluate` result, to pass as `expert_records` to the next evaluation on the
+    same seeds: the policy's own records when it is the expert, None when no expert ran."""
+    if result["expert_records"] is not None:
+        return result["expert_records"]
+    return result["records"] if result["expert"] is not None and result["expert"] == result["policy"] else None
+
+
 def evaluate(
     env_id: str,
     policy_name: PolicySpec,

@@ -154,7 +154,7 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
 
 def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool) -> dict[str, dict[str, Any]]:
     """The shipped pretrained policies of each env (trained with the full recipes) on held-out seeds."""
-    from compact_agent.evaluate import evaluate
+    from compact_agent.evaluate import evaluate, reference_records
     from compact_agent.pretrained import index
 
     tables: dict[str, dict[str, Any]] = {}
@@ -169,7 +169,7 @@ def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool
         for n in names:
             rows[f"pretrained:{n}"] = res = evaluate(env_id, f"pretrained:{n}", episodes=episodes, seed=seed,
                                                      batch=32, progress=progress, expert_records=ref)
-            ref = res["expert_records"]
+            ref = reference_records(res)
         rows["rule-memoryless"] = evaluate(env_id, "rule-memoryless", episodes=episodes, seed=seed, progress=progress,
                                            expert_records=ref)
         tables[env_id] = rows

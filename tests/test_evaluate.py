@@ -218,6 +218,11 @@ def test_reused_expert_records_give_the_results_of_running_the_expert_again() ->
     reused = ev.evaluate(FAKE_ID, fake_random, expert_records=first["expert_records"], **kw)
     for key in ("records", "expert_records", "metrics", "ci95", "counts"):
         assert reused[key] == fresh[key], key
+    assert ev.reference_records(first) == first["expert_records"]
+    as_expert = ev.evaluate(FAKE_ID, fake_expert, **kw)  # the policy is the expert: its own records are the reference
+    assert as_expert["expert_records"] is None and ev.reference_records(as_expert) == first["expert_records"]
+    assert ev.reference_records(ev.evaluate(FAKE_ID, fake_random, episodes=4, seed=31, expert=None,
+                                            progress=False)) is None
     with pytest.raises(ValueError, match=r"cover seeds \[31, 32, 33, 34\] \(4 records\); this evaluation runs "
                                          r"seeds 32\.\.35"):
         ev.evaluate(FAKE_ID, fake_random, episodes=4, seed=32, expert=fake_expert, progress=False,

@@ -233,7 +233,7 @@ def load_init_weights(model: Any, init: str) -> None:
 
 def evaluate_run(run_: Run) -> dict[str, Any]:
     """Closed-loop evaluation of BC, BC+PPO and the recipe's baselines on held-out seeds, per env."""
-    from compact_agent.evaluate import compare, evaluate
+    from compact_agent.evaluate import compare, evaluate, reference_records
 
     r = run_.recipe
     if r.eval.episodes == 0:
@@ -262,8 +262,7 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
             batch = r.eval.batch if policy.startswith("checkpoint:") else 1
             res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers,
                            json_path=path, progress=run_.progress, batch=batch, expert_records=expert_records)
-            if expert_records is None:
-                expert_records = res["expert_records"] or (res["records"] if res["expert"] == res["policy"] else None)
+            expert_records = expert_records or reference_records(res)
             full[label] = res
             results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
             run_.logger.log("eval", 0, {"env": env_id, "policy": label, **res["metrics"]})
