@@ -38,6 +38,9 @@ class CompactVAModule(TensorDictModuleBase):
             raise ValueError(f"role={role!r}: expected 'actor' or 'critic'")
         self.model = model
         self.role = role
+        # The actor's "logits" are the network's divided by this (PPO's `ppo.temperature`): argmax, hence
+        # every greedy evaluation, does not depend on it. Not a buffer: checkpoints never carry it.
+        self.temperature = 1.0
         self.state_keys = list(model.state_spec())
         self.in_keys = [*OBS_KEYS, *self.state_keys, "is_init"]
         # The actor writes no "state_value": torchrl's GAE (default arguments) stacks the root and "next"
@@ -111,7 +114,10 @@ class CompactVAModule(TensorDictModuleBase):
         if self.role == "critic":
             td.set("state_value", out["value"].reshape(*batch, 1))
         else:
-            td.set("logits", out["accel_logits"].reshape(*batch, -1))
+            logits = out["accel_logits"]
+            if self.temperature != 1.0:
+                logits = logits / self.temperature
+            td.set("logits", logits.reshape(*batch, -1))
             for k in self.state_keys:
                 v = out[f"next_{k}"]
                 td.set(("next", k), v.reshape(*batch, *v.shape[2:]))

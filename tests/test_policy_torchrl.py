@@ -293,6 +293,31 @@ def test_deterministic_actor_and_stepper_agree() -> None:
     assert acts == roll["action"].tolist()
 
 
+def test_temperature_divides_the_logits_and_keeps_the_greedy_actions() -> None:
+    """The actor module's temperature (PPO's `ppo.temperature`): logits / T, the same argmax actions, the
+    sampled log-probabilities of the tempered distribution; the critic's values do not depend on it."""
+    rolls = {}
+    for temp in (1.0, 0.25):
+        env, actor, critic = make_setup()
+        get_module(actor).temperature = temp
+        env.set_seed(3)
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            rolls[temp] = env.rollout(15, actor, break_when_any_done=True)
+            with set_recurrent_mode(True):
+                rolls[temp]["value"] = critic(rolls[temp].clone())["state_value"]
+    cold, warm = rolls[0.25], rolls[1.0]
+    assert torch.equal(cold["action"], warm["action"])
+    assert torch.allclose(cold["logits"] * 0.25, warm["logits"], atol=1e-6)
+    assert not torch.allclose(cold["logits"], warm["logits"])
+    assert torch.equal(cold["value"], warm["value"])
+    env, actor, _ = make_setup()
+    get_module(actor).temperature = 0.5
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        roll = env.rollout(15, actor, break_when_any_done=True)
+    logp = torch.log_softmax(roll["logits"], -1).gather(-1, roll["action"].unsqueeze(-1)).squeeze(-1)
+    assert torch.allclose(roll["action_log_prob"], logp, atol=1e-5)
+
+
 def test_bad_observations_raise() -> None:
     env, actor, _ = make_setup()
     td = env.reset()

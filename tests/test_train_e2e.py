@@ -190,6 +190,36 @@ def _kill_when(proc: subprocess.Popen, out: Path, names: tuple[str, ...], timeou
     raise AssertionError(f"no checkpoint in {names} within {timeout} s")
 
 
+def test_ppo_runs_its_policy_at_ppo_temperature(tmp_path: Path, data_root: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """`ppo.temperature`: every actor forward of the PPO phase (collection, loss, the BC reference of the KL)
+    runs at it, and the run's actor is back at 1 when the phase ends."""
+    from compact_agent.policy import CompactVAModule, get_module
+    from compact_agent.train import ppo
+
+    seen: list[float] = []
+    real_forward, real_phase = CompactVAModule.forward, ppo.train_ppo
+    after: list[float] = []
+
+    def forward(self: CompactVAModule, td: Any) -> Any:
+        if self.role == "actor":
+            seen.append(self.temperature)
+        return real_forward(self, td)
+
+    def phase(run: Any) -> None:
+        real_phase(run)
+        after.append(get_module(run.actor).temperature)
+
+    monkeypatch.setattr(CompactVAModule, "forward", forward)
+    monkeypatch.setattr(ppo, "train_ppo", phase)
+    rec = tiny_recipe(data_root, ppo={"frames": 16, "critic_warmup_iters": 0, "temperature": 0.5},
+                      eval={"episodes": 0})
+    summary = train(parse_recipe(rec), tmp_path / "run", progress=False)
+    assert summary["counters"]["ppo_iter"] == 1
+    assert len(seen) > 16 and set(seen) == {0.5}  # 16 collection steps, then the loss and KL passes
+    assert after == [1.0]
+
+
 def test_sigkill_mid_phase_then_resume(tmp_path: Path, data_root: Path) -> None:
     rec = tiny_recipe(data_root, bc={"steps": 8}, ppo={"frames": 48}, eval={"episodes": 0})
     recipe_file = tmp_path / "tiny.yaml"

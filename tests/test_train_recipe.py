@@ -140,6 +140,13 @@ def test_shipped_ppo_recipes_start_from_a_matching_pretrained_policy() -> None:
         load_init_weights(get_model(build_actor(r)), r.init)  # raises if the models differ
 
 
+@pytest.mark.parametrize("value", [0, -0.5, "nan", "inf", "cold", True])
+def test_ppo_temperature_must_be_a_finite_positive_number(value: object) -> None:
+    assert parse_recipe({"ppo": {"temperature": "0.5"}}).ppo.temperature == 0.5
+    with pytest.raises(ValueError, match=r"ppo.temperature: expected (a finite number > 0|a number), got"):
+        parse_recipe({"ppo": {"temperature": value}})
+
+
 def test_ppo_reward_overrides_are_validated_and_reach_the_training_envs() -> None:
     """ppo.reward overrides terms of PPO's training envs only; unknown terms and non-numbers are refused."""
     from compact_agent.train.ppo import _gym_env

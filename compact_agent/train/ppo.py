@@ -163,7 +163,7 @@ def train_ppo(run: Run) -> None:
     from torchrl.objectives.value import GAE
 
     import compact_agent
-    from compact_agent.policy import get_model, make_critic
+    from compact_agent.policy import get_model, get_module, make_critic
 
     p = run.recipe.ppo
     actor = run.actor
@@ -183,6 +183,8 @@ def train_ppo(run: Run) -> None:
         ref = compact_agent.load(run.out / "checkpoints" / "bc").to(model.bos.device)  # the frozen BC policy
         for x in ref.parameters():
             x.requires_grad_(False)
+        get_module(ref).temperature = p.temperature
+    get_module(actor).temperature = p.temperature
     loss_mod = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy, critic_coeff=p.critic_coef,
                            normalize_advantage=True, loss_critic_type="smooth_l1")
 
@@ -277,6 +279,7 @@ def train_ppo(run: Run) -> None:
                 _select(run, ckpt, it, optimizers={"ppo": opt, "ppo_critic": critic_opt})
             collector.update_policy_weights_()
     finally:
+        get_module(actor).temperature = 1.0
         bar.close()
         collector.shutdown()
         if env is not None and not env.is_closed:  # the collector closes a ParallelEnv itself

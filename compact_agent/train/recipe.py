@@ -89,6 +89,10 @@ class PPOSpec:
     critic_coef: float = 0.5
     critic_warmup_iters: int = 2
     kl_to_bc: float = 0.0
+    # PPO trains and samples softmax(logits / temperature), the KL to BC compares both policies at it, and the
+    # greedy policy (evaluation, validation) is the same at any temperature. Below 1 the rollouts stay near
+    # the greedy policy, so their outcomes are about its decisions rather than about sampling noise.
+    temperature: float = 1.0
     lr: float = 1e-4
     critic_lr: float = 3e-4
     grad_clip: float = 1.0
@@ -370,6 +374,8 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.critic_coef", p.critic_coef)
     _positive("ppo.critic_warmup_iters", p.critic_warmup_iters, allow_zero=True)
     _positive("ppo.kl_to_bc", p.kl_to_bc, allow_zero=True)
+    if not (isinstance(p.temperature, (int, float)) and math.isfinite(p.temperature) and p.temperature > 0):
+        raise ValueError(f"ppo.temperature: expected a finite number > 0, got {p.temperature!r}")
     _positive("ppo.lr", p.lr)
     _positive("ppo.critic_lr", p.critic_lr)
     _positive("ppo.grad_clip", p.grad_clip)
