@@ -147,6 +147,28 @@ def test_ppo_temperature_must_be_a_finite_positive_number(value: object) -> None
         parse_recipe({"ppo": {"temperature": value}})
 
 
+def test_ppo_env_kwargs_are_validated_and_reach_only_the_training_envs() -> None:
+    """ppo.env_kwargs overrides the scenario config of PPO's training envs (beside ppo.reward); keys the
+    scenario refuses, values out of its range and reward terms are refused at parse time, naming the value."""
+    from compact_agent.policy import make_actor
+    from compact_agent.train.ppo import _gym_env, make_train_env
+
+    r = parse_recipe({"env": "memdrive/UnprotectedLeft-v1",
+                      "ppo": {"env_kwargs": {"yield_prob": 0.25}, "reward": {"wait": 0.0}}})
+    assert r.ppo.env_kwargs == {"yield_prob": 0.25}
+    inner = _gym_env(r.env[0], r.ppo.reward, r.ppo.env_kwargs)._env.unwrapped
+    assert inner.config["yield_prob"] == 0.25 and inner.reward_terms["wait"] == 0.0
+    assert _gym_env(r.env[0])._env.unwrapped.config["yield_prob"] == 0.5
+    env = make_train_env(r.env, make_actor(_gym_env(r.env[0])), seed=0, envs=2, env_kwargs=r.ppo.env_kwargs)
+    assert all(e._env.unwrapped.config["yield_prob"] == 0.25 for e in env.base_env._envs)
+    env.close()
+    for bad, match in [({"yield_prb": 0.2}, "ppo.env_kwargs: memdrive/UnprotectedLeft-v1 refuses .*yield_prb"),
+                       ({"yield_prob": 3}, "ppo.env_kwargs: .*yield_prob=3 out of range"),
+                       ({"reward": {"wait": 0.0}}, "ppo.env_kwargs.reward: reward terms go in ppo.reward")]:
+        with pytest.raises(ValueError, match=match):
+            parse_recipe({"env": "memdrive/UnprotectedLeft-v1", "ppo": {"env_kwargs": bad}})
+
+
 def test_ppo_reward_overrides_are_validated_and_reach_the_training_envs() -> None:
     """ppo.reward overrides terms of PPO's training envs only; unknown terms and non-numbers are refused."""
     from compact_agent.train.ppo import _gym_env

@@ -33,7 +33,8 @@ if TYPE_CHECKING:
 INFO_KEYS = ("arrived", "crashed", "violation")
 
 
-def _gym_env(env_id: str, reward: Mapping[str, float] | None = None) -> Any:
+def _gym_env(env_id: str, reward: Mapping[str, float] | None = None,
+             env_kwargs: Mapping[str, Any] | None = None) -> Any:
     import numpy as np
     from torchrl.envs import GymWrapper
     from torchrl.envs.gym_like import default_info_dict_reader
@@ -47,15 +48,17 @@ def _gym_env(env_id: str, reward: Mapping[str, float] | None = None) -> Any:
             return super().__call__({k: np.asarray(info_dict[k]) for k in INFO_KEYS}, tensordict)
 
     # GymWrapper over gym.make: GymEnv would pass a `frameskip` kwarg the memdrive configs refuse.
-    env = GymWrapper(make_env(env_id, {"reward": dict(reward)} if reward else None), categorical_action_encoding=True)
+    kwargs = {**(env_kwargs or {}), **({"reward": dict(reward)} if reward else {})}
+    env = GymWrapper(make_env(env_id, kwargs or None), categorical_action_encoding=True)
     env.set_info_dict_reader(_OutcomeReader(list(INFO_KEYS)))
     return env
 
 
 def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0,
-                   reward: Mapping[str, float] | None = None, envs: int = 1, workers: bool = False) -> Any:
+                   reward: Mapping[str, float] | None = None, envs: int = 1, workers: bool = False,
+                   env_kwargs: Mapping[str, Any] | None = None) -> Any:
     """A torchrl env over the recipe's env ids (`envs` sub-envs each, env id major) with the actor's state
-    transforms; `reward` overrides reward terms of every sub-env. The sub-envs step in turn in this process
+    transforms; `reward` overrides reward terms of every sub-env, `env_kwargs` its scenario config. The sub-envs step in turn in this process
     (SerialEnv), or with `workers` each in its own process (ParallelEnv); the transforms and the policy run
     batched here either way, and both give the same batch."""
     from functools import partial
@@ -64,7 +67,7 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
 
     from compact_agent.policy import make_env_transforms
 
-    fns = [partial(_gym_env, e, reward) for e in env_ids for _ in range(envs)]
+    fns = [partial(_gym_env, e, reward, env_kwargs) for e in env_ids for _ in range(envs)]
     if len(fns) == 1:
         base = fns[0]()
     elif workers:
@@ -94,8 +97,8 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors import Collector
     from torchrl.collectors.distributed import RayCollector
 
-    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps, p.reward)
-                 for i in range(p.collectors)]
+    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps, p.reward,
+                         env_kwargs=p.env_kwargs) for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
                                                "log_to_driver": False}
     return RayCollector(factories, actor, frames_per_batch=p.frames_per_batch, total_frames=total_frames,
@@ -198,7 +201,7 @@ def train_ppo(run: Run) -> None:
         collector = make_ray_collector(run.recipe.env, actor, seed, p, p.frames - done_frames, kwargs)
     else:
         env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps, reward=p.reward,
-                             envs=p.envs, workers=p.env_workers)
+                             envs=p.envs, workers=p.env_workers, env_kwargs=p.env_kwargs)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).

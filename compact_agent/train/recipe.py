@@ -114,6 +114,9 @@ class PPOSpec:
     # Reward terms overriding those of the env ids' reward version in PPO's training envs only
     # (docs/scenarios.md, "Reward"), e.g. {wait: -0.1}; validation and evaluation never read the reward.
     reward: dict[str, float] = field(default_factory=dict)
+    # Scenario config overrides (docs/scenarios.md) of PPO's training envs only, e.g. {yield_prob: 0.25} to
+    # meet more of the cases BC gets wrong; validation and evaluation keep the recipe's envs as they are.
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -256,6 +259,21 @@ def _positive(key: str, value: float, allow_zero: bool = False) -> None:
         raise ValueError(f"{key}: expected {'>= 0' if allow_zero else '> 0'}, got {value!r}")
 
 
+def _check_ppo_env_kwargs(env_ids: list[str], kwargs: dict[str, Any]) -> None:
+    """Each recipe env must accept `ppo.env_kwargs` (the scenario validates its own config on construction)."""
+    from compact_agent.rollout import make_env
+
+    if not isinstance(kwargs, dict) or not all(isinstance(k, str) for k in kwargs):
+        raise ValueError(f"ppo.env_kwargs: expected a mapping of scenario config keys, got {kwargs!r}")
+    if "reward" in kwargs:
+        raise ValueError("ppo.env_kwargs.reward: reward terms go in ppo.reward")
+    for env_id in env_ids:
+        try:
+            make_env(env_id, kwargs).close()
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"ppo.env_kwargs: {env_id} refuses {kwargs!r}: {exc}") from None
+
+
 def _unit(key: str, value: float) -> None:
     if not 0.0 <= value <= 1.0:
         raise ValueError(f"{key}: expected a value in [0, 1], got {value!r}")
@@ -391,6 +409,8 @@ def validate(recipe: Recipe) -> Recipe:
             raise ValueError(f"ppo.reward.{term}: expected a number, got {value!r}") from None
         if not math.isfinite(p.reward[term]):
             raise ValueError(f"ppo.reward.{term}: expected a finite number, got {value!r}")
+    if p.env_kwargs:
+        _check_ppo_env_kwargs(recipe.env, p.env_kwargs)
     _positive("ppo.val_episodes", p.val_episodes, allow_zero=True)
     _positive("ppo.val_every", p.val_every)
     _positive("ppo.val_seed", p.val_seed, allow_zero=True)
