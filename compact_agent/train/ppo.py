@@ -33,8 +33,12 @@ if TYPE_CHECKING:
 INFO_KEYS = ("arrived", "crashed", "violation")
 
 
-def _gym_env(env_id: str, reward: Mapping[str, float] | None = None,
-             env_kwargs: Mapping[str, Any] | None = None) -> Any:
+def train_env_kwargs(p: Any) -> dict[str, Any]:
+    """The scenario kwargs of PPO's training envs: `ppo.env_kwargs`, plus `ppo.reward` as the `reward` key."""
+    return {**p.env_kwargs, **({"reward": dict(p.reward)} if p.reward else {})}
+
+
+def _gym_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Any:
     import numpy as np
     from torchrl.envs import GymWrapper
     from torchrl.envs.gym_like import default_info_dict_reader
@@ -48,18 +52,16 @@ def _gym_env(env_id: str, reward: Mapping[str, float] | None = None,
             return super().__call__({k: np.asarray(info_dict[k]) for k in INFO_KEYS}, tensordict)
 
     # GymWrapper over gym.make: GymEnv would pass a `frameskip` kwarg the memdrive configs refuse.
-    kwargs = {**(env_kwargs or {}), **({"reward": dict(reward)} if reward else {})}
-    env = GymWrapper(make_env(env_id, kwargs or None), categorical_action_encoding=True)
+    env = GymWrapper(make_env(env_id, env_kwargs or None), categorical_action_encoding=True)
     env.set_info_dict_reader(_OutcomeReader(list(INFO_KEYS)))
     return env
 
 
 def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0,
-                   reward: Mapping[str, float] | None = None, envs: int = 1, workers: bool = False,
-                   env_kwargs: Mapping[str, Any] | None = None) -> Any:
+                   env_kwargs: Mapping[str, Any] | None = None, envs: int = 1, workers: bool = False) -> Any:
     """A torchrl env over the recipe's env ids (`envs` sub-envs each, env id major) with the actor's state
-    transforms; `reward` overrides reward terms of every sub-env, `env_kwargs` its scenario config. The sub-envs step in turn in this process
-    (SerialEnv), or with `workers` each in its own process (ParallelEnv); the transforms and the policy run
+    transforms; `env_kwargs` (`train_env_kwargs`) configures every sub-env. The sub-envs step in turn in this
+    process (SerialEnv), or with `workers` each in its own process (ParallelEnv); the transforms and the policy run
     batched here either way, and both give the same batch."""
     from functools import partial
 
@@ -67,7 +69,7 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
 
     from compact_agent.policy import make_env_transforms
 
-    fns = [partial(_gym_env, e, reward, env_kwargs) for e in env_ids for _ in range(envs)]
+    fns = [partial(_gym_env, e, env_kwargs) for e in env_ids for _ in range(envs)]
     if len(fns) == 1:
         base = fns[0]()
     elif workers:
@@ -97,8 +99,8 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors import Collector
     from torchrl.collectors.distributed import RayCollector
 
-    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps, p.reward,
-                         env_kwargs=p.env_kwargs) for i in range(p.collectors)]
+    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps,
+                         train_env_kwargs(p)) for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
                                                "log_to_driver": False}
     return RayCollector(factories, actor, frames_per_batch=p.frames_per_batch, total_frames=total_frames,
@@ -200,8 +202,8 @@ def train_ppo(run: Run) -> None:
         env = None
         collector = make_ray_collector(run.recipe.env, actor, seed, p, p.frames - done_frames, kwargs)
     else:
-        env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps, reward=p.reward,
-                             envs=p.envs, workers=p.env_workers, env_kwargs=p.env_kwargs)
+        env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps,
+                             env_kwargs=train_env_kwargs(p), envs=p.envs, workers=p.env_workers)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).

@@ -392,7 +392,7 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.critic_coef", p.critic_coef)
     _positive("ppo.critic_warmup_iters", p.critic_warmup_iters, allow_zero=True)
     _positive("ppo.kl_to_bc", p.kl_to_bc, allow_zero=True)
-    if not (isinstance(p.temperature, (int, float)) and math.isfinite(p.temperature) and p.temperature > 0):
+    if not (math.isfinite(p.temperature) and p.temperature > 0):
         raise ValueError(f"ppo.temperature: expected a finite number > 0, got {p.temperature!r}")
     _positive("ppo.lr", p.lr)
     _positive("ppo.critic_lr", p.critic_lr)
