@@ -136,3 +136,13 @@ def test_resume_accepts_a_ladder_started_before_a_recipe_key_existed(ladder: tup
                        overrides=["ppo.val_episodes=3"])
     finally:
         (out / "ladder.json").write_text(json.dumps(settings))
+
+
+def test_baseline_cell_files_stay_in_cells(tmp_path: Path) -> None:
+    from compact_agent.bench.ladder import baseline_cell_path
+
+    assert baseline_cell_path(tmp_path, "rule-history") == tmp_path / "cells" / "baseline-rule-history.json"
+    a = baseline_cell_path(tmp_path, "sb3:runs/sb3/OccludedCrossing_ppo.zip")
+    b = baseline_cell_path(tmp_path, "sb3:other/OccludedCrossing_ppo.zip")
+    assert a.parent == b.parent == tmp_path / "cells" and a != b
+    assert a.name.startswith("baseline-sb3_runs_sb3_OccludedCrossing_ppo.zip__") and a.suffix == ".json"

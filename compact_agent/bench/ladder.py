@@ -15,7 +15,9 @@ episode seed `REF - X` for every other variant X (per training seed, bootstrap i
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import re
 import resource
 import statistics
 import sys
@@ -44,6 +46,15 @@ MEANS = ("stop_pos_err_m", "stop_dur_err_s")
 def cell_name(variant: str, train_seed: int) -> str:
     """The name of a training cell (its run directory and cell file)."""
     return f"{variant}-s{train_seed}"
+
+
+def baseline_cell_path(out: Path, name: str) -> Path:
+    """The cell file of a baseline policy: `baseline-<name>.json` for plain names (rule policies), a slug plus
+    a hash of the exact spec for specs with paths (`sb3:runs/sb3/x.zip`), so each stays one file in `cells/`."""
+    if re.fullmatch(r"[A-Za-z0-9._-]+", name):
+        return out / "cells" / f"baseline-{name}.json"
+    slug = re.sub(r"[^A-Za-z0-9.-]+", "_", name).strip("_")[-60:]
+    return out / "cells" / f"baseline-{slug}__{hashlib.sha1(name.encode()).hexdigest()[:8]}.json"
 
 
 def cell_recipe(recipe_data: Mapping[str, Any], variant: str, train_seed: int, out: Path) -> Any:
@@ -187,7 +198,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     base_cells = {}
     for name in dict.fromkeys([EXPERT, *baselines]):
         _log(progress, f"baseline {name}")
-        base_cells[name] = cell_eval(out / "cells" / f"baseline-{name}.json", name, name, {})
+        base_cells[name] = cell_eval(baseline_cell_path(out, name), name, name, {})
     cells: dict[str, dict[int, dict[str, Any]]] = {v: {} for v in variants}
     intervened: dict[str, dict[int, dict[str, Any]]] = {}
     trained: dict[str, tuple[float, float]] = {}
