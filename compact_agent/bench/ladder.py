@@ -28,7 +28,7 @@ from typing import Any
 
 from memdrive.metrics import aggregate, paired_difference
 
-from compact_agent.bench.suite import PAIRED_METRICS, _diff_cell, _pct, load_cell
+from compact_agent.bench.suite import PAIRED_METRICS, _diff_cell, _pct, load_cell, slug
 from compact_agent.checks import require_int
 from compact_agent.evaluate import EXPERT, atomic_path, evaluate, write_json
 
@@ -53,8 +53,7 @@ def baseline_cell_path(out: Path, name: str) -> Path:
     a hash of the exact spec for specs with paths (`sb3:runs/sb3/x.zip`), so each stays one file in `cells/`."""
     if re.fullmatch(r"[A-Za-z0-9._-]+", name):
         return out / "cells" / f"baseline-{name}.json"
-    slug = re.sub(r"[^A-Za-z0-9.-]+", "_", name).strip("_")[-60:]
-    return out / "cells" / f"baseline-{slug}__{hashlib.sha1(name.encode()).hexdigest()[:8]}.json"
+    return out / "cells" / f"baseline-{slug(name)}__{hashlib.sha1(name.encode()).hexdigest()[:8]}.json"
 
 
 def cell_recipe(recipe_data: Mapping[str, Any], variant: str, train_seed: int, out: Path) -> Any:

@@ -45,11 +45,13 @@ TABLE_METRICS: tuple[tuple[str, str], ...] = (
 PAIRED_METRICS: tuple[str, ...] = tuple(m for m, _ in TABLE_METRICS) + ("stop_pos_err_m", "stop_dur_err_s")
 
 
+def slug(s: str) -> str:
+    """A file-name-safe, readable form of a policy or env name (at most its last 60 characters)."""
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", s).strip("_")[-60:]
+
+
 def cell_path(out: str | Path, env_id: str, policy: str) -> Path:
     """Where the cell (env_id, policy) lives under `out` (readable slug plus a hash of the exact names)."""
-    def slug(s: str) -> str:
-        return re.sub(r"[^A-Za-z0-9.-]+", "_", s).strip("_")[-60:]
-
     digest = hashlib.sha1(f"{env_id}\0{policy}".encode()).hexdigest()[:8]
     return Path(out) / "cells" / f"{slug(env_id.split('/')[-1])}__{slug(policy)}__{digest}.json"
 
