@@ -332,12 +332,34 @@ def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path
     vals = read_metrics(out, "ppo_val")
     assert [r["iter"] for r in vals] == [0, 1, 2]  # BC first, then every iteration
     best = max(vals, key=lambda r: (r["val_success"], -r["iter"]))
-    assert summary["metrics"]["ppo_best"] == {"iter": best["iter"], "val_success": best["val_success"]}
+    assert all(r["val_score"] == r["val_success"] for r in vals)  # the default metric is success
+    assert summary["metrics"]["ppo_best"] == {"iter": best["iter"], "val_success": best["val_success"],
+                                              "val_score": best["val_success"]}
     assert (out / "checkpoints" / "ppo-best" / "model.safetensors").is_file()
     ev = json.loads((out / "eval.json").read_text())[ENV]
     assert {"final", "bc", "ppo_best"} <= set(ev) and "ppo_best - bc" in ev["paired"]
     with pytest.raises(ValueError, match="overlap the evaluation seeds"):
         parse_recipe({**rec, "ppo": {**rec["ppo"], "val_seed": 1000}})
+    with pytest.raises(ValueError, match=r"ppo.val_metric: expected one of \['success', 'go_sr', 'success_go'\], got 'go'"):
+        parse_recipe({**rec, "ppo": {**rec["ppo"], "val_metric": "go"}})
+
+
+def test_ppo_model_selection_by_success_and_go_sr(tmp_path: Path, data_root: Path) -> None:
+    """val_metric success_go scores each candidate by the mean of validation success and Go SR and keeps the
+    best by that score (a late departure counts as half a failure)."""
+    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 3, "val_seed": 300_000,
+                                                       "val_metric": "success_go"},
+                      eval={"episodes": 1, "seed": 1000, "baselines": []})
+    out = tmp_path / "run"
+    summary = train(parse_recipe(rec), out, progress=False)
+    vals = read_metrics(out, "ppo_val")
+    assert [r["iter"] for r in vals] == [0, 1, 2]
+    for r in vals:
+        assert r["val_go_sr"] is not None and 0.0 <= r["val_go_sr"] <= 1.0
+        assert r["val_score"] == pytest.approx(0.5 * (r["val_success"] + r["val_go_sr"]))
+    best = max(vals, key=lambda r: (r["val_score"], -r["iter"]))
+    assert summary["metrics"]["ppo_best"] == {"iter": best["iter"], "val_success": best["val_success"],
+                                              "val_score": best["val_score"]}
 
 
 def test_ppo_from_init_weights_needs_no_dataset(tmp_path: Path) -> None:

@@ -137,24 +137,36 @@ def _kl_categorical(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Ten
     return (logp.exp() * (logp - logq)).sum(-1)
 
 
-def validation_success(run: Run, ckpt: Path) -> float:
-    """Mean success over the run's envs on the validation seeds (`ppo.val_seed`, disjoint from eval's)."""
+def validation_score(run: Run, ckpt: Path) -> dict[str, float | None]:
+    """`ckpt` on the validation seeds (`ppo.val_seed`, disjoint from eval's): success, Go SR and the
+    `ppo.val_metric` score, each averaged over the run's envs."""
     from compact_agent.evaluate import evaluate
 
     p = run.recipe.ppo
-    rates = [evaluate(env_id, f"checkpoint:{ckpt}", episodes=p.val_episodes, seed=p.val_seed, expert=None,
-                      progress=False, batch=min(16, p.val_episodes) if p.val_episodes > 1 else 1)
-             ["metrics"]["success_rate"] for env_id in run.recipe.env]
-    return float(sum(rates) / len(rates))
+    succ, go = [], []
+    for env_id in run.recipe.env:
+        m = evaluate(env_id, f"checkpoint:{ckpt}", episodes=p.val_episodes, seed=p.val_seed, expert=None,
+                     progress=False, batch=min(16, p.val_episodes) if p.val_episodes > 1 else 1)["metrics"]
+        if p.val_metric != "success" and m.get("go_sr") is None:
+            raise ValueError(f"ppo.val_metric={p.val_metric!r}: no validation episode of {env_id} requires a stop "
+                             f"(seeds {p.val_seed}..{p.val_seed + p.val_episodes - 1}), so Go SR is undefined; "
+                             "use 'success' or more ppo.val_episodes")
+        succ.append(float(m["success_rate"]))
+        go.append(m.get("go_sr"))
+    s = sum(succ) / len(succ)
+    g = None if None in go else sum(float(x) for x in go) / len(go)
+    scores = {"success": s} if g is None else {"success": s, "go_sr": g, "success_go": 0.5 * (s + g)}
+    return {"val_success": s, "val_go_sr": g, "val_score": scores[p.val_metric]}
 
 
 def _select(run: Run, ckpt: Path, it: int, optimizers: Any) -> None:
     """Validate `ckpt`; if it beats the best so far (BC counts as iteration 0), save it as `ppo-best`."""
-    succ = validation_success(run, ckpt)
-    run.logger.log("ppo_val", it, {"iter": it, "val_success": succ})
+    val = validation_score(run, ckpt)
+    run.logger.log("ppo_val", it, {"iter": it, **val})
     best = run.metrics.get("ppo_best")
-    if best is None or succ > best["val_success"]:
-        run.metrics["ppo_best"] = {"iter": it, "val_success": succ}
+    # Runs from before `val_metric` recorded only val_success (their metric was success).
+    if best is None or val["val_score"] > best.get("val_score", best["val_success"]):
+        run.metrics["ppo_best"] = {"iter": it, "val_success": val["val_success"], "val_score": val["val_score"]}
         # The live actor holds `ckpt`'s weights (at iteration 0 the BC weights PPO starts from).
         run.save("ppo-best", "ppo", optimizers=optimizers)
 

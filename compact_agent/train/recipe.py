@@ -20,6 +20,10 @@ if TYPE_CHECKING:
 
 VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont")
 DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
+# PPO model selection scores (`ppo.val_metric`): success rate; Go SR (a stop-required episode counts only if the
+# ego left within t_tol of its right of way, docs/metrics.md); their mean, which charges a late departure half
+# a failure, so an iterate that buys success by hesitating is not preferred.
+VAL_METRICS: tuple[str, ...] = ("success", "go_sr", "success_go")
 
 
 @dataclass
@@ -98,10 +102,11 @@ class PPOSpec:
     grad_clip: float = 1.0
     max_episode_steps: int = 0  # 0: the env's own time limit
     # Model selection on validation seeds (disjoint from eval's): `checkpoints/ppo-best` is the best of BC and
-    # every `val_every`-th PPO iteration by validation success; 0 episodes: off.
+    # every `val_every`-th PPO iteration by `val_metric` (VAL_METRICS); 0 episodes: off.
     val_episodes: int = 0
     val_every: int = 1
     val_seed: int = 200_000
+    val_metric: str = "success"
     # Collection: `local` (one torchrl Collector in this process) or `ray` (`collectors` torchrl RayCollector
     # workers, each stepping its own envs with a copy of the policy; RAY_ADDRESS picks the cluster).
     backend: str = "local"
@@ -414,6 +419,8 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.val_episodes", p.val_episodes, allow_zero=True)
     _positive("ppo.val_every", p.val_every)
     _positive("ppo.val_seed", p.val_seed, allow_zero=True)
+    if p.val_metric not in VAL_METRICS:
+        raise ValueError(f"ppo.val_metric: expected one of {list(VAL_METRICS)}, got {p.val_metric!r}")
     if p.backend not in ("local", "ray"):
         raise ValueError(f"ppo.backend: expected 'local' or 'ray', got {p.backend!r}")
     _positive("ppo.collectors", p.collectors)
