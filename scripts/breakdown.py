@@ -5,6 +5,8 @@
 OccludedCrossing episodes are split by `case` (hidden / control / none), UnprotectedLeft episodes by the
 behaviour of the first oncoming vehicle (yield / keep), AllWayStop by the number of other vehicles. Each
 cell is a rate in % with its Wilson 95% interval and the count; the seeds are replayed to read the case.
+`late` counts safe arrivals that are not Go successes: a stop was required and the ego left more than
+`t_tol` after its right of way (docs/metrics.md), the hesitation that success alone does not see.
 """
 
 from __future__ import annotations
@@ -18,7 +20,14 @@ import gymnasium as gym
 import memdrive  # noqa: F401  (registers the memdrive/* ids)
 from memdrive.metrics import wilson_interval
 
-OUTCOMES = ("success", "violation", "timeout", "collision")
+OUTCOMES = ("success", "late", "violation", "timeout", "collision")
+
+
+def outcome(rec: dict[str, Any], name: str) -> bool:
+    """Whether one episode record has `name` (an OUTCOMES entry)."""
+    if name == "late":
+        return bool(rec.get("success") and rec.get("stop_required") and not rec.get("go_success"))
+    return bool(rec.get(name))
 
 
 def case_of(params: dict[str, Any]) -> str:
@@ -44,7 +53,7 @@ def breakdown(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
     for case, recs in sorted(groups.items()):
         row: dict[str, Any] = {"n": len(recs)}
         for k in OUTCOMES:
-            c = sum(bool(r.get(k)) for r in recs)
+            c = sum(outcome(r, k) for r in recs)
             row[k] = (c, c / len(recs), wilson_interval(c, len(recs)))
         out[case] = row
     return out
