@@ -342,6 +342,10 @@ def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path
         parse_recipe({**rec, "ppo": {**rec["ppo"], "val_seed": 1000}})
     with pytest.raises(ValueError, match=r"ppo.val_metric: expected one of \['success', 'go_sr', 'success_go'\], got 'go'"):
         parse_recipe({**rec, "ppo": {**rec["ppo"], "val_metric": "go"}})
+    ul = {**rec, "env": ["memdrive/UnprotectedLeft-v1"], "ppo": {**rec["ppo"], "val_metric": "success_go"}}
+    with pytest.raises(ValueError, match="UnprotectedLeft-v1 has no stop line, so Go SR is undefined"):
+        parse_recipe(ul)
+    assert parse_recipe({**ul, "ppo": {**ul["ppo"], "val_metric": "success"}}).ppo.val_metric == "success"
 
 
 def test_ppo_model_selection_by_success_and_go_sr(tmp_path: Path, data_root: Path) -> None:

@@ -147,10 +147,8 @@ def validation_score(run: Run, ckpt: Path) -> dict[str, float | None]:
     for env_id in run.recipe.env:
         m = evaluate(env_id, f"checkpoint:{ckpt}", episodes=p.val_episodes, seed=p.val_seed, expert=None,
                      progress=False, batch=min(16, p.val_episodes) if p.val_episodes > 1 else 1)["metrics"]
-        if p.val_metric != "success" and m.get("go_sr") is None:
-            raise ValueError(f"ppo.val_metric={p.val_metric!r}: no validation episode of {env_id} requires a stop "
-                             f"(seeds {p.val_seed}..{p.val_seed + p.val_episodes - 1}), so Go SR is undefined; "
-                             "use 'success' or more ppo.val_episodes")
+        if p.val_metric != "success" and m.get("go_sr") is None:  # refused when the recipe is parsed
+            raise ValueError(f"ppo.val_metric={p.val_metric!r}: {env_id} gave no Go SR on the validation seeds")
         succ.append(float(m["success_rate"]))
         go.append(m.get("go_sr"))
     s = sum(succ) / len(succ)

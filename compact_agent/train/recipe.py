@@ -279,6 +279,21 @@ def _check_ppo_env_kwargs(env_ids: list[str], kwargs: dict[str, Any]) -> None:
             raise ValueError(f"ppo.env_kwargs: {env_id} refuses {kwargs!r}: {exc}") from None
 
 
+def _check_val_metric(env_ids: list[str], metric: str) -> None:
+    """Go SR (and so `go_sr`, `success_go`) exists only for scenarios with a stop line (docs/metrics.md)."""
+    from compact_agent.rollout import make_env
+
+    for env_id in env_ids:
+        env = make_env(env_id, {})
+        try:
+            has_stop = bool(getattr(env.unwrapped, "stop_required", False))
+        finally:
+            env.close()
+        if not has_stop:
+            raise ValueError(f"ppo.val_metric={metric!r}: {env_id} has no stop line, so Go SR is undefined there; "
+                             "use 'success'")
+
+
 def _unit(key: str, value: float) -> None:
     if not 0.0 <= value <= 1.0:
         raise ValueError(f"{key}: expected a value in [0, 1], got {value!r}")
@@ -421,6 +436,8 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.val_seed", p.val_seed, allow_zero=True)
     if p.val_metric not in VAL_METRICS:
         raise ValueError(f"ppo.val_metric: expected one of {list(VAL_METRICS)}, got {p.val_metric!r}")
+    if p.val_metric != "success" and p.val_episodes and p.frames:
+        _check_val_metric(recipe.env, p.val_metric)
     if p.backend not in ("local", "ray"):
         raise ValueError(f"ppo.backend: expected 'local' or 'ray', got {p.backend!r}")
     _positive("ppo.collectors", p.collectors)
