@@ -281,15 +281,13 @@ def _check_ppo_env_kwargs(env_ids: list[str], kwargs: dict[str, Any]) -> None:
 
 def _check_val_metric(env_ids: list[str], metric: str) -> None:
     """Go SR (and so `go_sr`, `success_go`) exists only for scenarios with a stop line (docs/metrics.md)."""
-    from compact_agent.rollout import make_env
+    import gymnasium
+    from gymnasium.envs.registration import load_env_creator
 
-    for env_id in env_ids:
-        env = make_env(env_id, {})
-        try:
-            has_stop = bool(getattr(env.unwrapped, "stop_required", False))
-        finally:
-            env.close()
-        if not has_stop:
+    for env_id in env_ids:  # registered memdrive ids (checked before): `stop_required` is a scenario class attribute
+        entry = gymnasium.spec(env_id).entry_point
+        scenario = load_env_creator(entry) if isinstance(entry, str) else entry
+        if not getattr(scenario, "stop_required", False):
             raise ValueError(f"ppo.val_metric={metric!r}: {env_id} has no stop line, so Go SR is undefined there; "
                              "use 'success'")
 
