@@ -15,6 +15,14 @@ episodes, where 0.8**40 ~ 1e-4 would make it invisible. `--gamma 0.8` reproduces
 
 The model zip is written atomically (a killed run never leaves a truncated zip at PATH) with a
 `PATH.json` sidecar: settings, timesteps, wall time, training steps/s and the last episodes' returns.
+
+Long runs: `--checkpoint-every N` trains in segments of N steps (rounded up to whole rollouts) and after each
+writes `PATH.ckpt.safetensors` (policy and optimizer tensors, counters and settings as JSON in the header;
+nothing is unpickled when it is read). `--resume` continues from it: the same settings are required, a
+larger `--timesteps` extends the run. Uninterrupted segments train exactly as one `learn()` call. A resumed
+run starts fresh episodes (envs and RNGs seeded with seed + the steps done), so it is not bit-identical to
+an uninterrupted one; the sidecar lists where it resumed. PPO and RecurrentPPO only: DQN's replay buffer is
+not saved.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from compact_agent.checks import require_int
 
 ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "dqn")
 EXTRACTORS: tuple[str, ...] = ("flatten", "memdrive")
+RESUMABLE: tuple[str, ...] = ("ppo", "recurrent-ppo")
 
 
 def default_hyperparams(algo: str, n_envs: int) -> dict[str, Any]:
@@ -81,6 +90,63 @@ def _check_tensorboard(tensorboard_log: str | None) -> None:
         )
 
 
+def checkpoint_path(out: str | Path) -> Path:
+    """Where `train_baseline` keeps the resumable state of the run that saves its model at `out`."""
+    return Path(out).with_suffix(".ckpt.safetensors")
+
+
+def _settings(env_id: str, algo: str, seed: int, n_envs: int, extractor: str, params: dict[str, Any]) -> dict[str, Any]:
+    # What must match for a checkpoint to continue: everything but the step budget.
+    return {"env": env_id, "algo": algo, "seed": seed, "n_envs": n_envs, "extractor": extractor,
+            "hyperparams": {k: v for k, v in params.items() if k != "policy_kwargs"},
+            "policy_kwargs": {k: (v.__name__ if isinstance(v, type) else v)
+                              for k, v in params["policy_kwargs"].items()}}
+
+
+def _save_checkpoint(path: Path, model: Any, state: dict[str, Any]) -> None:
+    from safetensors.torch import save_file
+
+    from compact_agent.evaluate import atomic_path
+    from compact_agent.train.checkpoint import _flatten_optimizers
+
+    # Clones: SB3 policies share their features extractor between actor and critic, safetensors refuses aliases.
+    tensors = {f"policy.{k}": v.detach().cpu().contiguous().clone() for k, v in model.policy.state_dict().items()}
+    opt_tensors, layout = _flatten_optimizers({"policy": model.policy.optimizer})
+    tensors.update(opt_tensors)
+    header = {**state, "optimizer_layout": layout}
+    with atomic_path(path, suffix=".safetensors") as tmp:
+        save_file(tensors, str(tmp), metadata={"state": json.dumps(header)})
+
+
+def _load_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(state JSON, tensors) of a checkpoint; a file that is not one raises ValueError naming it."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as exc:  # safetensors raises its own error types for a damaged file
+        raise ValueError(f"checkpoint {str(path)!r} cannot be read ({exc}); delete it to start again") from exc
+    if "state" not in meta:
+        raise ValueError(f"checkpoint {str(path)!r}: no training state in its header; delete it to start again")
+    return json.loads(meta["state"]), tensors
+
+
+def _restore(model: Any, state: dict[str, Any], tensors: dict[str, Any]) -> None:
+    from collections import deque
+
+    from compact_agent.train.checkpoint import _unflatten_optimizer
+
+    model.policy.load_state_dict({k[len("policy."):]: v for k, v in tensors.items() if k.startswith("policy.")})
+    model.policy.optimizer.load_state_dict(_unflatten_optimizer("policy", state["optimizer_layout"]["policy"], tensors))
+    model.num_timesteps = int(state["num_timesteps"])
+    model._n_updates = int(state["n_updates"])
+    # learn(reset_num_timesteps=False) keeps a buffer it finds, so the "last 100 episodes" span the resume.
+    model.ep_info_buffer = deque(state["ep_info"], maxlen=model._stats_window_size)
+    model.ep_success_buffer = deque(maxlen=model._stats_window_size)  # memdrive infos carry no `is_success`
+
+
 def train_baseline(
     env_id: str,
     algo: str,
@@ -93,6 +159,8 @@ def train_baseline(
     tensorboard_log: str | None = None,
     verbose: int = 1,
     threads: int | None = 1,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Train one SB3 baseline on `env_id`, save it atomically at `out` (.zip); return the sidecar metadata."""
     import torch
@@ -112,6 +180,11 @@ def train_baseline(
     out = Path(out)
     if out.suffix != ".zip":
         raise ValueError(f"out {str(out)!r}: expected a path ending in .zip (SB3 appends .zip otherwise)")
+    if checkpoint_every is not None:
+        require_int("checkpoint_every", checkpoint_every, 1)
+    if (checkpoint_every is not None or resume) and algo not in RESUMABLE:
+        raise ValueError(f"algo {algo!r}: checkpoints and --resume are for {list(RESUMABLE)} "
+                         "(DQN's replay buffer is not saved)")
     _check_tensorboard(tensorboard_log)
     if threads is not None:
         require_int("threads", threads, 1)
@@ -124,31 +197,70 @@ def train_baseline(
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma={gamma!r}: expected 0 < gamma <= 1")
         params["gamma"] = float(gamma)
+    settings = _settings(env_id, algo, seed, n_envs, extractor, params)
+    ckpt = checkpoint_path(out)
+    state: dict[str, Any] = {"settings": settings, "num_timesteps": 0, "n_updates": 0, "wall_s": 0.0,
+                             "ep_info": [], "resumed_at": []}
+    tensors: dict[str, Any] | None = None
+    if ckpt.exists():
+        if not resume:
+            raise ValueError(f"checkpoint {str(ckpt)!r} exists: pass --resume to continue it, or delete it")
+        state, tensors = _load_checkpoint(ckpt)
+        for key, value in settings.items():
+            if state["settings"].get(key) != value:
+                raise ValueError(f"checkpoint {str(ckpt)!r} was trained with {key}={state['settings'].get(key)!r}, "
+                                 f"this run asks for {value!r}; use another --out or delete the checkpoint")
+        state["resumed_at"].append(state["num_timesteps"])
+    done, wall_before = int(state["num_timesteps"]), float(state["wall_s"])
     if extractor == "memdrive":
         params["policy_kwargs"]["features_extractor_class"] = MemDriveExtractor
+    # A resumed run plays new episodes: seeding with the steps done keeps it from replaying the first ones.
+    run_seed = seed + done
     # DummyVecEnv: the 2 shared cores gain little from subprocess envs and the policy update dominates.
-    vec_env = make_vec_env(lambda: make_env(env_id), n_envs=n_envs, seed=seed)
+    vec_env = make_vec_env(lambda: make_env(env_id), n_envs=n_envs, seed=run_seed)
     if algo == "ppo":
         from stable_baselines3 import PPO
 
-        model: Any = PPO("MultiInputPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
+        model: Any = PPO("MultiInputPolicy", vec_env, seed=run_seed, verbose=verbose, device="cpu",
                     tensorboard_log=tensorboard_log, **params)
     elif algo == "recurrent-ppo":
         from sb3_contrib import RecurrentPPO
 
-        model = RecurrentPPO("MultiInputLstmPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
+        model = RecurrentPPO("MultiInputLstmPolicy", vec_env, seed=run_seed, verbose=verbose, device="cpu",
                              tensorboard_log=tensorboard_log, **params)
     else:
         from stable_baselines3 import DQN
 
-        model = DQN("MultiInputPolicy", vec_env, seed=seed, verbose=verbose, device="cpu",
+        model = DQN("MultiInputPolicy", vec_env, seed=run_seed, verbose=verbose, device="cpu",
                     tensorboard_log=tensorboard_log, **params)
+    if tensors is not None:
+        _restore(model, state, tensors)
+    if checkpoint_every is None:
+        segment = timesteps
+    else:
+        # Whole rollouts per segment, so that segments train exactly as one learn() call would.
+        rollout = params["n_steps"] * n_envs
+        segment = -(-checkpoint_every // rollout) * rollout
     start = time.perf_counter()
-    model.learn(total_timesteps=timesteps, progress_bar=False)
-    wall = time.perf_counter() - start
+    fresh = tensors is None
+    while model.num_timesteps < timesteps:
+        model.learn(total_timesteps=min(segment, timesteps - model.num_timesteps), progress_bar=False,
+                    reset_num_timesteps=fresh)
+        fresh = False
+        if checkpoint_every is not None:
+            state.update(num_timesteps=int(model.num_timesteps), n_updates=int(model._n_updates),
+                         wall_s=state["wall_s"] + time.perf_counter() - start,
+                         ep_info=[{k: float(v) for k, v in ep.items()} for ep in model.ep_info_buffer])
+            start = time.perf_counter()
+            _save_checkpoint(ckpt, model, state)
+            if verbose:
+                recent = [ep["r"] for ep in state["ep_info"]]
+                print(f"checkpoint {model.num_timesteps}/{timesteps} steps, {state['wall_s']:.0f} s, "
+                      f"mean return {np.mean(recent) if recent else float('nan'):+.3f}", file=sys.stderr)
+    wall = state["wall_s"] + time.perf_counter() - start
     with atomic_path(out, suffix=".zip") as tmp:
         model.save(str(tmp))
-    returns = [float(ep["r"]) for ep in model.ep_info_buffer]
+    returns = [float(ep["r"]) for ep in model.ep_info_buffer or []]
     meta = {
         "env": env_id,
         "algo": algo,
@@ -158,12 +270,15 @@ def train_baseline(
         "n_envs": n_envs,
         "extractor": extractor,
         "torch_threads": torch.get_num_threads(),
-        "hyperparams": {k: v for k, v in params.items() if k != "policy_kwargs"},
-        "policy_kwargs": {k: (v.__name__ if isinstance(v, type) else v) for k, v in params["policy_kwargs"].items()},
+        "hyperparams": settings["hyperparams"],
+        "policy_kwargs": settings["policy_kwargs"],
         "wall_s": wall,
-        "steps_per_s": model.num_timesteps / wall if wall > 0 else None,
+        # This process's rate: the segments before a resume may have run on a differently loaded machine.
+        "steps_per_s": (model.num_timesteps - done) / (wall - wall_before) if model.num_timesteps > done else None,
         "last_episodes": len(returns),
         "last_mean_return": float(np.mean(returns)) if returns else None,
+        "checkpoint_every": checkpoint_every,
+        "resumed_at": state["resumed_at"],
         "python": platform.python_version(),
     }
     write_json(out.with_suffix(".zip.json"), meta)
@@ -186,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tensorboard-log", default=None, help="TensorBoard dir (needs tensorboard installed)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no SB3 training log")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                   help="save a resumable checkpoint (PATH.ckpt.safetensors) every N steps (PPO, RecurrentPPO)")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint beside --out if there is one")
     return p
 
 
@@ -196,7 +314,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         meta = train_baseline(
             args.env, args.algo, args.timesteps, args.seed, args.out, n_envs=args.n_envs, gamma=args.gamma,
             extractor=args.extractor, tensorboard_log=args.tensorboard_log, verbose=0 if args.quiet else 1,
-            threads=args.threads,
+            threads=args.threads, checkpoint_every=args.checkpoint_every, resume=args.resume,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
