@@ -48,16 +48,23 @@ class CausalBlock(nn.Module):
         get the output projection and MLP (keys and values still come from every position) -> [N, tail, d].
         """
         n, s, d = x.shape
-        qkv = self.qkv(self.ln1(x)).view(n, s, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)
-        qk, v = qkv.split([2, 1])  # split, not indexing: its backward concatenates instead of zero-filling
-        q, k = apply_rope(qk, rot).unbind(0)  # q and k in one multiply
+        hd = d // self.h
         if tail is None or tail >= s:
+            qkv = self.qkv(self.ln1(x)).view(n, s, 3, self.h, hd).permute(2, 0, 3, 1, 4)
+            qk, v = qkv.split([2, 1])  # split, not indexing: its backward concatenates instead of zero-filling
+            q, k = apply_rope(qk, rot).unbind(0)  # q and k in one multiply
             a = F.scaled_dot_product_attention(q, k, v[0], is_causal=True)
         else:
+            # Only the tail queries: projecting and rotating q at every position, then slicing, cost a third of
+            # the projection, half the rotation and a zero-filled gradient for positions nobody reads.
+            h = self.ln1(x)
+            w, b = self.qkv.weight, self.qkv.bias
+            q = F.linear(h[:, s - tail:], w[:d], b[:d]).view(n, tail, self.h, hd).transpose(1, 2)
+            k, v = F.linear(h, w[d:], b[d:]).view(n, s, 2, self.h, hd).permute(2, 0, 3, 1, 4).unbind(0)
             # Causal for queries at positions s-tail..s-1 (SDPA's is_causal aligns a short query block to the
             # first keys, not the last).
             mask = torch.ones(tail, s, dtype=torch.bool, device=x.device).tril(s - tail)
-            a = F.scaled_dot_product_attention(q[:, :, s - tail:], k, v[0], attn_mask=mask)
+            a = F.scaled_dot_product_attention(apply_rope(q, rot[s - tail:]), apply_rope(k, rot), v, attn_mask=mask)
             x = x[:, s - tail:]
         x = x + self.out(a.transpose(1, 2).flatten(2))
         return x + self.mlp(self.ln2(x))
