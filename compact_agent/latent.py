@@ -9,7 +9,6 @@ straight-through estimator; the continuous variant uses z directly.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from compact_agent.config import CompactVAConfig
@@ -28,11 +27,25 @@ class AttentionPool(nn.Module):
         self.out = nn.Linear(d, d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """[N, M, d] -> [N, n_queries, d]."""
+        """[N, M, d] -> [N, n_queries, d]: softmax(q k^T / sqrt(hd)) v per head, k and v = kv(ln(x)).
+
+        Computed in factored form, the same arithmetic reassociated: with fixed queries, q . (W_k x + b_k) =
+        (W_k^T q) . x + q . b_k, and sum_j p_j (W_v x_j + b_v) = W_v (sum_j p_j x_j) + b_v. So no key or value
+        is formed for the M tokens (the unfactored form spent ~14% of a BC step there, on N*M rows of 2d).
+        """
         n, m, d = x.shape
-        k, v = self.kv(self.ln(x)).view(n, m, 2, self.h, d // self.h).permute(2, 0, 3, 1, 4)
-        q = self.q.view(1, -1, self.h, d // self.h).transpose(1, 2).expand(n, -1, -1, -1)
-        return self.out(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(2))
+        h, hd = self.h, d // self.h
+        hx = self.ln(x)
+        wk, wv = self.kv.weight[:d].view(h, hd, d), self.kv.weight[d:].view(h, hd, d)
+        bk, bv = self.kv.bias[:d].view(h, hd), self.kv.bias[d:].view(h, hd)
+        q = self.q.view(-1, h, hd)
+        wq = torch.einsum("qhe,hed->qhd", q, wk).flatten(0, 1)  # [nq*h, d]
+        # q . b_k shifts every score of a query alike, so softmax ignores it; kept so that b_k gets the
+        # gradient (zero up to rounding) that the unfactored form gives it.
+        shift = torch.einsum("qhe,he->qh", q, bk).flatten()
+        p = ((hx @ wq.T + shift) * hd**-0.5).softmax(dim=1)  # [N, M, nq*h]
+        pooled = (p.transpose(1, 2) @ hx).view(n, -1, h, d)  # [N, nq, h, d]
+        return self.out((torch.einsum("nqhd,hed->nqhe", pooled, wv) + bv).flatten(2))
 
 
 class Prior(nn.Module):

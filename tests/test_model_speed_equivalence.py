@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from test_model_latent import TINY, _batch
 
 from compact_agent import backbone as bb
+from compact_agent import latent as lt
 from compact_agent import memory as mm
 from compact_agent.backbone import CompactVA, compute_bc_loss
 from compact_agent.config import VARIANTS, CompactVAConfig
@@ -87,6 +88,14 @@ def ref_replay(stored: torch.Tensor, new: torch.Tensor, start: torch.Tensor, off
     return torch.where(use_new.view(*use_new.shape, *([1] * (stored.dim() - 3))), from_new, from_old)
 
 
+def ref_pool_forward(self: lt.AttentionPool, x: torch.Tensor) -> torch.Tensor:
+    """Attention pooling as written before the factored form: keys and values for every token."""
+    n, m, d = x.shape
+    k, v = self.kv(self.ln(x)).view(n, m, 2, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+    q = self.q.view(1, -1, self.h, d // self.h).transpose(1, 2).expand(n, -1, -1, -1)
+    return self.out(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(2))
+
+
 def _loss_and_grads(model: CompactVA, batch: object, reference: bool,
                     monkeypatch: pytest.MonkeyPatch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     with monkeypatch.context() as mp:
@@ -94,6 +103,7 @@ def _loss_and_grads(model: CompactVA, batch: object, reference: bool,
             steps = CompactVA.steps
             mp.setattr(mm.QFormer, "forward", ref_qformer_forward)
             mp.setattr(bb.Backbone, "forward", ref_backbone_forward)
+            mp.setattr(lt.AttentionPool, "forward", ref_pool_forward)
             mp.setattr(bb, "replay", ref_replay)
             # The whole-FIFO path (every step's memory built, then the decoded steps selected).
             mp.setattr(CompactVA, "steps", lambda self, *a, next_state=True, **kw: steps(self, *a, **kw))
@@ -149,3 +159,19 @@ def test_next_state_false_needs_decode() -> None:
     state = {k: v[:, None].expand(2, 3, *v.shape[1:]) for k, v in model.initial_state(2).items()}
     with pytest.raises(ValueError, match="next_state=False needs decode"):
         model.steps(obs, state, torch.zeros(2, 3, dtype=torch.bool), next_state=False)
+
+
+@pytest.mark.parametrize("n_queries, heads", [(1, 2), (3, 4)])
+def test_factored_attention_pool_equals_keys_and_values(n_queries: int, heads: int) -> None:
+    torch.manual_seed(0)
+    pool = lt.AttentionPool(32, heads, n_queries)
+    with torch.no_grad():
+        pool.q.normal_()  # queries of ordinary size, not the 0.02 init, so the softmax is far from uniform
+    x = torch.randn(5, 7, 32, requires_grad=True)
+    fast = pool(x)
+    ref = ref_pool_forward(pool, x)
+    assert fast.shape == (5, n_queries, 32)
+    assert torch.allclose(fast, ref, rtol=1e-5, atol=1e-6)
+    (g_fast,) = torch.autograd.grad(fast.square().sum(), x)
+    (g_ref,) = torch.autograd.grad(ref.square().sum(), x)
+    assert torch.allclose(g_fast, g_ref, rtol=1e-4, atol=1e-6)
