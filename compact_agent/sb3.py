@@ -96,7 +96,8 @@ def sb3_algorithm(path: str | os.PathLike) -> str:
     raise ValueError(f"SB3 model {path}: policy module {module!r} is not one of {list(SUPPORTED_ALGOS)}")
 
 
-def _algo_class(name: str) -> Any:
+def algo_class(name: str) -> Any:
+    """The SB3 / sb3-contrib class of an algorithm name (`PPO`, `DQN`, `RecurrentPPO`)."""
     if name == "PPO":
         from stable_baselines3 import PPO
 
@@ -143,7 +144,7 @@ def load_sb3_policy(path: str | os.PathLike, env: gym.Env, deterministic: bool =
     from stable_baselines3.common.utils import check_for_correct_spaces
 
     algorithm = sb3_algorithm(path)
-    model = _algo_class(algorithm).load(str(path), device="cpu")
+    model = algo_class(algorithm).load(str(path), device="cpu")
     check_for_correct_spaces(env, model.observation_space, model.action_space)
     return SB3Policy(model, algorithm, deterministic=deterministic)
 

@@ -44,6 +44,10 @@ from compact_agent.checks import require_int
 ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "dqn")
 EXTRACTORS: tuple[str, ...] = ("flatten", "memdrive")
 RESUMABLE: tuple[str, ...] = ("ppo", "recurrent-ppo")
+# algo -> (SB3 class name, policy)
+_CLASSES: dict[str, tuple[str, str]] = {"ppo": ("PPO", "MultiInputPolicy"),
+                                        "recurrent-ppo": ("RecurrentPPO", "MultiInputLstmPolicy"),
+                                        "dqn": ("DQN", "MultiInputPolicy")}
 
 
 def default_hyperparams(algo: str, n_envs: int) -> dict[str, Any]:
@@ -107,11 +111,11 @@ def _save_checkpoint(path: Path, model: Any, state: dict[str, Any]) -> None:
     from safetensors.torch import save_file
 
     from compact_agent.evaluate import atomic_path
-    from compact_agent.train.checkpoint import _flatten_optimizers
+    from compact_agent.train.checkpoint import flatten_optimizers
 
     # Clones: SB3 policies share their features extractor between actor and critic, safetensors refuses aliases.
     tensors = {f"policy.{k}": v.detach().cpu().contiguous().clone() for k, v in model.policy.state_dict().items()}
-    opt_tensors, layout = _flatten_optimizers({"policy": model.policy.optimizer})
+    opt_tensors, layout = flatten_optimizers({"policy": model.policy.optimizer})
     tensors.update(opt_tensors)
     header = {**state, "optimizer_layout": layout}
     with atomic_path(path, suffix=".safetensors") as tmp:
@@ -136,10 +140,10 @@ def _load_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
 def _restore(model: Any, state: dict[str, Any], tensors: dict[str, Any]) -> None:
     from collections import deque
 
-    from compact_agent.train.checkpoint import _unflatten_optimizer
+    from compact_agent.train.checkpoint import unflatten_optimizer
 
     model.policy.load_state_dict({k[len("policy."):]: v for k, v in tensors.items() if k.startswith("policy.")})
-    model.policy.optimizer.load_state_dict(_unflatten_optimizer("policy", state["optimizer_layout"]["policy"], tensors))
+    model.policy.optimizer.load_state_dict(unflatten_optimizer("policy", state["optimizer_layout"]["policy"], tensors))
     model.num_timesteps = int(state["num_timesteps"])
     model._n_updates = int(state["n_updates"])
     # learn(reset_num_timesteps=False) keeps a buffer it finds, so the "last 100 episodes" span the resume.
@@ -168,7 +172,7 @@ def train_baseline(
 
     from compact_agent.evaluate import atomic_path, write_json
     from compact_agent.rollout import make_env
-    from compact_agent.sb3 import MemDriveExtractor
+    from compact_agent.sb3 import MemDriveExtractor, algo_class
 
     if algo not in ALGOS:
         raise ValueError(f"algo {algo!r}: expected one of {list(ALGOS)}")
@@ -218,21 +222,9 @@ def train_baseline(
     run_seed = seed + done
     # DummyVecEnv: the 2 shared cores gain little from subprocess envs and the policy update dominates.
     vec_env = make_vec_env(lambda: make_env(env_id), n_envs=n_envs, seed=run_seed)
-    if algo == "ppo":
-        from stable_baselines3 import PPO
-
-        model: Any = PPO("MultiInputPolicy", vec_env, seed=run_seed, verbose=verbose, device="cpu",
-                    tensorboard_log=tensorboard_log, **params)
-    elif algo == "recurrent-ppo":
-        from sb3_contrib import RecurrentPPO
-
-        model = RecurrentPPO("MultiInputLstmPolicy", vec_env, seed=run_seed, verbose=verbose, device="cpu",
-                             tensorboard_log=tensorboard_log, **params)
-    else:
-        from stable_baselines3 import DQN
-
-        model = DQN("MultiInputPolicy", vec_env, seed=run_seed, verbose=verbose, device="cpu",
-                    tensorboard_log=tensorboard_log, **params)
+    cls, policy = _CLASSES[algo]
+    model = algo_class(cls)(policy, vec_env, seed=run_seed, verbose=verbose, device="cpu",
+                            tensorboard_log=tensorboard_log, **params)
     if tensors is not None:
         _restore(model, state, tensors)
     if checkpoint_every is None:
@@ -249,15 +241,14 @@ def train_baseline(
         fresh = False
         if checkpoint_every is not None:
             state.update(num_timesteps=int(model.num_timesteps), n_updates=int(model._n_updates),
-                         wall_s=state["wall_s"] + time.perf_counter() - start,
+                         wall_s=wall_before + time.perf_counter() - start,
                          ep_info=[{k: float(v) for k, v in ep.items()} for ep in model.ep_info_buffer])
-            start = time.perf_counter()
             _save_checkpoint(ckpt, model, state)
             if verbose:
                 recent = [ep["r"] for ep in state["ep_info"]]
                 print(f"checkpoint {model.num_timesteps}/{timesteps} steps, {state['wall_s']:.0f} s, "
                       f"mean return {np.mean(recent) if recent else float('nan'):+.3f}", file=sys.stderr)
-    wall = state["wall_s"] + time.perf_counter() - start
+    wall = wall_before + time.perf_counter() - start
     with atomic_path(out, suffix=".zip") as tmp:
         model.save(str(tmp))
     returns = [float(ep["r"]) for ep in model.ep_info_buffer or []]

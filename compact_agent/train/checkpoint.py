@@ -127,7 +127,7 @@ def _write_checkpoint_files(tmp: Path, actor: torch.nn.Module, metadata: Mapping
                             save_actor: Callable[[torch.nn.Module, Path], None]) -> None:
     save_actor(actor, tmp)
     js_rng, tensor_rng = rng_state(np_rng)
-    tensors, layout = _flatten_optimizers(optimizers or {})
+    tensors, layout = flatten_optimizers(optimizers or {})
     tensors.update({f"rng.{k}": v for k, v in tensor_rng.items()})
     save_file(tensors, str(tmp / OPTIMIZER), metadata={"layout": json.dumps(layout)})
     meta = dict(metadata)
@@ -221,7 +221,8 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return json.loads(f.read_text())
 
 
-def _flatten_optimizers(optimizers: Mapping[str, torch.optim.Optimizer]) -> tuple[dict[str, torch.Tensor], dict]:
+def flatten_optimizers(optimizers: Mapping[str, torch.optim.Optimizer]) -> tuple[dict[str, torch.Tensor], dict]:
+    """Optimizer states as (plain tensors named `opt.<name>.<param>.<key>`, JSON-able layout of the rest)."""
     tensors: dict[str, torch.Tensor] = {}
     layout: dict[str, Any] = {}
     for name, opt in optimizers.items():
@@ -239,7 +240,8 @@ def _flatten_optimizers(optimizers: Mapping[str, torch.optim.Optimizer]) -> tupl
     return tensors, layout
 
 
-def _unflatten_optimizer(name: str, layout: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> dict:
+def unflatten_optimizer(name: str, layout: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> dict:
+    """The state dict of optimizer `name` rebuilt from `flatten_optimizers` output."""
     state = {}
     for pid, entries in layout["state"].items():
         state[int(pid)] = {k: tensors[f"opt.{name}.{pid}.{k}"] if v == "__tensor__" else v
@@ -273,7 +275,7 @@ def load_training_state(
     for name, opt in (optimizers or {}).items():
         if name not in layout:
             raise ValueError(f"checkpoint {path} has no optimizer {name!r}; it has {sorted(layout)}")
-        opt.load_state_dict(_unflatten_optimizer(name, layout[name], tensors))
+        opt.load_state_dict(unflatten_optimizer(name, layout[name], tensors))
     if restore_rng:
         set_rng_state(meta["rng"], {k[len("rng."):]: v for k, v in tensors.items() if k.startswith("rng.")},
                       np_rng)
