@@ -31,6 +31,28 @@ if TYPE_CHECKING:
     from compact_agent.train.run import Run
 
 INFO_KEYS = ("arrived", "crashed", "violation")
+TEACHER_KEY = "teacher_action"
+
+
+def teacher_labels(env: Any, teacher: str) -> Any:
+    """`env` with `info["teacher_action"]`: the action the memdrive policy `teacher` takes on the observation
+    just returned (by reset, or by step), so each step's label belongs to the state it is taken from."""
+    import gymnasium as gym
+    import memdrive
+
+    class TeacherLabels(gym.Wrapper):
+        def reset(self, **kwargs: Any) -> Any:
+            obs, info = self.env.reset(**kwargs)
+            # A fresh policy per episode, made after the reset: the expert reads the new episode's scene.
+            self.policy = memdrive.make_policy(teacher, self.env)
+            self.policy.reset()
+            return obs, {**info, TEACHER_KEY: int(self.policy.act(obs))}
+
+        def step(self, action: Any) -> Any:
+            obs, reward, term, trunc, info = self.env.step(action)
+            return obs, reward, term, trunc, {**info, TEACHER_KEY: int(self.policy.act(obs))}
+
+    return TeacherLabels(env)
 
 
 def train_env_kwargs(p: Any) -> dict[str, Any]:
@@ -38,38 +60,47 @@ def train_env_kwargs(p: Any) -> dict[str, Any]:
     return {**p.env_kwargs, **({"reward": dict(p.reward)} if p.reward else {})}
 
 
-def _gym_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Any:
+def _gym_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, teacher: str = "") -> Any:
     import numpy as np
+    from torchrl.data import Unbounded
     from torchrl.envs import GymWrapper
     from torchrl.envs.gym_like import default_info_dict_reader
 
     from compact_agent.rollout import make_env
 
     class _OutcomeReader(default_info_dict_reader):
-        """The outcome info keys, as arrays (torchrl's reader expects numpy values, memdrive gives bools)."""
+        """The outcome (and teacher) info keys, as arrays (torchrl's reader expects numpy values, memdrive gives
+        bools and ints)."""
 
         def __call__(self, info_dict: dict, tensordict: Any) -> Any:
-            return super().__call__({k: np.asarray(info_dict[k]) for k in INFO_KEYS}, tensordict)
+            return super().__call__({k: np.asarray(info_dict[k]) for k in self.keys}, tensordict)
 
+    gym_env = make_env(env_id, env_kwargs or None)
+    if teacher:
+        gym_env = teacher_labels(gym_env, teacher)
     # GymWrapper over gym.make: GymEnv would pass a `frameskip` kwarg the memdrive configs refuse.
-    env = GymWrapper(make_env(env_id, env_kwargs or None), categorical_action_encoding=True)
-    env.set_info_dict_reader(_OutcomeReader(list(INFO_KEYS)))
+    env = GymWrapper(gym_env, categorical_action_encoding=True)
+    keys = [*INFO_KEYS, *([TEACHER_KEY] if teacher else [])]
+    env.set_info_dict_reader(_OutcomeReader(keys, spec=[Unbounded((), dtype=torch.int64) if k == TEACHER_KEY
+                                                         else Unbounded(()) for k in keys]))
     return env
 
 
 def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0,
-                   env_kwargs: Mapping[str, Any] | None = None, envs: int = 1, workers: bool = False) -> Any:
+                   env_kwargs: Mapping[str, Any] | None = None, envs: int = 1, workers: bool = False,
+                   teacher: str = "") -> Any:
     """A torchrl env over the recipe's env ids (`envs` sub-envs each, env id major) with the actor's state
-    transforms; `env_kwargs` (`train_env_kwargs`) configures every sub-env. The sub-envs step in turn in this
-    process (SerialEnv), or with `workers` each in its own process (ParallelEnv); the transforms and the policy run
-    batched here either way, and both give the same batch."""
+    transforms; `env_kwargs` (`train_env_kwargs`) configures every sub-env, and with `teacher` each step carries
+    that policy's action as "teacher_action". The sub-envs step in turn in this process (SerialEnv), or with
+    `workers` each in its own process (ParallelEnv); the transforms and the policy run batched here either way,
+    and both give the same batch."""
     from functools import partial
 
     from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
     from compact_agent.policy import make_env_transforms
 
-    fns = [partial(_gym_env, e, env_kwargs) for e in env_ids for _ in range(envs)]
+    fns = [partial(_gym_env, e, env_kwargs, teacher) for e in env_ids for _ in range(envs)]
     if len(fns) == 1:
         base = fns[0]()
     elif workers:
@@ -100,7 +131,7 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors.distributed import RayCollector
 
     factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps,
-                         train_env_kwargs(p)) for i in range(p.collectors)]
+                         train_env_kwargs(p), teacher=p.teacher) for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
                                                "log_to_driver": False}
     return RayCollector(factories, actor, frames_per_batch=p.frames_per_batch, total_frames=total_frames,
@@ -130,6 +161,15 @@ def _slices(data: Any, slice_len: int) -> Any:
     if t % slice_len:
         raise ValueError(f"ppo.slice_len={slice_len}: must divide the {t} steps per env of a batch")
     return data.reshape(b, t // slice_len, slice_len).reshape(-1, slice_len)
+
+
+def teacher_terms(logits: torch.Tensor, teacher_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean cross-entropy of softmax(`logits`) [..., A] to the teacher's actions [...] (any trailing 1 dims),
+    and the fraction of steps where the student's greedy action is the teacher's."""
+    target = teacher_action.reshape(logits.shape[:-1]).long()
+    ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1))
+    agree = (logits.argmax(-1) == target).float().mean()
+    return ce, agree
 
 
 def _kl_categorical(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Tensor:
@@ -213,7 +253,8 @@ def train_ppo(run: Run) -> None:
         collector = make_ray_collector(run.recipe.env, actor, seed, p, p.frames - done_frames, kwargs)
     else:
         env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps,
-                             env_kwargs=train_env_kwargs(p), envs=p.envs, workers=p.env_workers)
+                             env_kwargs=train_env_kwargs(p), envs=p.envs, workers=p.env_workers,
+                             teacher=p.teacher)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).
@@ -257,14 +298,20 @@ def train_ppo(run: Run) -> None:
                         loss = losses["loss_critic"]
                     else:
                         loss = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-                        if ref is not None:
+                        if ref is not None or p.teacher:
                             with set_recurrent_mode(True):
                                 cur = actor(mb.select(*actor.in_keys).clone())["logits"]
-                                with torch.no_grad():
-                                    ref_logits = ref(mb.select(*ref.in_keys).clone())["logits"]
+                        if ref is not None:
+                            with torch.no_grad(), set_recurrent_mode(True):
+                                ref_logits = ref(mb.select(*ref.in_keys).clone())["logits"]
                             kl = _kl_categorical(cur, ref_logits).mean()
                             loss = loss + p.kl_to_bc * kl
                             logs.setdefault("kl_to_bc", []).append(float(kl.detach()))
+                        if p.teacher:
+                            ce, agree = teacher_terms(cur, mb[TEACHER_KEY])
+                            loss = loss + p.teacher_coef * ce
+                            logs.setdefault("teacher_ce", []).append(float(ce.detach()))
+                            logs.setdefault("teacher_agree", []).append(float(agree))
                     o = critic_opt if warmup else opt
                     o.zero_grad(set_to_none=True)
                     loss.backward()

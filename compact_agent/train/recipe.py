@@ -122,6 +122,10 @@ class PPOSpec:
     # Scenario config overrides (docs/scenarios.md) of PPO's training envs only, e.g. {yield_prob: 0.25} to
     # meet more of the cases BC gets wrong; validation and evaluation keep the recipe's envs as they are.
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Kickstarting: `teacher` (one of DATA_POLICIES; "" for none) labels every state of PPO's rollouts, and
+    # `teacher_coef` x the cross-entropy of the student's policy to its action is added to the PPO loss.
+    teacher: str = ""
+    teacher_coef: float = 0.0
 
 
 @dataclass
@@ -412,6 +416,12 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.kl_to_bc", p.kl_to_bc, allow_zero=True)
     if not (math.isfinite(p.temperature) and p.temperature > 0):
         raise ValueError(f"ppo.temperature: expected a finite number > 0, got {p.temperature!r}")
+    if p.teacher and p.teacher not in DATA_POLICIES:
+        raise ValueError(f"ppo.teacher: expected '' (none) or one of {list(DATA_POLICIES)}, got {p.teacher!r}")
+    _positive("ppo.teacher_coef", p.teacher_coef, allow_zero=True)
+    if bool(p.teacher) != (p.teacher_coef > 0):
+        raise ValueError(f"ppo.teacher={p.teacher!r} with ppo.teacher_coef={p.teacher_coef!r}: a teacher needs a "
+                         "coefficient > 0, and a coefficient > 0 needs a teacher")
     _positive("ppo.lr", p.lr)
     _positive("ppo.critic_lr", p.critic_lr)
     _positive("ppo.grad_clip", p.grad_clip)
