@@ -18,6 +18,21 @@ RATES = (("success_rate", "success"), ("go_sr", "Go SR"), ("violation_rate", "vi
          ("timeout_rate", "timeout"))
 
 
+def curve_records(recs: list[dict]) -> list[dict]:
+    """The BC and DAgger loss records of one run, without those a resumed run re-did: within a phase (or a
+    DAgger round, which starts at its header record) a step at or below one already logged means a later
+    process took over from a checkpoint there, so the earlier process's records from that step on are dropped."""
+    out: list[dict] = []
+    for r in recs:
+        if r.get("phase") not in ("bc", "dagger"):
+            continue
+        if "loss" in r:
+            while out and out[-1]["phase"] == r["phase"] and "loss" in out[-1] and out[-1]["step"] >= r["step"]:
+                out.pop()
+        out.append(r)
+    return [r for r in out if "loss" in r]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Draw both figures."""
     import matplotlib
@@ -60,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.4))
     for run in sorted((args.ladder / "runs").iterdir()):
-        recs = [r for r in read_metrics(run) if r.get("phase") in ("bc", "dagger") and "loss" in r]
+        recs = curve_records(read_metrics(run))
         if not recs:
             continue
         bc_steps = max((r["step"] for r in recs if r["phase"] == "bc"), default=0)

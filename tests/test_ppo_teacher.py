@@ -93,18 +93,21 @@ def test_ppo_with_a_teacher_trains_toward_its_actions(tmp_path: Path, data_root:
     """Two PPO phases from the same BC weights collect the same first batch; over its epochs a large teacher
     weight lowers the cross-entropy to the teacher (and raises agreement) far below a negligible weight's. The
     recipe refuses unknown teachers and a teacher without a weight (or a weight without one)."""
-    def first_iteration(coef: float) -> dict:
+    def first_iteration(coef: float, target: str = "action") -> dict:
         rec = tiny_recipe(data_root, bc={"steps": 2},
                           ppo={"frames": 32, "frames_per_batch": 16, "epochs": 4, "critic_warmup_iters": 0,
-                               "lr": 1e-3, "kl_to_bc": 0.0, "teacher": "rule-history", "teacher_coef": coef},
+                               "lr": 1e-3, "kl_to_bc": 0.0, "teacher": "rule-history", "teacher_coef": coef,
+                               "teacher_target": target},
                           eval={"episodes": 0})
-        out = tmp_path / f"run{coef}"
+        out = tmp_path / f"run{coef}{target}"
         train(parse_recipe(rec), out, progress=False)
         rows = [r for r in read_metrics(out, "ppo") if "frames" in r]
         assert len(rows) == 2 and all("teacher_ce" in r and "teacher_agree" in r for r in rows)
         return rows[0]
 
     weak, strong = first_iteration(1e-4), first_iteration(5.0)
+    depart = first_iteration(5.0, "depart")
+    assert "teacher_stopped_frac" in depart and 0.0 <= depart["teacher_agree"] <= 1.0
     assert weak["reward_per_step"] == strong["reward_per_step"]  # the same first batch
     assert strong["teacher_ce"] < weak["teacher_ce"] - 0.5
     assert strong["teacher_agree"] > weak["teacher_agree"] + 0.2
@@ -117,3 +120,32 @@ def test_ppo_with_a_teacher_trains_toward_its_actions(tmp_path: Path, data_root:
         parse_recipe({**rec, "ppo": {**rec["ppo"], "teacher": "", "teacher_coef": 0.5}})
     with pytest.raises(ValueError, match="ppo.teacher_coef: expected >= 0, got -1.0"):
         parse_recipe({**rec, "ppo": {**rec["ppo"], "teacher_coef": -1.0}})
+    with pytest.raises(ValueError, match=r"ppo.teacher_target: expected one of \['action', 'depart'\], got 'go'"):
+        parse_recipe({**rec, "ppo": {**rec["ppo"], "teacher_target": "go"}})
+
+
+def test_depart_terms_count_only_stopped_steps_and_only_the_decision() -> None:
+    """`teacher_target: depart`: steps at or above the full-stop speed do not count; below it the loss is the
+    binary cross-entropy of P(accelerate) to whether the teacher accelerates, whichever bins the two pick."""
+    from memdrive.scenario import ACCEL_BINS, V_STOP
+
+    from compact_agent.train.ppo import depart_terms
+
+    go = [b > 0 for b in ACCEL_BINS]
+    logits = torch.randn(2, 3, len(ACCEL_BINS), generator=torch.Generator().manual_seed(0), requires_grad=True)
+    teacher = torch.tensor([[0, 6, 4], [3, 5, 1]])
+    speed = torch.tensor([[0.0, 0.1, V_STOP], [8.0, 0.2, 0.0]])
+    loss, agree, frac = depart_terms(logits, teacher, speed)
+    p = torch.softmax(logits.detach(), -1)
+    p_go = p[..., torch.tensor(go)].sum(-1)
+    stopped = [(0, 0), (0, 1), (1, 1), (1, 2)]
+    want = [-torch.log(p_go[i] if go[int(teacher[i])] else 1 - p_go[i]) for i in stopped]
+    assert torch.allclose(loss, torch.stack(want).mean(), atol=1e-6)
+    assert float(frac) == pytest.approx(4 / 6)
+    assert float(agree) == sum((float(p_go[i]) > 0.5) == go[int(teacher[i])] for i in stopped) / 4
+    loss.backward()
+    assert logits.grad is not None and not logits.grad[0, 2].any() and not logits.grad[1, 0].any()
+    # the teacher's bin among the accelerating ones does not matter, only the decision
+    assert torch.allclose(depart_terms(logits, torch.tensor([[0, 4, 4], [3, 6, 1]]), speed)[0], loss)
+    zero, agree0, frac0 = depart_terms(logits, teacher, torch.full((2, 3), 5.0))
+    assert float(zero) == 0.0 and zero.requires_grad and float(frac0) == 0.0 and float(agree0) == 1.0

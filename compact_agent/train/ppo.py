@@ -172,6 +172,30 @@ def teacher_terms(logits: torch.Tensor, teacher_action: torch.Tensor) -> tuple[t
     return ce, agree
 
 
+def depart_terms(logits: torch.Tensor, teacher_action: torch.Tensor,
+                 speed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """At the steps with `speed` below memdrive's full-stop speed: the mean binary cross-entropy of the student's
+    probability of an accelerating action (bins > 0) to whether the teacher's action accelerates, the fraction of
+    those steps where the two decisions agree, and the fraction of steps that count (0 and 1 when none does)."""
+    from memdrive.scenario import ACCEL_BINS, V_STOP
+
+    go = torch.tensor([b > 0 for b in ACCEL_BINS], device=logits.device)
+    if logits.shape[-1] != go.numel():
+        raise ValueError(f"ppo.teacher_target='depart': expected {go.numel()} acceleration bins, got logits of "
+                         f"shape {tuple(logits.shape)}")
+    lp = torch.log_softmax(logits, -1)
+    lp_go, lp_stay = torch.logsumexp(lp[..., go], -1), torch.logsumexp(lp[..., ~go], -1)
+    teacher_go = go[teacher_action.reshape(logits.shape[:-1]).long()]
+    stopped = speed.reshape(logits.shape[:-1]) < V_STOP
+    n = stopped.sum()
+    if not bool(n):
+        zero = logits.sum() * 0.0  # keeps the graph, so the caller's backward needs no special case
+        return zero, torch.ones(()), torch.zeros(())
+    nll = torch.where(teacher_go, -lp_go, -lp_stay)[stopped]
+    agree = ((lp_go > lp_stay) == teacher_go)[stopped].float().mean()
+    return nll.mean(), agree, n.float() / stopped.numel()
+
+
 def _kl_categorical(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Tensor:
     logp, logq = torch.log_softmax(logits, -1), torch.log_softmax(ref_logits, -1)
     return (logp.exp() * (logp - logq)).sum(-1)
@@ -308,7 +332,11 @@ def train_ppo(run: Run) -> None:
                             loss = loss + p.kl_to_bc * kl
                             logs.setdefault("kl_to_bc", []).append(float(kl.detach()))
                         if p.teacher:
-                            ce, agree = teacher_terms(cur, mb[TEACHER_KEY])
+                            if p.teacher_target == "depart":
+                                ce, agree, frac = depart_terms(cur, mb[TEACHER_KEY], mb["ego"][..., 0])
+                                logs.setdefault("teacher_stopped_frac", []).append(float(frac))
+                            else:
+                                ce, agree = teacher_terms(cur, mb[TEACHER_KEY])
                             loss = loss + p.teacher_coef * ce
                             logs.setdefault("teacher_ce", []).append(float(ce.detach()))
                             logs.setdefault("teacher_agree", []).append(float(agree))

@@ -24,6 +24,7 @@ DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
 # ego left within t_tol of its right of way, docs/metrics.md); their mean, which charges a late departure half
 # a failure, so an iterate that buys success by hesitating is not preferred.
 VAL_METRICS: tuple[str, ...] = ("success", "go_sr", "success_go")
+TEACHER_TARGETS: tuple[str, ...] = ("action", "depart")
 
 
 @dataclass
@@ -123,9 +124,11 @@ class PPOSpec:
     # meet more of the cases BC gets wrong; validation and evaluation keep the recipe's envs as they are.
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     # Kickstarting: `teacher` (one of DATA_POLICIES; "" for none) labels every state of PPO's rollouts, and
-    # `teacher_coef` x the cross-entropy of the student's policy to its action is added to the PPO loss.
+    # `teacher_coef` x a distance to its action is added to the PPO loss (TEACHER_TARGETS: `action`, the
+    # cross-entropy to the action; `depart`, at stopped steps only, whether to accelerate away).
     teacher: str = ""
     teacher_coef: float = 0.0
+    teacher_target: str = "action"
 
 
 @dataclass
@@ -419,6 +422,8 @@ def validate(recipe: Recipe) -> Recipe:
     if p.teacher and p.teacher not in DATA_POLICIES:
         raise ValueError(f"ppo.teacher: expected '' (none) or one of {list(DATA_POLICIES)}, got {p.teacher!r}")
     _positive("ppo.teacher_coef", p.teacher_coef, allow_zero=True)
+    if p.teacher_target not in TEACHER_TARGETS:
+        raise ValueError(f"ppo.teacher_target: expected one of {list(TEACHER_TARGETS)}, got {p.teacher_target!r}")
     if bool(p.teacher) != (p.teacher_coef > 0):
         raise ValueError(f"ppo.teacher={p.teacher!r} with ppo.teacher_coef={p.teacher_coef!r}: a teacher needs a "
                          "coefficient > 0, and a coefficient > 0 needs a teacher")
