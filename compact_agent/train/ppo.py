@@ -332,14 +332,17 @@ def train_ppo(run: Run) -> None:
                             loss = loss + p.kl_to_bc * kl
                             logs.setdefault("kl_to_bc", []).append(float(kl.detach()))
                         if p.teacher:
+                            counted = True
                             if p.teacher_target == "depart":
                                 ce, agree, frac = depart_terms(cur, mb[TEACHER_KEY], mb["ego"][..., 0])
                                 logs.setdefault("teacher_stopped_frac", []).append(float(frac))
+                                counted = bool(frac > 0)  # a minibatch without stopped steps has no decision
                             else:
                                 ce, agree = teacher_terms(cur, mb[TEACHER_KEY])
                             loss = loss + p.teacher_coef * ce
-                            logs.setdefault("teacher_ce", []).append(float(ce.detach()))
-                            logs.setdefault("teacher_agree", []).append(float(agree))
+                            if counted:
+                                logs.setdefault("teacher_ce", []).append(float(ce.detach()))
+                                logs.setdefault("teacher_agree", []).append(float(agree))
                     o = critic_opt if warmup else opt
                     o.zero_grad(set_to_none=True)
                     loss.backward()
