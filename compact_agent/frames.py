@@ -63,8 +63,17 @@ class FrameTokenizer(nn.Module):
         if pad:
             obj = torch.cat([obj, self.absent.expand(n, pad, -1)], dim=1)
         obj = obj + self.obj_slot
-        g = self.patch(grid).flatten(2).transpose(1, 2)  # [N, n_img, d], row-major patches
+        g = self.patchify(grid)
         return torch.stack([obj, g], dim=1) + self.sensor[:, None, :]
+
+    def patchify(self, grid: torch.Tensor) -> torch.Tensor:
+        """grid [N, C, H, W] -> [N, n_img, d], row-major patches: the stride-p conv `self.patch` computed as one
+        matrix product over the flattened patches (its CPU backward ran slower on two threads than on one)."""
+        n, c, h, w = grid.shape
+        p = self.cfg.grid_patch
+        hp, wp = h // p, w // p
+        x = grid[..., : hp * p, : wp * p].reshape(n, c, hp, p, wp, p).permute(0, 2, 4, 1, 3, 5)
+        return nn.functional.linear(x.reshape(n, hp * wp, c * p * p), self.patch.weight.flatten(1), self.patch.bias)
 
 
 class EgoHistoryEncoder(nn.Module):

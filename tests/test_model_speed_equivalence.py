@@ -3,7 +3,8 @@
 The reference below is the model's arithmetic before those changes, kept here (not in the package): RoPE as
 two strided rotations and a stack, every Q-former block computing both streams in full (the context
 stream's last outputs discarded), every backbone position through every block (only the last 2H are read),
-the memory gathered as whole FIFOs for every step and then selected, and a zero state filled for every step. The package's fast paths are patched out for the reference pass.
+the memory gathered as whole FIFOs for every step and then selected, and a zero state filled for every step. The grid's patch convolution is computed by the convolution itself. The package's fast paths are
+patched out for the reference pass.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import torch.nn.functional as F
 from test_model_latent import TINY, _batch
 
 from compact_agent import backbone as bb
+from compact_agent import frames as fr
 from compact_agent import latent as lt
 from compact_agent import memory as mm
 from compact_agent.backbone import CompactVA, compute_bc_loss
@@ -96,6 +98,11 @@ def ref_pool_forward(self: lt.AttentionPool, x: torch.Tensor) -> torch.Tensor:
     return self.out(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(2))
 
 
+def ref_patchify(self: fr.FrameTokenizer, grid: torch.Tensor) -> torch.Tensor:
+    """The grid patches as the stride-p convolution itself."""
+    return self.patch(grid).flatten(2).transpose(1, 2)
+
+
 def _loss_and_grads(model: CompactVA, batch: object, reference: bool,
                     monkeypatch: pytest.MonkeyPatch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     with monkeypatch.context() as mp:
@@ -104,6 +111,7 @@ def _loss_and_grads(model: CompactVA, batch: object, reference: bool,
             mp.setattr(mm.QFormer, "forward", ref_qformer_forward)
             mp.setattr(bb.Backbone, "forward", ref_backbone_forward)
             mp.setattr(lt.AttentionPool, "forward", ref_pool_forward)
+            mp.setattr(fr.FrameTokenizer, "patchify", ref_patchify)
             mp.setattr(bb, "replay", ref_replay)
             # The whole-FIFO path (every step's memory built, then the decoded steps selected).
             mp.setattr(CompactVA, "steps", lambda self, *a, next_state=True, **kw: steps(self, *a, **kw))
@@ -175,3 +183,22 @@ def test_factored_attention_pool_equals_keys_and_values(n_queries: int, heads: i
     (g_fast,) = torch.autograd.grad(fast.square().sum(), x)
     (g_ref,) = torch.autograd.grad(ref.square().sum(), x)
     assert torch.allclose(g_fast, g_ref, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("grid_shape, n_img, x_hw", [((2, 32, 32), 16, (32, 32)), ((3, 12, 20), 60, (12, 20)),
+                                                   ((2, 32, 32), 64, (35, 38))])
+def test_patchify_equals_the_patch_convolution(grid_shape: tuple[int, int, int], n_img: int,
+                                               x_hw: tuple[int, int]) -> None:
+    """Patches as one matrix product equal the stride-p convolution (values and gradients), also for an input
+    whose H or W is not a multiple of p (the convolution drops the remainder)."""
+    cfg = CompactVAConfig.small("compact", **{**TINY, "grid_shape": grid_shape, "n_img": n_img,
+                                              "levels": ((2, 4), (2, 2), (4, 1))})
+    tok = fr.FrameTokenizer(cfg)
+    x = torch.randn(5, grid_shape[0], *x_hw, requires_grad=True)
+    fast, ref = tok.patchify(x), ref_patchify(tok, x)
+    assert fast.shape == ref.shape and torch.allclose(fast, ref, atol=1e-5)
+    w = torch.randn_like(ref)
+    g_fast = torch.autograd.grad((fast * w).sum(), [x, tok.patch.weight, tok.patch.bias])
+    g_ref = torch.autograd.grad((ref * w).sum(), [x, tok.patch.weight, tok.patch.bias])
+    for a, b in zip(g_fast, g_ref, strict=True):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
