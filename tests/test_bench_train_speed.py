@@ -21,7 +21,8 @@ def test_train_speed_writes_bc_ppo_and_eval_figures(tmp_path: Path) -> None:
     res = json.loads(out.read_text())
     row = res["rows"][0]
     assert row["threads"] == 1 and row["gflop"] > 0 and 0 < row["fraction_of_matmul"] < 1
-    assert 0 < row["gemm_gflop"] < row["gflop"] and row["gemm_alone_s"] > 0 and row["gemm_ceiling_fraction"] > 0
+    # <=: since the grid's patches are one matrix product, every FLOP of the tiny model's step can be a GEMM.
+    assert 0 < row["gemm_gflop"] <= row["gflop"] and row["gemm_alone_s"] > 0 and row["gemm_ceiling_fraction"] > 0
     assert [f["envs"] for f in res["ppo"]] == [1, 2]
     for fig in res["ppo"]:
         assert set(fig) == {"envs", "collect_frames_per_s", "update_frames_per_s", "iteration_frames_per_s"}
