@@ -31,3 +31,24 @@ def test_train_speed_writes_bc_ppo_and_eval_figures(tmp_path: Path) -> None:
                                 "episodes_per_s_batch2_workers2", "batched_workers_speedup"}
     assert cli_main(["bench", "train-speed", "--recipe", str(recipe), "--steps", "0"]) == 2
     assert cli_main(["bench", "train-speed", "--recipe", str(recipe), "--ppo-envs", "0"]) == 2
+
+
+def test_attention_flops_are_counted_forward_and_backward() -> None:
+    import torch
+    import torch.nn.functional as F
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from compact_agent.bench.train_speed import _attention_flops
+
+    b, h, lq, lk, d = 2, 3, 5, 7, 16
+    q = torch.randn(b, h, lq, d, requires_grad=True)
+    k, v = (torch.randn(b, h, lk, d, requires_grad=True) for _ in range(2))
+    mask = torch.ones(lq, lk, dtype=torch.bool).tril()
+    with FlopCounterMode(display=False, custom_mapping=_attention_flops()) as fc:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    forward = 4 * b * h * lq * lk * d  # two products of 2*lq*lk*d each, per batch and head
+    assert fc.get_total_flops() == forward
+    with FlopCounterMode(display=False, custom_mapping=_attention_flops()) as fc:
+        out.sum().backward()
+    # backward: five products of the same size (the recomputed scores, dP, dV, dQ, dK)
+    assert fc.get_total_flops() == 5 * forward // 2

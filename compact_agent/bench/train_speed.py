@@ -63,9 +63,11 @@ def _attention_flops() -> dict[Any, Any]:
     def bwd(grad: Any, q: Any, k: Any, v: Any, *args: Any, out_shape: Any = None, **kwargs: Any) -> int:
         return sdpa_backward_flop_count(grad, q, k, v)
 
+    # FlopCounterMode looks ops up by their overload packet (`func._overloadpacket`): an overload such as
+    # `.default` as the key is never found, and attention would count as 0 FLOPs.
     aten = torch.ops.aten
-    return {aten._scaled_dot_product_flash_attention_for_cpu.default: fwd,
-            aten._scaled_dot_product_flash_attention_for_cpu_backward.default: bwd}
+    return {aten._scaled_dot_product_flash_attention_for_cpu: fwd,
+            aten._scaled_dot_product_flash_attention_for_cpu_backward: bwd}
 
 
 def gemm_shapes(fn: Any) -> dict[tuple[int, int, int, int], int]:
