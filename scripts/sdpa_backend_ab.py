@@ -19,32 +19,18 @@ from typing import Any
 import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
-from compact_agent.backbone import compute_bc_loss, update_codebook
-from compact_agent.bench.train_speed import synthetic_batch
+from compact_agent.bench.train_speed import bc_update_step, synthetic_batch
 from compact_agent.policy import get_model
-from compact_agent.train.bc import make_optimizer
 from compact_agent.train.cli import build_actor
 from compact_agent.train.recipe import load_recipe, model_config, resolve_recipe
 
 
 def make_step(recipe: Any) -> Any:
-    """One full BC update (loss, backward, clip, AdamW, codebook) of the recipe model on a synthetic batch."""
+    """One full BC update of the recipe model on the `bench train-speed` synthetic batch."""
     torch.manual_seed(0)
     model = get_model(build_actor(recipe))
-    model.train()
     batch = synthetic_batch(model_config(recipe), recipe.bc.batch, 2 * recipe.bc.T, 0)
-    opt = make_optimizer(model, 1e-4, 0.01)
-
-    def step() -> None:
-        out = compute_bc_loss(model, batch, action_weight=recipe.bc.action_weight)
-        codes = out.pop("codebook", None)
-        opt.zero_grad(set_to_none=True)
-        out["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        update_codebook(model, codes)
-
-    return step
+    return bc_update_step(model, batch, recipe.bc.action_weight)
 
 
 def main() -> None:

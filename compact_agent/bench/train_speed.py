@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -113,15 +114,11 @@ def gemm_ceiling(shapes: dict[tuple[int, int, int, int], int], threads: int, rep
     return {"gemm_gflop": flops / 1e9, "gemm_alone_s": seconds, "gemm_ceiling_gflops": flops / seconds / 1e9}
 
 
-def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: int = 2,
-                    action_weight: float = 1.0) -> dict[str, float]:
-    """Median wall time of one BC update, its FLOPs (counted once) and the GEMM ceiling of its shapes."""
-    from torch.utils.flop_counter import FlopCounterMode
-
+def bc_update_step(model: Any, batch: Any, action_weight: float = 1.0) -> Callable[[], None]:
+    """A closure doing one full BC update (loss, backward, clip, AdamW, codebook) of `model` on `batch`."""
     from compact_agent.backbone import compute_bc_loss, update_codebook
     from compact_agent.train.bc import make_optimizer
 
-    torch.set_num_threads(threads)
     model.train()
     opt = make_optimizer(model, 1e-4, 0.01)
 
@@ -134,6 +131,16 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
         opt.step()
         update_codebook(model, codes)
 
+    return step
+
+
+def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: int = 2,
+                    action_weight: float = 1.0) -> dict[str, float]:
+    """Median wall time of one BC update, its FLOPs (counted once) and the GEMM ceiling of its shapes."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.set_num_threads(threads)
+    step = bc_update_step(model, batch, action_weight)
     with FlopCounterMode(display=False, custom_mapping=_attention_flops()) as fc:
         step()
     flops = fc.get_total_flops()
