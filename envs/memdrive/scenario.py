@@ -43,20 +43,26 @@ R_TIME = -0.01
 # Reward terms (docs/scenarios.md, "Reward"); `reward_version` picks the defaults, `reward={...}` overrides
 # terms. Version 0 is the reward of the -v0 ids, kept bit for bit; version 1 (the -v1 ids) prices going
 # early above any time it saves and makes waiting after the right of way is granted cost time.
-REWARD_TERMS: tuple[str, ...] = ("time", "wait", "arrive", "collision", "violation", "roll_through", "timeout")
+# `late` is off in both versions (so neither changes); it prices the Go SR deadline that `wait` spreads thin.
+REWARD_TERMS: tuple[str, ...] = ("time", "wait", "late", "arrive", "collision", "violation", "roll_through",
+                                 "timeout")
 REWARDS: dict[int, dict[str, float]] = {
-    0: {"time": R_TIME, "wait": 0.0, "arrive": R_ARRIVE, "collision": R_COLLISION, "violation": R_VIOLATION,
-        "roll_through": R_ROLL_THROUGH, "timeout": 0.0},
-    1: {"time": -0.01, "wait": -0.03, "arrive": 1.0, "collision": -4.0, "violation": -2.5, "roll_through": -1.0,
-        "timeout": -1.0},
+    0: {"time": R_TIME, "wait": 0.0, "late": 0.0, "arrive": R_ARRIVE, "collision": R_COLLISION,
+        "violation": R_VIOLATION, "roll_through": R_ROLL_THROUGH, "timeout": 0.0},
+    1: {"time": -0.01, "wait": -0.03, "late": 0.0, "arrive": 1.0, "collision": -4.0, "violation": -2.5,
+        "roll_through": -1.0, "timeout": -1.0},
 }
+# Seconds of waiting with the right of way after which `late` fires: the Go SR tolerance t_tol of
+# docs/metrics.md, so the term charges exactly the departures Go SR counts as failures.
+LATE_AFTER_S = 2.0
 
 
 def step_reward(terms: Mapping[str, float], *, new_violation: bool, new_roll_through: bool, crashed: bool,
-                arrived: bool, waiting: bool, timed_out: bool) -> float:
+                arrived: bool, waiting: bool, timed_out: bool, new_late: bool = False) -> float:
     """One decision step's reward from its events: each term is added when, and only when, its event happens."""
     r = terms["time"]
     r += terms["wait"] if waiting else 0.0
+    r += terms["late"] if new_late else 0.0
     r += terms["violation"] if new_violation else 0.0
     r += terms["roll_through"] if new_roll_through else 0.0
     r += terms["collision"] if crashed else 0.0
@@ -319,6 +325,8 @@ class MemDriveEnv(gym.Env, abc.ABC):
         self.arrived = False
         self.background_crash = False
         self.roll_through = False
+        self.wait_run_s = 0.0  # seconds of the current unbroken wait with the right of way
+        self.late = False  # that wait has lasted longer than LATE_AFTER_S once this episode
         self.ego_t_stop: float | None = None
         self.ego_entered = False
         self.vehicles = []
@@ -373,9 +381,12 @@ class MemDriveEnv(gym.Env, abc.ABC):
         truncated = (not terminated) and self.t >= self.config["time_limit"] - 1e-9
         # Waiting: standing still before the line although the right of way is granted.
         waiting = self.right_of_way and self.ego.v < V_STOP and self.ego_line_offset() < STOP_ZONE[1]
+        self.wait_run_s = self.wait_run_s + self.frames / self.config["simulation_frequency"] if waiting else 0.0
+        new_late = not self.late and self.wait_run_s > LATE_AFTER_S + 1e-9
+        self.late = self.late or new_late
         reward = step_reward(self._reward, new_violation=self.violation and not was_violation,
                              new_roll_through=self.roll_through and not was_roll, crashed=self.crashed,
-                             arrived=self.arrived, waiting=waiting, timed_out=truncated)
+                             arrived=self.arrived, waiting=waiting, timed_out=truncated, new_late=new_late)
         if terminated or truncated:
             self._episode_ready = False
         return self._observe(), float(reward), bool(terminated), bool(truncated), self._info()
