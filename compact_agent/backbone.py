@@ -148,7 +148,8 @@ class CompactVA(nn.Module):
         """Run B sequences of L steps. obs [B, L, ...]; state [B, L, ...] = state stored before each step;
         is_init [B, L] bool (re-load the stored state there; step 0 always loads it).
 
-        Returns accel_logits [B, L, n_accel], value [B, L], next-state entries `next_<name>` [B, L, ...],
+        Returns accel_logits [B, L, n_accel], value [B, L], the decision features `features` [B, L, d] that
+        the action and value heads read, next-state entries `next_<name>` [B, L, ...],
         memory tokens and latent terms; with traj [B, L, 2H] also teacher-forced logits of every token.
         `last_only`: compress all L frames but decide only at the last step (outputs have L = 1); this is
         "recompute the memory from the stored frames" for one decision.
@@ -221,6 +222,7 @@ class CompactVA(nn.Module):
         shape = (n,) if decode is not None else (b, length)
         h0 = ht[:, 0]
         out["value"] = self.backbone.value_head(h0).view(shape)
+        out["features"] = h0.view(*shape, -1)
         if traj is not None:
             out["traj_accel_logits"] = self.backbone.accel_head(ht[:, 0::2])
             out["traj_curv_logits"] = self.backbone.curv_head(ht[:, 1::2])

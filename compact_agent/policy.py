@@ -32,12 +32,15 @@ def _under_vmap(x: torch.Tensor) -> bool:
 class CompactVAModule(TensorDictModuleBase):
     """TensorDict module around CompactVA with LSTMModule-style in/out keys and a primer."""
 
-    def __init__(self, model: CompactVA, role: str = "actor") -> None:
+    def __init__(self, model: CompactVA, role: str = "actor", features: bool = False) -> None:
         super().__init__()
         if role not in ("actor", "critic"):
             raise ValueError(f"role={role!r}: expected 'actor' or 'critic'")
+        if features and role != "critic":
+            raise ValueError("features=True: only the critic writes 'critic_features'")
         self.model = model
         self.role = role
+        self.features = features
         # The actor's "logits" are the network's divided by this (PPO's `ppo.temperature`): argmax, hence
         # every greedy evaluation, does not depend on it. Not a buffer: checkpoints never carry it.
         self.temperature = 1.0
@@ -48,7 +51,7 @@ class CompactVAModule(TensorDictModuleBase):
         if role == "actor":
             self.out_keys = ["logits", *[("next", k) for k in self.state_keys]]
         else:
-            self.out_keys = ["state_value"]
+            self.out_keys = ["state_value", *(["critic_features"] if features else [])]
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """Primer registering the state entries (zeros at reset) in the env specs."""
@@ -113,6 +116,8 @@ class CompactVAModule(TensorDictModuleBase):
         out = self.model.steps({k: to2(v) for k, v in obs.items()}, state, init2)
         if self.role == "critic":
             td.set("state_value", out["value"].reshape(*batch, 1))
+            if self.features:
+                td.set("critic_features", out["features"].reshape(*batch, -1))
         else:
             logits = out["accel_logits"]
             if self.temperature != 1.0:
@@ -209,9 +214,10 @@ def get_module(actor: Any) -> CompactVAModule:
     raise ValueError(f"{type(actor).__name__}: no CompactVAModule inside")
 
 
-def make_critic(actor: Any) -> CompactVAModule:
-    """Value module sharing the actor's network (and memory); writes "state_value"."""
-    return CompactVAModule(get_model(actor), role="critic")
+def make_critic(actor: Any, features: bool = False) -> CompactVAModule:
+    """Value module sharing the actor's network (and memory); writes "state_value" (and, with `features`, the
+    [d] decision features the value head read as "critic_features")."""
+    return CompactVAModule(get_model(actor), role="critic", features=features)
 
 
 def make_env_transforms(actor: Any) -> Compose:

@@ -92,10 +92,12 @@ def save_checkpoint(
     np_rng: np.random.Generator | None = None,
     keep: int = 3,
     save_actor: Callable[[torch.nn.Module, Path], None] = _default_save_actor,
+    modules: Mapping[str, torch.nn.Module] | None = None,
 ) -> Path:
     """Write `<out>/checkpoints/<tag>` atomically, point `<out>/latest` at it, keep the newest `keep`.
 
-    Periodic tags (`<phase>-<counter>`) rotate, named ones (`bc`, `final`) are kept.
+    Periodic tags (`<phase>-<counter>`) rotate, named ones (`bc`, `final`) are kept. `modules` are
+    training-only networks (PPO's privileged value input): saved beside the optimizers, never in the policy.
     """
     if not tag or "/" in tag or tag.startswith("."):
         raise ValueError(f"checkpoint tag {tag!r}: expected a plain directory name")
@@ -107,7 +109,7 @@ def save_checkpoint(
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        _write_checkpoint_files(tmp, actor, metadata, optimizers, np_rng, save_actor)
+        _write_checkpoint_files(tmp, actor, metadata, optimizers, np_rng, save_actor, modules)
         # Re-saving a tag (after a resume, or `final` twice) swaps atomically: `latest` never dangles.
         replace_dir(tmp, final)
     except BaseException:
@@ -124,11 +126,14 @@ def save_checkpoint(
 def _write_checkpoint_files(tmp: Path, actor: torch.nn.Module, metadata: Mapping[str, Any],
                             optimizers: Mapping[str, torch.optim.Optimizer] | None,
                             np_rng: np.random.Generator | None,
-                            save_actor: Callable[[torch.nn.Module, Path], None]) -> None:
+                            save_actor: Callable[[torch.nn.Module, Path], None],
+                            modules: Mapping[str, torch.nn.Module] | None = None) -> None:
     save_actor(actor, tmp)
     js_rng, tensor_rng = rng_state(np_rng)
     tensors, layout = flatten_optimizers(optimizers or {})
     tensors.update({f"rng.{k}": v for k, v in tensor_rng.items()})
+    for name, module in (modules or {}).items():
+        tensors.update({f"module.{name}.{k}": v.detach().cpu().contiguous() for k, v in module.state_dict().items()})
     save_file(tensors, str(tmp / OPTIMIZER), metadata={"layout": json.dumps(layout)})
     meta = dict(metadata)
     meta.setdefault("git_commit", git_commit())
@@ -258,8 +263,10 @@ def load_training_state(
     optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
     np_rng: np.random.Generator | None = None,
     restore_rng: bool = True,
+    modules: Mapping[str, torch.nn.Module] | None = None,
 ) -> dict[str, Any]:
-    """Load optimizer and RNG state from a checkpoint into live objects; return its metadata.
+    """Load optimizer and RNG state (and the training-only `modules` saved with them) from a checkpoint into
+    live objects; return its metadata.
 
     The actor itself is loaded with `compact_agent.load(path)` or `load_actor_weights(actor, path)`.
     """
@@ -276,6 +283,13 @@ def load_training_state(
         if name not in layout:
             raise ValueError(f"checkpoint {path} has no optimizer {name!r}; it has {sorted(layout)}")
         opt.load_state_dict(unflatten_optimizer(name, layout[name], tensors))
+    for name, module in (modules or {}).items():
+        prefix = f"module.{name}."
+        sd = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        if not sd:
+            saved = sorted({k.split(".")[1] for k in tensors if k.startswith("module.")})
+            raise ValueError(f"checkpoint {path} has no module {name!r}; it has {saved}")
+        module.load_state_dict(sd)  # strict: a module of another shape is refused, naming the keys
     if restore_rng:
         set_rng_state(meta["rng"], {k[len("rng."):]: v for k, v in tensors.items() if k.startswith("rng.")},
                       np_rng)

@@ -14,7 +14,9 @@ One iteration, top to bottom:
 4. during the first `critic_warmup_iters` iterations only the value head learns (the actor and the shared
    trunk stay at the BC solution, so a random critic cannot push the policy around).
 
-The critic shares the actor's network (`compact_agent.make_critic`): one memory, one trunk, two heads.
+The critic shares the actor's network (`compact_agent.make_critic`): one memory, one trunk, two heads. With
+`ppo.privileged_critic` its value head also reads what the env knows and the actor does not (asymmetric
+actor-critic): the policy that is trained, saved and evaluated reads its observations only.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import torch
+from tensordict.nn import TensorDictModuleBase
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -32,6 +35,9 @@ if TYPE_CHECKING:
 
 INFO_KEYS = ("arrived", "crashed", "violation")
 TEACHER_KEY = "teacher_action"
+# What the privileged critic reads of memdrive's info: whether the ego has the right of way now. The actor
+# must infer it from its memory (a car hidden behind the wall withholds it); the value of "go now" hangs on it.
+PRIVILEGED_KEYS = ("right_of_way",)
 
 
 def teacher_labels(env: Any, teacher: str) -> Any:
@@ -60,7 +66,8 @@ def train_env_kwargs(p: Any) -> dict[str, Any]:
     return {**p.env_kwargs, **({"reward": dict(p.reward)} if p.reward else {})}
 
 
-def _gym_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, teacher: str = "") -> Any:
+def _gym_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, teacher: str = "",
+             privileged: bool = False) -> Any:
     import numpy as np
     from torchrl.data import Unbounded
     from torchrl.envs import GymWrapper
@@ -73,14 +80,17 @@ def _gym_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, teacher: 
         bools and ints)."""
 
         def __call__(self, info_dict: dict, tensordict: Any) -> Any:
-            return super().__call__({k: np.asarray(info_dict[k]) for k in self.keys}, tensordict)
+            # The privileged flags as float32, their spec's dtype: GAE's shifted mode merges root and "next"
+            # entries of the critic's inputs and refuses mixed dtypes.
+            return super().__call__({k: np.asarray(info_dict[k], dtype=np.float32 if k in PRIVILEGED_KEYS else None)
+                                     for k in self.keys}, tensordict)
 
     gym_env = make_env(env_id, env_kwargs or None)
     if teacher:
         gym_env = teacher_labels(gym_env, teacher)
     # GymWrapper over gym.make: GymEnv would pass a `frameskip` kwarg the memdrive configs refuse.
     env = GymWrapper(gym_env, categorical_action_encoding=True)
-    keys = [*INFO_KEYS, *([TEACHER_KEY] if teacher else [])]
+    keys = [*INFO_KEYS, *(PRIVILEGED_KEYS if privileged else ()), *([TEACHER_KEY] if teacher else [])]
     env.set_info_dict_reader(_OutcomeReader(keys, spec=[Unbounded((), dtype=torch.int64) if k == TEACHER_KEY
                                                          else Unbounded(()) for k in keys]))
     return env
@@ -88,10 +98,10 @@ def _gym_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, teacher: 
 
 def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0,
                    env_kwargs: Mapping[str, Any] | None = None, envs: int = 1, workers: bool = False,
-                   teacher: str = "") -> Any:
+                   teacher: str = "", privileged: bool = False) -> Any:
     """A torchrl env over the recipe's env ids (`envs` sub-envs each, env id major) with the actor's state
-    transforms; `env_kwargs` (`train_env_kwargs`) configures every sub-env, and with `teacher` each step carries
-    that policy's action as "teacher_action". The sub-envs step in turn in this process (SerialEnv), or with
+    transforms; `env_kwargs` (`train_env_kwargs`) configures every sub-env, with `teacher` each step carries
+    that policy's action as "teacher_action", and with `privileged` the `PRIVILEGED_KEYS` of the info. The sub-envs step in turn in this process (SerialEnv), or with
     `workers` each in its own process (ParallelEnv); the transforms and the policy run batched here either way,
     and both give the same batch."""
     from functools import partial
@@ -100,7 +110,7 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
 
     from compact_agent.policy import make_env_transforms
 
-    fns = [partial(_gym_env, e, env_kwargs, teacher) for e in env_ids for _ in range(envs)]
+    fns = [partial(_gym_env, e, env_kwargs, teacher, privileged) for e in env_ids for _ in range(envs)]
     if len(fns) == 1:
         base = fns[0]()
     elif workers:
@@ -131,13 +141,43 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors.distributed import RayCollector
 
     factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps,
-                         train_env_kwargs(p), teacher=p.teacher) for i in range(p.collectors)]
+                         train_env_kwargs(p), teacher=p.teacher, privileged=p.privileged_critic)
+                 for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
                                                "log_to_driver": False}
     return RayCollector(factories, actor, frames_per_batch=p.frames_per_batch, total_frames=total_frames,
                         collector_class=Collector, collector_kwargs=kwargs, num_collectors=p.collectors,
                         sync=True, ray_init_config=init, remote_configs={"num_cpus": 1},
                         env_device="cpu", policy_device="cpu", storing_device="cpu")
+
+
+class PrivilegedValue(TensorDictModuleBase):
+    """The shared critic whose value head also reads an embedding of `PRIVILEGED_KEYS`, added to the decision
+    features; the embedding starts at zero, so at first the value is the shared critic's."""
+
+    def __init__(self, actor: Any) -> None:
+        from compact_agent.policy import get_model, make_critic
+
+        super().__init__()
+        self.critic = make_critic(actor, features=True)
+        self.embed = torch.nn.Linear(len(PRIVILEGED_KEYS), get_model(actor).cfg.d_model)
+        torch.nn.init.zeros_(self.embed.weight)
+        torch.nn.init.zeros_(self.embed.bias)
+        self.in_keys = [*self.critic.in_keys, *PRIVILEGED_KEYS]
+        self.out_keys = ["state_value"]
+
+    def forward(self, tensordict: Any) -> Any:
+        """Write "state_value" = value_head(features + embed(privileged))."""
+        td = self.critic(tensordict)
+        feats = td.get("critic_features")
+        missing = [k for k in PRIVILEGED_KEYS if k not in td.keys()]
+        if missing:
+            raise ValueError(f"privileged critic: {missing} missing from the tensordict; the training envs must "
+                             "read them from the info (make_train_env(..., privileged=True))")
+        priv = torch.stack([td.get(k).reshape(feats.shape[:-1]).to(feats.dtype) for k in PRIVILEGED_KEYS], -1)
+        value = self.critic.model.backbone.value_head(feats + self.embed(priv))
+        td.set("state_value", value.reshape(*feats.shape[:-1], 1))
+        return td
 
 
 def _episode_stats(data: Any) -> dict[str, float]:
@@ -221,7 +261,7 @@ def validation_score(run: Run, ckpt: Path) -> dict[str, float | None]:
     return {"val_success": s, "val_go_sr": g, "val_score": scores[p.val_metric]}
 
 
-def _select(run: Run, ckpt: Path, it: int, optimizers: Any) -> None:
+def _select(run: Run, ckpt: Path, it: int, optimizers: Any, modules: Any = None) -> None:
     """Validate `ckpt`; if it beats the best so far (BC counts as iteration 0), save it as `ppo-best`."""
     val = validation_score(run, ckpt)
     run.logger.log("ppo_val", it, {"iter": it, **val})
@@ -230,7 +270,7 @@ def _select(run: Run, ckpt: Path, it: int, optimizers: Any) -> None:
     if best is None or val["val_score"] > best.get("val_score", best["val_success"]):
         run.metrics["ppo_best"] = {"iter": it, "val_success": val["val_success"], "val_score": val["val_score"]}
         # The live actor holds `ckpt`'s weights (at iteration 0 the BC weights PPO starts from).
-        run.save("ppo-best", "ppo", optimizers=optimizers)
+        run.save("ppo-best", "ppo", optimizers=optimizers, modules=modules)
 
 
 def train_ppo(run: Run) -> None:
@@ -249,14 +289,18 @@ def train_ppo(run: Run) -> None:
     if actor is None:
         raise RuntimeError("train_ppo: the run has no actor (build it before the PPO phase)")
     model = get_model(actor)
-    critic = make_critic(actor)
-    value_params = list(model.backbone.value_head.parameters())
-    value_ids = {id(x) for x in value_params}
+    critic = PrivilegedValue(actor).to(model.bos.device) if p.privileged_critic else make_critic(actor)
+    # Training-only weights, saved with the optimizers (checkpoints of the policy never hold them).
+    extra = {"privileged_value": critic.embed} if p.privileged_critic else {}
+    head_params = list(model.backbone.value_head.parameters())
+    value_ids = {id(x) for x in head_params}
     trunk_params = [x for x in model.parameters() if id(x) not in value_ids]
+    value_params = head_params + [x for m in extra.values() for x in m.parameters()]
     opt = torch.optim.AdamW([{"params": trunk_params, "lr": p.lr}, {"params": value_params, "lr": p.critic_lr}],
                             weight_decay=0.0)
     critic_opt = torch.optim.AdamW(value_params, lr=p.critic_lr, weight_decay=0.0)
-    run.restore("ppo", optimizers={"ppo": opt, "ppo_critic": critic_opt})
+    optimizers = {"ppo": opt, "ppo_critic": critic_opt}
+    run.restore("ppo", optimizers=optimizers, modules=extra)
     ref = None
     if p.kl_to_bc:
         ref = compact_agent.load(run.out / "checkpoints" / "bc").to(model.bos.device)  # the frozen BC policy
@@ -278,13 +322,13 @@ def train_ppo(run: Run) -> None:
     else:
         env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps,
                              env_kwargs=train_env_kwargs(p), envs=p.envs, workers=p.env_workers,
-                             teacher=p.teacher)
+                             teacher=p.teacher, privileged=p.privileged_critic)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).
     n_rows = len(run.recipe.env) * p.envs * p.collectors
     if p.val_episodes and "ppo_best" not in run.metrics:  # BC is the first candidate: PPO must beat it
-        _select(run, run.out / "checkpoints" / "bc", 0, optimizers={"ppo": opt, "ppo_critic": critic_opt})
+        _select(run, run.out / "checkpoints" / "bc", 0, optimizers=optimizers, modules=extra)
     bar = run.logger.bar(p.frames, f"ppo {run.recipe.variant}", initial=done_frames)
     t_phase, c_phase = time.perf_counter(), time.process_time()
     try:
@@ -346,7 +390,7 @@ def train_ppo(run: Run) -> None:
                     o = critic_opt if warmup else opt
                     o.zero_grad(set_to_none=True)
                     loss.backward()
-                    params = value_params if warmup else list(model.parameters())
+                    params = value_params if warmup else [*trunk_params, *value_params]
                     gn = torch.nn.utils.clip_grad_norm_(params, p.grad_clip)
                     o.step()
                     model.zero_grad(set_to_none=True)  # the warm-up leaves trunk gradients behind
@@ -367,9 +411,9 @@ def train_ppo(run: Run) -> None:
             run.metrics["ppo_last"] = rec
             bar.update(frames)
             bar.set_postfix(succ=f"{rec.get('success_rate', float('nan')):.2f}", warm=warmup)
-            ckpt = run.save(f"ppo-{it:06d}", "ppo", optimizers={"ppo": opt, "ppo_critic": critic_opt})
+            ckpt = run.save(f"ppo-{it:06d}", "ppo", optimizers=optimizers, modules=extra)
             if p.val_episodes and (it % p.val_every == 0 or done_frames >= p.frames):
-                _select(run, ckpt, it, optimizers={"ppo": opt, "ppo_critic": critic_opt})
+                _select(run, ckpt, it, optimizers=optimizers, modules=extra)
             collector.update_policy_weights_()
     finally:
         get_module(actor).temperature = 1.0

@@ -129,6 +129,9 @@ class PPOSpec:
     teacher: str = ""
     teacher_coef: float = 0.0
     teacher_target: str = "action"
+    # Asymmetric actor-critic: the value head also reads the env's privileged right-of-way flag (ppo.PRIVILEGED_KEYS)
+    # during PPO; the actor, and every checkpoint of it, still reads its observations only.
+    privileged_critic: bool = False
 
 
 @dataclass

@@ -33,8 +33,9 @@ class Run:
     progress: bool = True
     cache: dict[str, Any] = field(default_factory=dict)  # what phases share in one process (data, tokenizer)
 
-    def save(self, tag: str, phase: str, optimizers: Mapping[str, Any] | None = None) -> Path:
-        """Checkpoint the actor, optimizers, RNG and counters under `checkpoints/<tag>`."""
+    def save(self, tag: str, phase: str, optimizers: Mapping[str, Any] | None = None,
+             modules: Mapping[str, Any] | None = None) -> Path:
+        """Checkpoint the actor, optimizers, training-only `modules`, RNG and counters under `checkpoints/<tag>`."""
         from compact_agent.train.checkpoint import save_checkpoint
 
         meta = {
@@ -49,14 +50,16 @@ class Run:
         if self.actor is None:
             raise RuntimeError("Run.save before the actor was built")
         return save_checkpoint(self.out, tag, self.actor, meta, optimizers=optimizers, np_rng=self.np_rng,
-                               keep=self.recipe.keep_checkpoints)
+                               keep=self.recipe.keep_checkpoints, modules=modules)
 
-    def restore(self, phase: str, optimizers: Mapping[str, Any] | None = None) -> bool:
-        """If resuming inside `phase`, load its optimizers and RNG state; return whether it did."""
+    def restore(self, phase: str, optimizers: Mapping[str, Any] | None = None,
+                modules: Mapping[str, Any] | None = None) -> bool:
+        """If resuming inside `phase`, load its optimizers, training-only `modules` and RNG state; return whether
+        it did."""
         from compact_agent.train.checkpoint import load_training_state
 
         if self.resume_from is None or self.resume_meta.get("phase") != phase:
             return False
-        load_training_state(self.resume_from, optimizers=optimizers, np_rng=self.np_rng)
+        load_training_state(self.resume_from, optimizers=optimizers, np_rng=self.np_rng, modules=modules)
         self.resume_from = None
         return True
