@@ -101,9 +101,9 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
                    teacher: str = "", privileged: bool = False) -> Any:
     """A torchrl env over the recipe's env ids (`envs` sub-envs each, env id major) with the actor's state
     transforms; `env_kwargs` (`train_env_kwargs`) configures every sub-env, with `teacher` each step carries
-    that policy's action as "teacher_action", and with `privileged` the `PRIVILEGED_KEYS` of the info. The sub-envs step in turn in this process (SerialEnv), or with
-    `workers` each in its own process (ParallelEnv); the transforms and the policy run batched here either way,
-    and both give the same batch."""
+    that policy's action as "teacher_action", and with `privileged` the `PRIVILEGED_KEYS` of the info. The
+    sub-envs step in turn in this process (SerialEnv), or with `workers` each in its own process (ParallelEnv);
+    the transforms and the policy run batched here either way, and both give the same batch."""
     from functools import partial
 
     from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
@@ -168,12 +168,12 @@ class PrivilegedValue(TensorDictModuleBase):
 
     def forward(self, tensordict: Any) -> Any:
         """Write "state_value" = value_head(features + embed(privileged))."""
-        td = self.critic(tensordict)
-        feats = td.get("critic_features")
-        missing = [k for k in PRIVILEGED_KEYS if k not in td.keys()]
+        missing = [k for k in PRIVILEGED_KEYS if k not in tensordict.keys()]
         if missing:
             raise ValueError(f"privileged critic: {missing} missing from the tensordict; the training envs must "
                              "read them from the info (make_train_env(..., privileged=True))")
+        td = self.critic(tensordict)
+        feats = td.get("critic_features")
         priv = torch.stack([td.get(k).reshape(feats.shape[:-1]).to(feats.dtype) for k in PRIVILEGED_KEYS], -1)
         value = self.critic.model.backbone.value_head(feats + self.embed(priv))
         td.set("state_value", value.reshape(*feats.shape[:-1], 1))
