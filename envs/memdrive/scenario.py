@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 import memdrive.perception as P
+from memdrive.metrics import DEFAULT_CONFIG as METRICS_DEFAULTS
 from memdrive.vehicles import (
     B_MAX,
     BOX,
@@ -54,7 +55,7 @@ REWARDS: dict[int, dict[str, float]] = {
 }
 # Seconds of waiting with the right of way after which `late` fires: the Go SR tolerance t_tol of
 # docs/metrics.md, so the term charges exactly the departures Go SR counts as failures.
-LATE_AFTER_S = 2.0
+LATE_AFTER_S = METRICS_DEFAULTS.t_tol
 
 
 def step_reward(terms: Mapping[str, float], *, new_violation: bool, new_roll_through: bool, crashed: bool,
@@ -381,7 +382,7 @@ class MemDriveEnv(gym.Env, abc.ABC):
         truncated = (not terminated) and self.t >= self.config["time_limit"] - 1e-9
         # Waiting: standing still before the line although the right of way is granted.
         waiting = self.right_of_way and self.ego.v < V_STOP and self.ego_line_offset() < STOP_ZONE[1]
-        self.wait_run_s = self.wait_run_s + self.frames / self.config["simulation_frequency"] if waiting else 0.0
+        self.wait_run_s = self.wait_run_s + self.frames * self.dt if waiting else 0.0
         new_late = not self.late and self.wait_run_s > LATE_AFTER_S + 1e-9
         self.late = self.late or new_late
         reward = step_reward(self._reward, new_violation=self.violation and not was_violation,
