@@ -16,7 +16,9 @@ One iteration, top to bottom:
 
 The critic shares the actor's network (`compact_agent.make_critic`): one memory, one trunk, two heads. With
 `ppo.privileged_critic` its value head also reads what the env knows and the actor does not (asymmetric
-actor-critic): the policy that is trained, saved and evaluated reads its observations only.
+actor-critic): the policy that is trained, saved and evaluated reads its observations only. With
+`ppo.privileged_aux` a linear probe on the shared features learns that flag at the stopped steps, and its
+cross-entropy trains the memory and trunk too (a privileged auxiliary task); the probe is not part of the policy.
 """
 
 from __future__ import annotations
@@ -141,7 +143,8 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors.distributed import RayCollector
 
     factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps,
-                         train_env_kwargs(p), teacher=p.teacher, privileged=p.privileged_critic)
+                         train_env_kwargs(p), teacher=p.teacher,
+                         privileged=p.privileged_critic or bool(p.privileged_aux))
                  for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
                                                "log_to_driver": False}
@@ -236,6 +239,33 @@ def depart_terms(logits: torch.Tensor, teacher_action: torch.Tensor,
     return nll.mean(), agree, n.float() / stopped.numel()
 
 
+def privileged_aux_terms(aux_logits: torch.Tensor, flags: torch.Tensor,
+                         speed: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The probe's terms at the steps with `speed` below memdrive's full-stop speed: "bce", the mean binary
+    cross-entropy of sigmoid(`aux_logits`) [..., 1] to `flags` [...] (the env's right of way, 0 or 1; any
+    trailing 1 dims); "acc_clear" and "acc_blocked", its accuracy where the flag is 1 and where it is 0 (NaN
+    where no step counts); "frac", the fraction of steps that count."""
+    from memdrive.scenario import V_STOP
+
+    if aux_logits.shape[-1] != 1:
+        raise ValueError(f"ppo.privileged_aux: expected probe logits of shape [..., 1], got {tuple(aux_logits.shape)}")
+    shape = aux_logits.shape[:-1]
+    z, y = aux_logits.reshape(shape), flags.reshape(shape).to(aux_logits.dtype)
+    if not bool(((y == 0) | (y == 1)).all()):
+        raise ValueError(f"ppo.privileged_aux: the right-of-way flags must be 0 or 1, got {y.unique().tolist()}")
+    stopped = speed.reshape(shape) < V_STOP
+    n = stopped.sum()
+    nan = torch.full((), float("nan"))
+    if not bool(n):
+        return {"bce": z.sum() * 0.0, "acc_clear": nan, "acc_blocked": nan, "frac": torch.zeros(())}
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(z[stopped], y[stopped])
+    right = ((z > 0) == (y > 0.5))[stopped].float()
+    clear = y[stopped] > 0.5
+    return {"bce": bce, "frac": n.float() / stopped.numel(),
+            "acc_clear": right[clear].mean() if bool(clear.any()) else nan,
+            "acc_blocked": right[~clear].mean() if bool((~clear).any()) else nan}
+
+
 def _kl_categorical(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Tensor:
     logp, logq = torch.log_softmax(logits, -1), torch.log_softmax(ref_logits, -1)
     return (logp.exp() * (logp - logq)).sum(-1)
@@ -291,7 +321,11 @@ def train_ppo(run: Run) -> None:
     model = get_model(actor)
     critic = PrivilegedValue(actor).to(model.bos.device) if p.privileged_critic else make_critic(actor)
     # Training-only weights, saved with the optimizers (checkpoints of the policy never hold them).
-    extra = {"privileged_value": critic.embed} if p.privileged_critic else {}
+    extra: dict[str, torch.nn.Module] = {"privileged_value": critic.embed} if p.privileged_critic else {}
+    if p.privileged_aux:
+        features = make_critic(actor, features=True)
+        extra["privileged_probe"] = torch.nn.Linear(model.cfg.d_model, len(PRIVILEGED_KEYS)).to(model.bos.device)
+    privileged = p.privileged_critic or bool(p.privileged_aux)
     head_params = list(model.backbone.value_head.parameters())
     value_ids = {id(x) for x in head_params}
     trunk_params = [x for x in model.parameters() if id(x) not in value_ids]
@@ -322,7 +356,7 @@ def train_ppo(run: Run) -> None:
     else:
         env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps,
                              env_kwargs=train_env_kwargs(p), envs=p.envs, workers=p.env_workers,
-                             teacher=p.teacher, privileged=p.privileged_critic)
+                             teacher=p.teacher, privileged=privileged)
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).
@@ -362,6 +396,20 @@ def train_ppo(run: Run) -> None:
                     mb = slices[perm[start:start + per_mb]].clone()
                     with set_recurrent_mode(True):
                         losses = loss_mod(mb)
+                    if p.privileged_aux:
+                        # During the warm-up only the probe learns (the trunk's gradients are dropped): a linear
+                        # probe of the BC memory, whose accuracies say how well that memory tells the cases apart.
+                        with set_recurrent_mode(True):
+                            feats = features(mb.select(*features.in_keys).clone())["critic_features"]
+                        aux = privileged_aux_terms(extra["privileged_probe"](feats), mb[PRIVILEGED_KEYS[0]],
+                                                   mb["ego"][..., 0])
+                        aux_loss = p.privileged_aux * aux["bce"]
+                        logs.setdefault("aux_stopped_frac", []).append(float(aux["frac"]))
+                        if bool(aux["frac"] > 0):
+                            logs.setdefault("aux_bce", []).append(float(aux["bce"].detach()))
+                        for k in ("acc_clear", "acc_blocked"):
+                            if not bool(torch.isnan(aux[k])):
+                                logs.setdefault(f"aux_{k}", []).append(float(aux[k]))
                     if warmup:
                         loss = losses["loss_critic"]
                     else:
@@ -387,6 +435,8 @@ def train_ppo(run: Run) -> None:
                             if counted:
                                 logs.setdefault("teacher_ce", []).append(float(ce.detach()))
                                 logs.setdefault("teacher_agree", []).append(float(agree))
+                    if p.privileged_aux:
+                        loss = loss + aux_loss
                     o = critic_opt if warmup else opt
                     o.zero_grad(set_to_none=True)
                     loss.backward()

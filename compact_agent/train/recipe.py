@@ -132,6 +132,10 @@ class PPOSpec:
     # Asymmetric actor-critic: the value head also reads the env's privileged right-of-way flag (ppo.PRIVILEGED_KEYS)
     # during PPO; the actor, and every checkpoint of it, still reads its observations only.
     privileged_critic: bool = False
+    # Privileged auxiliary loss: `privileged_aux` x the binary cross-entropy of a linear probe on the decision
+    # features (the trunk both heads read) to the env's right-of-way flag, at the steps where the ego is stopped,
+    # so the memory is taught to tell "a car is still coming" from "the way is clear". The probe is training-only.
+    privileged_aux: float = 0.0
 
 
 @dataclass
@@ -430,6 +434,8 @@ def validate(recipe: Recipe) -> Recipe:
     if bool(p.teacher) != (p.teacher_coef > 0):
         raise ValueError(f"ppo.teacher={p.teacher!r} with ppo.teacher_coef={p.teacher_coef!r}: a teacher needs a "
                          "coefficient > 0, and a coefficient > 0 needs a teacher")
+    if not (math.isfinite(p.privileged_aux) and p.privileged_aux >= 0):
+        raise ValueError(f"ppo.privileged_aux: expected a finite number >= 0, got {p.privileged_aux!r}")
     _positive("ppo.lr", p.lr)
     _positive("ppo.critic_lr", p.critic_lr)
     _positive("ppo.grad_clip", p.grad_clip)
