@@ -5,6 +5,9 @@
 # early, as it did on the -v0 reward. Model selection keeps the best iterate on validation seeds
 # 200000-200099 (checkpoints/ppo-best); the final evaluation reports BC, the last iterate and ppo-best on
 # seeds 100000-100499, paired. Results: docs/training.md ("PPO on the -v1 reward").
+# From a BC policy whose memory loses the hidden car (e.g. pretrained:oc-l1x8-compact-s2), PPO repairs it only if
+# its gradients reach the frames that showed the car: --set ppo.slice_len=128 --set ppo.lr=1e-4, with
+# --set 'ppo.reward={late: -1.0}' --set ppo.privileged_critic=true (docs/training.md, "Session 17").
 name: occluded_crossing_ppo
 env: memdrive/OccludedCrossing-v1
 variant: compact
