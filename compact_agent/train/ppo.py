@@ -63,6 +63,11 @@ def teacher_labels(env: Any, teacher: str) -> Any:
     return TeacherLabels(env)
 
 
+def reads_privileged(p: Any) -> bool:
+    """Do PPO's training envs have to put `PRIVILEGED_KEYS` in each row (privileged critic or auxiliary task)?"""
+    return bool(p.privileged_critic or p.privileged_aux)
+
+
 def train_env_kwargs(p: Any) -> dict[str, Any]:
     """The scenario kwargs of PPO's training envs: `ppo.env_kwargs`, plus `ppo.reward` as the `reward` key."""
     return {**p.env_kwargs, **({"reward": dict(p.reward)} if p.reward else {})}
@@ -143,8 +148,7 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors.distributed import RayCollector
 
     factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps,
-                         train_env_kwargs(p), teacher=p.teacher,
-                         privileged=p.privileged_critic or bool(p.privileged_aux))
+                         train_env_kwargs(p), teacher=p.teacher, privileged=reads_privileged(p))
                  for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
                                                "log_to_driver": False}
@@ -325,7 +329,6 @@ def train_ppo(run: Run) -> None:
     if p.privileged_aux:
         features = make_critic(actor, features=True)
         extra["privileged_probe"] = torch.nn.Linear(model.cfg.d_model, len(PRIVILEGED_KEYS)).to(model.bos.device)
-    privileged = p.privileged_critic or bool(p.privileged_aux)
     head_params = list(model.backbone.value_head.parameters())
     value_ids = {id(x) for x in head_params}
     trunk_params = [x for x in model.parameters() if id(x) not in value_ids]
@@ -356,7 +359,7 @@ def train_ppo(run: Run) -> None:
     else:
         env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps,
                              env_kwargs=train_env_kwargs(p), envs=p.envs, workers=p.env_workers,
-                             teacher=p.teacher, privileged=privileged)
+                             teacher=p.teacher, privileged=reads_privileged(p))
         collector = Collector(env, actor, frames_per_batch=p.frames_per_batch, total_frames=p.frames - done_frames,
                               policy_device=dev, env_device="cpu", storing_device=dev, **kwargs)
     # Rows of a batch: one per env copy and collector (RayCollector stacks its collectors' batches).
