@@ -435,7 +435,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "module:factory"
     )
     parser.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
-    parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i (default 0)")
+    parser.add_argument("--seed", type=int, default=100_000,
+                        help="episode i uses seed SEED+i (default 100000, the test range: docs/contracts.md)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument("--intent", default="none", choices=["none", "mean", "shuffle", "randomize", "remove"],
                         help="intent intervention on a compact checkpoint policy (default none)")

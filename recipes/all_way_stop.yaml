@@ -1,9 +1,10 @@
-# BC + DAgger on the all-way stop, with the occluded_crossing recipe's model, memory and training settings,
-# so the two scenarios' ablation ladders are trained alike (only env differs). The ego must remember who had
-# stopped before it: it waits up to several seconds while earlier arrivals cross, so the memory keeps 10 s /
-# 40 frames (116 tokens). Results: docs/ladder.md.
+# v1: BC + DAgger on the all-way stop (docs/training.md): collect 2,000 expert episodes -> BC -> 2 DAgger
+# rounds -> 500-episode evaluation on the report seeds (docs/contracts.md). No PPO phase: no PPO setting
+# has been evaluated on this scenario yet. The ego must remember who had stopped before it: it waits several
+# seconds while earlier arrivals cross, so the memory keeps 10 s / 40 frames (116 tokens).
+#   compact-agent train all_way_stop --out runs/aws
 name: all_way_stop
-env: memdrive/AllWayStop-v0
+env: memdrive/AllWayStop-v1
 variant: compact
 model:
   d_model: 32
@@ -43,9 +44,10 @@ ppo:
   frames: 0
 eval:
   episodes: 500
-  seed: 100000
-  workers: 2
+  seed: 300000         # the report range: no choice was made on it
+  workers: 1
+  batch: 32
   baselines: [rule-history, rule-memoryless]
 seed: 0
 checkpoint_every: 250
-threads: 2  # BC/DAgger updates on both cores (x1.3 idle); eval workers run one torch thread each. Use 1 on a busy machine (spin-wait)
+threads: 1

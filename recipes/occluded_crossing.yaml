@@ -1,23 +1,24 @@
-# BC (+ DAgger) on expert rollouts, then PPO fine-tuning, on the dynamic-occlusion scenario.
-# Sized for the goal of issue 4, BC in <= 30 CPU-minutes: a CPU-sized model (d_model 32, 1 layer) with a
-# 10 s / 40-frame hierarchical memory (116 tokens): in OccludedCrossing the car seen on the approach is
-# hidden for a median 5 s and up to 7 s before it reappears, so the 5 s memory of session 1 lost it.
-# ~1.2 CPU-s per BC step; BC + DAgger ~31 CPU-minutes. Results and what each setting is for: docs/training.md.
-# Measured: BC+DAgger 92.6% success (rule-history 99.4%); this recipe's PPO phase (on the -v0 reward) then
-# LOWERS it to 70.4%, so use checkpoints/bc, or fine-tune it with occluded_crossing_ppo.yaml (the -v1 reward:
-# +15.6 and +22.4 points on two training seeds; docs/training.md).
+# v1: the whole pipeline on the dynamic-occlusion scenario, with the best settings found (docs/training.md):
+# collect 2,000 expert episodes -> BC -> 2 DAgger rounds -> PPO on the -v1 reward with validation selection ->
+# 500-episode evaluation on the report seeds (docs/contracts.md, "Seed ranges").
+#   compact-agent train occluded_crossing --out runs/oc          (about 1 CPU-hour on one core)
+# The memory: 8 frames kept at half resolution, 8 more at half, then 24 compressed to one token group each
+# (10 s / 40 frames, 112 tokens): the car seen on the approach is hidden for up to 7 s before it reappears.
+# PPO repairs a BC memory that lost the hidden car only if its gradients reach the frames that showed it:
+# update slices of the whole 128-step segment per env copy, actor lr 1e-4, the Go SR deadline priced
+# (`late`), and a critic that also reads the privileged right-of-way flag (the actor never does).
 name: occluded_crossing
-env: memdrive/OccludedCrossing-v0
+env: memdrive/OccludedCrossing-v1
 variant: compact
 model:
   d_model: 32
   n_heads: 2
   n_layers: 1
   history: 40
-  levels: [[4, 4], [6, 2], [30, 1]]   # 10 s / 40 frames; 116 memory tokens
+  levels: [[8, 2], [8, 2], [24, 1]]   # 10 s / 40 frames; 112 memory tokens
 dataset:
   policy: expert
-  episodes: 2000       # ~3 min to collect, 88 MB compressed; 300 episodes gave 45-50% (docs/training.md)
+  episodes: 2000
   seed: 0
   workers: 2
 bc:
@@ -32,7 +33,7 @@ bc:
   H: 8
   grad_clip: 1.0
   eval_every: 0
-  eval_episodes: 0    # the final evaluation compares BC alone and BC+PPO on 500 held-out seeds
+  eval_episodes: 0
   action_weight: 1.0   # + CE of the executed action token
   change_weight: 3.0   # key frames (the expert changes its action) weigh 4x: counters the copycat shortcut
   start_frac: 0.5      # half the slices start at an episode start (all their steps have exact memory)
@@ -44,24 +45,35 @@ dagger:              # driven by the student alone (beta 0): it must see itself 
   steps: 200
   seed: 50000
 ppo:
-  frames: 8192
+  frames: 49152        # 48 iterations of 1,024 frames
   frames_per_batch: 1024
+  envs: 8              # 8 env copies, one batched forward per step
   epochs: 4
   minibatch: 256
-  slice_len: 16
+  slice_len: 128       # the whole segment of each env copy: gradients reach the frames that showed the car
   clip: 0.2
   gamma: 0.99
   lmbda: 0.95
   entropy: 0.005
   critic_warmup_iters: 3
   kl_to_bc: 0.05
-  lr: 3.0e-5
+  temperature: 0.5
+  lr: 1.0e-4
   critic_lr: 3.0e-4
+  reward: {late: -1.0}
+  privileged_critic: true
+  # Selection: BC and every 8th iterate on 200 validation episodes (a candidate's score is then within
+  # about +-2.5 points; fewer, larger validations pick fewer noise winners than many small ones).
+  val_episodes: 200
+  val_every: 8
+  val_seed: 200000
+  val_metric: success_go
 eval:
   episodes: 500
-  seed: 100000
-  workers: 2
+  seed: 300000         # the report range: no choice was made on it
+  workers: 1
+  batch: 32
   baselines: [rule-history, rule-memoryless]
 seed: 0
 checkpoint_every: 250
-threads: 2  # BC/DAgger updates on both cores (x1.3 idle); eval workers run one torch thread each. Use 1 on a busy machine (spin-wait)
+threads: 1

@@ -1,10 +1,12 @@
-# BC (+ DAgger) on expert rollouts, then PPO fine-tuning, on the unprotected-left-turn scenario.
-# The OccludedCrossing recipe's model and training settings (d_model 32, 1 layer, 10 s / 40-frame memory of
-# 116 tokens; 2,000 expert episodes; DAgger driven by the student alone), so that the ablation ladder trains
-# every scenario the same way. The session-2 recipe (300 episodes, DAgger beta 0.5) reached 46-54% success.
-# Results and what each setting is for: docs/training.md and docs/ladder.md.
+# v1: the whole pipeline on the unprotected left turn (docs/training.md): collect 2,000 episodes of the
+# rule-history policy -> BC -> 2 DAgger rounds labelled by rule-history -> PPO on training envs where three of
+# four oncoming cars keep their speed -> 500-episode evaluation on the report seeds (docs/contracts.md).
+#   compact-agent train unprotected_left --out runs/ul
+# Taught by the privileged expert, the student copies departures timed on what it cannot see (an oncoming car
+# that will yield); rule-history sees only what the student sees, so its labels can be learned. PPO samples at
+# temperature 1 and meets the case BC gets wrong (a car that keeps its speed) four times as often.
 name: unprotected_left
-env: memdrive/UnprotectedLeft-v0
+env: memdrive/UnprotectedLeft-v1
 variant: compact
 model:
   d_model: 32
@@ -13,7 +15,7 @@ model:
   history: 40
   levels: [[4, 4], [6, 2], [30, 1]]   # 10 s / 40 frames; 116 memory tokens
 dataset:
-  policy: expert
+  policy: rule-history
   episodes: 2000
   seed: 0
   workers: 2
@@ -40,25 +42,34 @@ dagger:              # driven by the student alone (beta 0), as on OccludedCross
   beta_decay: 0.5
   steps: 200
   seed: 50000
+  teacher: rule-history
 ppo:
-  frames: 8192
-  frames_per_batch: 1024
+  frames: 32768        # 16 iterations of 2,048 frames
+  frames_per_batch: 2048
+  envs: 8
   epochs: 4
   minibatch: 256
   slice_len: 16
   clip: 0.2
   gamma: 0.99
   lmbda: 0.95
-  entropy: 0.005
+  entropy: 0.0
   critic_warmup_iters: 3
-  kl_to_bc: 0.05
+  kl_to_bc: 0.1
+  temperature: 1.0
   lr: 3.0e-5
   critic_lr: 3.0e-4
+  reward: {wait: 0.0}
+  env_kwargs: {yield_prob: 0.25}   # training envs only; validation and evaluation keep the scenario's own
+  val_episodes: 200
+  val_every: 4
+  val_seed: 200000
 eval:
   episodes: 500
-  seed: 100000
-  workers: 2
+  seed: 300000         # the report range: no choice was made on it
+  workers: 1
+  batch: 32
   baselines: [rule-history, rule-memoryless]
 seed: 0
 checkpoint_every: 250
-threads: 2  # BC/DAgger updates on both cores (x1.3 idle); eval workers run one torch thread each. Use 1 on a busy machine (spin-wait)
+threads: 1

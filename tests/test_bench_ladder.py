@@ -20,7 +20,7 @@ def ladder(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
     recipe = tmp / "tiny.yaml"
     recipe.write_text(yaml.safe_dump(rec))
     out = tmp / "lad"
-    summary = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out,
+    summary = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=100_000, out=out,
                          baselines=["rule-memoryless"], progress=False, interventions=["remove", "mean"])
     return recipe, out, summary
 
@@ -36,7 +36,7 @@ def test_cells_train_only_variant_and_seed_on_shared_data(ladder: tuple[Path, Pa
     assert {k: v for k, v in a.items() if k != "variant"} == {k: v for k, v in b.items() if k != "variant"}
     assert a["dataset"]["root"] == str(out / "data") and a["eval"]["episodes"] == 0
     cell = json.loads((out / "cells" / "compact-s0.json").read_text())
-    assert [r["seed"] for r in cell["records"]] == [500, 501, 502]
+    assert [r["seed"] for r in cell["records"]] == [100_000, 100_001, 100_002]
     cost = cell["cost"]
     assert cost["memory_tokens"] > 0 and cost["parameters"] > 0 and cost["decision_latency_ms"] > 0
     assert cost["train_wall_s"] > 0 and "codebook_active" in " ".join(cost)
@@ -62,19 +62,19 @@ def test_summary_tables(ladder: tuple[Path, Path, dict]) -> None:
 def test_resume_keeps_cells_and_refuses_other_settings(ladder: tuple[Path, Path, dict]) -> None:
     recipe, out, summary = ladder
     before = (out / "cells" / "compact-s0.json").stat().st_mtime_ns
-    again = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out,
+    again = run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=100_000, out=out,
                        baselines=["rule-memoryless"], resume=True, progress=False, interventions=["remove", "mean"])
     assert (out / "cells" / "compact-s0.json").stat().st_mtime_ns == before  # kept, not recomputed
     assert again["per_seed"]["compact"]["0"]["metrics"] == summary["per_seed"]["compact"]["0"]["metrics"]
     with pytest.raises(ValueError, match="--resume"):
-        run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, progress=False)
+        run_ladder(recipe, ["compact"], [0], episodes=3, seed=100_000, out=out, progress=False)
     with pytest.raises(ValueError, match=r"other settings at \['episodes'\]"):
-        run_ladder(recipe, ["compact"], [0], episodes=4, seed=500, out=out, resume=True, progress=False)
+        run_ladder(recipe, ["compact"], [0], episodes=4, seed=100_000, out=out, resume=True, progress=False)
     with pytest.raises(ValueError, match=r"recipe.bc.steps"):
-        run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, resume=True,
+        run_ladder(recipe, ["compact"], [0], episodes=3, seed=100_000, out=out, resume=True,
                    overrides=["bc.steps=3"], progress=False)
     # How the evaluation is spread (envs in lockstep, processes) is not a setting: the records are equal.
-    run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=500, out=out, baselines=["rule-memoryless"],
+    run_ladder(recipe, ["short", "compact"], [0], episodes=3, seed=100_000, out=out, baselines=["rule-memoryless"],
                resume=True, overrides=["eval.batch=4", "eval.workers=2"], progress=False, interventions=["remove", "mean"])
 
 
@@ -84,13 +84,13 @@ def test_no_train_summarises_only_complete_cells(ladder: tuple[Path, Path, dict]
     recipe, shared, summary = ladder
     out = tmp_path / "lad"
     shutil.copytree(shared, out)  # the module's ladder stays as the other tests expect it
-    got = run_ladder(recipe, ["short", "compact", "dense"], [0, 1], episodes=3, seed=500, out=out,
+    got = run_ladder(recipe, ["short", "compact", "dense"], [0, 1], episodes=3, seed=100_000, out=out,
                      baselines=["rule-memoryless"], resume=True, progress=False, train_missing=False)
     assert got["variants"] == ["short", "compact"]  # dense: no cell; seed 1: no cells
     assert not (out / "runs" / "dense-s0").exists() and not (out / "runs" / "compact-s1").exists()
     assert got["per_seed"]["compact"] == summary["per_seed"]["compact"]
     with pytest.raises(ValueError, match="reference variant 'dense' has no complete cell"):
-        run_ladder(recipe, ["dense"], [0], episodes=3, seed=500, out=out, baselines=["rule-memoryless"],
+        run_ladder(recipe, ["dense"], [0], episodes=3, seed=100_000, out=out, baselines=["rule-memoryless"],
                    resume=True, progress=False, train_missing=False)
 
 
@@ -115,12 +115,12 @@ def test_cell_recipe_changes_only_variant_seed_data_and_eval(tmp_path: Path) -> 
 def test_intervention_cells_and_table(ladder: tuple[Path, Path, dict]) -> None:
     _, out, summary = ladder
     cell = json.loads((out / "cells" / "compact-s0-intent-remove.json").read_text())
-    assert cell["intent"] == "remove" and [r["seed"] for r in cell["records"]] == [500, 501, 502]
+    assert cell["intent"] == "remove" and [r["seed"] for r in cell["records"]] == [100_000, 100_001, 100_002]
     row = summary["interventions"]["remove"]["0"]
     assert row["paired"]["success_rate"]["n_pairs"] == 3
     assert "| remove | 0 |" in (out / "summary.md").read_text()
     with pytest.raises(ValueError, match="--interventions"):
-        run_ladder(ladder[0], ["compact"], [0], 3, 500, out, resume=True, interventions=["none"], progress=False)
+        run_ladder(ladder[0], ["compact"], [0], 3, 100_000, out, resume=True, interventions=["none"], progress=False)
 
 
 def test_resume_accepts_a_ladder_started_before_a_recipe_key_existed(ladder: tuple[Path, Path, dict]) -> None:
@@ -130,9 +130,9 @@ def test_resume_accepts_a_ladder_started_before_a_recipe_key_existed(ladder: tup
     del old["recipe"]["ppo"]["val_episodes"], old["recipe"]["ppo"]["val_seed"]  # as an older release wrote it
     (out / "ladder.json").write_text(json.dumps(old))
     try:
-        run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, resume=True, progress=False)
+        run_ladder(recipe, ["compact"], [0], episodes=3, seed=100_000, out=out, resume=True, progress=False)
         with pytest.raises(ValueError, match="val_episodes"):  # a changed value is still refused
-            run_ladder(recipe, ["compact"], [0], episodes=3, seed=500, out=out, resume=True, progress=False,
+            run_ladder(recipe, ["compact"], [0], episodes=3, seed=100_000, out=out, resume=True, progress=False,
                        overrides=["ppo.val_episodes=3"])
     finally:
         (out / "ladder.json").write_text(json.dumps(settings))

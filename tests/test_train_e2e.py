@@ -49,7 +49,7 @@ def tiny_recipe(root: Path, **sections: dict) -> dict:
         "dagger": {"rounds": 0},
         "ppo": {"frames": 32, "frames_per_batch": 16, "epochs": 1, "minibatch": 8, "slice_len": 8,
                 "critic_warmup_iters": 1, "kl_to_bc": 0.1},
-        "eval": {"episodes": 1, "seed": 1000, "workers": 1, "baselines": ["rule-memoryless"]},
+        "eval": {"episodes": 1, "seed": 100_000, "workers": 1, "baselines": ["rule-memoryless"]},
         "checkpoint_every": 2,
         "keep_checkpoints": 2,
         "threads": 1,
@@ -90,7 +90,7 @@ def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
     import compact_agent.evaluate as evaluate_mod
 
-    recipe = parse_recipe(tiny_recipe(data_root, dagger={"rounds": 1, "episodes": 1, "steps": 2, "seed": 500}))
+    recipe = parse_recipe(tiny_recipe(data_root, dagger={"rounds": 1, "episodes": 1, "steps": 2, "seed": 50_000}))
     out = tmp_path / "run"
     calls: list[bool] = []  # per final evaluation: did it run the expert itself?
     real = evaluate_mod.evaluate
@@ -107,6 +107,11 @@ def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path,
     assert (c["bc_step"], c["dagger_round"], c["ppo_iter"], c["ppo_frames"]) == (4, 1, 2, 32)
     phases = {r["phase"] for r in read_metrics(out)}
     assert {"bc", "dagger", "ppo", "eval"} <= phases
+    # Each pipeline phase's wall and CPU time, in the summary and in metrics.jsonl.
+    assert set(summary["phases"]) == {"collect", "bc", "dagger", "ppo", "eval"}
+    assert all(t["wall_s"] >= 0 and t["cpu_s"] >= 0 for t in summary["phases"].values())
+    assert summary["phases"]["bc"]["cpu_s"] > 0
+    assert {r["of"] for r in read_metrics(out, "timing")} == set(summary["phases"])
     bc_rec = read_metrics(out, "bc")[0]
     for key in ("traj", "kl", "commit", "accel_acc", "codebook_active_fraction", "lr"):
         assert key in bc_rec
@@ -325,8 +330,8 @@ def test_dataset_collected_under_the_old_flat_id_is_reused(tmp_path: Path) -> No
 def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path) -> None:
     """ppo-best is the best of BC and each validated PPO iteration on seeds disjoint from the test seeds;
     the evaluation reports it beside the last iterate."""
-    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 2, "val_seed": 300_000},
-                      eval={"episodes": 1, "seed": 1000, "baselines": []})
+    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 2, "val_seed": 200_000},
+                      eval={"episodes": 1, "seed": 100_000, "baselines": []})
     out = tmp_path / "run"
     summary = train(parse_recipe(rec), out, progress=False)
     vals = read_metrics(out, "ppo_val")
@@ -339,7 +344,7 @@ def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path
     ev = json.loads((out / "eval.json").read_text())[ENV]
     assert {"final", "bc", "ppo_best"} <= set(ev) and "ppo_best - bc" in ev["paired"]
     with pytest.raises(ValueError, match="overlap the evaluation seeds"):
-        parse_recipe({**rec, "ppo": {**rec["ppo"], "val_seed": 1000}})
+        parse_recipe({**rec, "ppo": {**rec["ppo"], "val_seed": 100_000}})
     with pytest.raises(ValueError, match=r"ppo.val_metric: expected one of \['success', 'go_sr', 'success_go'\], got 'go'"):
         parse_recipe({**rec, "ppo": {**rec["ppo"], "val_metric": "go"}})
     ul = {**rec, "env": ["memdrive/UnprotectedLeft-v1"], "ppo": {**rec["ppo"], "val_metric": "success_go"}}
@@ -351,9 +356,9 @@ def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path
 def test_ppo_model_selection_by_success_and_go_sr(tmp_path: Path, data_root: Path) -> None:
     """val_metric success_go scores each candidate by the mean of validation success and Go SR and keeps the
     best by that score (a late departure counts as half a failure)."""
-    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 3, "val_seed": 300_000,
+    rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 3, "val_seed": 200_000,
                                                        "val_metric": "success_go"},
-                      eval={"episodes": 1, "seed": 1000, "baselines": []})
+                      eval={"episodes": 1, "seed": 100_000, "baselines": []})
     out = tmp_path / "run"
     summary = train(parse_recipe(rec), out, progress=False)
     vals = read_metrics(out, "ppo_val")

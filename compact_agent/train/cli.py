@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -184,14 +185,18 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
         if latest is not None:
             load_actor_weights(get_model(run_.actor), latest)
         get_model(run_.actor).to(dev)
+        phases = run_.metrics.setdefault("phases", {})
         if recipe.bc.steps or recipe.dagger.rounds:  # PPO from `init` alone needs no dataset
-            run_.data = ensure_datasets(run_)
+            with _phase(phases, "collect", logger):
+                run_.data = ensure_datasets(run_)
         if "bc" not in state.phases_done:
             if recipe.bc.steps:
-                bc.train_bc(run_)
+                with _phase(phases, "bc", logger):
+                    bc.train_bc(run_)
             state.phases_done.append("bc")
         if recipe.dagger.rounds and "dagger" not in state.phases_done:
-            bc.train_dagger(run_)
+            with _phase(phases, "dagger", logger):
+                bc.train_dagger(run_)
             state.phases_done.append("dagger")
         if "bc_done" not in state.phases_done:
             state.phases_done.append("bc_done")
@@ -199,19 +204,42 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
         if recipe.ppo.frames and "ppo" not in state.phases_done:
             from compact_agent.train import ppo
 
-            ppo.train_ppo(run_)
+            with _phase(phases, "ppo", logger):
+                ppo.train_ppo(run_)
             state.phases_done.append("ppo")
         if "final" not in state.phases_done:
             state.phases_done.append("final")
             run_.save("final", "final")
         if "eval" not in state.phases_done:
-            run_.metrics["eval"] = evaluate_run(run_)
+            with _phase(phases, "eval", logger):
+                run_.metrics["eval"] = evaluate_run(run_)
             state.phases_done.append("eval")
             run_.save("final", "done")
-        summary = {"out": str(out), "recipe": recipe.to_dict(), "counters": state.to_dict(),
+        summary = {"out": str(out), "recipe": recipe.to_dict(), "counters": state.to_dict(), "phases": phases,
                    "checkpoint": str(out / "checkpoints" / "final"), "metrics": run_.metrics}
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU of this process and of its finished children (collection and evaluation workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+@contextlib.contextmanager
+def _phase(phases: dict[str, Any], name: str, logger: Any) -> Iterator[None]:
+    """Time one pipeline phase into `phases[name]` (wall and CPU seconds, added up over resumed parts).
+
+    A progress line at its start and end, so that a long run says where it is without a progress bar."""
+    wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+    print(f"[train] {name}: started", flush=True)
+    yield
+    wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+    prev = phases.get(name, {"wall_s": 0.0, "cpu_s": 0.0})
+    phases[name] = {"wall_s": round(prev["wall_s"] + wall, 1), "cpu_s": round(prev["cpu_s"] + cpu, 1)}
+    logger.log("timing", 0, {"of": name, "wall_s": wall, "cpu_s": cpu})
+    print(f"[train] {name}: done in {wall / 60:.1f} min wall, {cpu / 60:.1f} CPU-min", flush=True)
 
 
 def load_init_weights(model: Any, init: str) -> None:

@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from tensordict.nn import TensorDictModuleBase
 
+from compact_agent.seeds import ppo_seed
+
 if TYPE_CHECKING:
     from pathlib import Path
 
@@ -147,7 +149,7 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_
     from torchrl.collectors import Collector
     from torchrl.collectors.distributed import RayCollector
 
-    factories = [partial(make_train_env, env_ids, actor, seed + 1_000_003 * i, p.max_episode_steps,
+    factories = [partial(make_train_env, env_ids, actor, seed + 1_000 * i, p.max_episode_steps,
                          train_env_kwargs(p), teacher=p.teacher, privileged=reads_privileged(p))
                  for i in range(p.collectors)]
     init = None if ray.is_initialized() else {"num_cpus": p.collectors, "include_dashboard": False,
@@ -350,7 +352,7 @@ def train_ppo(run: Run) -> None:
 
     done_frames = run.state["ppo_frames"]
     it = run.state["ppo_iter"]
-    seed = run.recipe.seed + 7919 * (it + 1)
+    seed = ppo_seed(run.recipe.seed, it)  # inside the ppo seed range, apart from every evaluation seed
     dev = model.bos.device  # envs step on the CPU; the policy and the stored batch live with the model
     kwargs = dict(auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM)
     if p.backend == "ray":

@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
+from compact_agent.seeds import check_seeds
+
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
@@ -505,6 +507,11 @@ def validate(recipe: Recipe) -> Recipe:
                              f"seeds [{lo}, {hi}); expected disjoint seeds")
     if g.rounds and d.seed < g.seed + g.rounds * g.episodes and g.seed < d.seed + d.episodes:
         raise ValueError(f"dagger.seed: DAgger seeds overlap the dataset seeds [{d.seed}, {d.seed + d.episodes})")
+    # Each purpose draws its episodes from its own named range (compact_agent.seeds, docs/contracts.md).
+    check_seeds("dataset.seed", d.seed, d.episodes if (b.steps or g.rounds) else 0, ("data",))
+    check_seeds("dagger.seed", g.seed, g.rounds * g.episodes, ("dagger",))
+    check_seeds("ppo.val_seed", p.val_seed, p.val_episodes if p.frames else 0, ("validation",))
+    check_seeds("eval.seed", e.seed, max(e.episodes, b.eval_episodes), ("test", "report"))
 
     _positive("seed", recipe.seed, allow_zero=True)
     _positive("checkpoint_every", recipe.checkpoint_every)
