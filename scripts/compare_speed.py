@@ -28,7 +28,8 @@ from torchrl.objectives import ClipPPOLoss
 from compact_agent.backbone import compute_bc_loss
 from compact_agent.policy import get_model, make_actor, make_critic
 from compact_agent.train.bc import make_optimizer
-from compact_agent.train.ppo import _slices, make_train_env
+from compact_agent.train.ppo import slices as _slices
+from compact_agent.train.ppo_envs import make_train_env
 from compact_agent.train.recipe import load_recipe, model_config
 
 

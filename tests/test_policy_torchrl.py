@@ -248,7 +248,7 @@ def test_ppo_two_iterations_memdrive(env_id: str) -> None:
 def test_parallel_train_envs_collect_what_serial_envs_collect() -> None:
     """`ppo.envs` copies stepped in worker processes (`ppo.env_workers`) give the batch the same copies give
     stepped in turn in this process (same seeding), one row per copy, and the copies play different episodes."""
-    from compact_agent.train.ppo import make_train_env
+    from compact_agent.train.ppo_envs import make_train_env
 
     env_id = "memdrive/OccludedCrossing-v0"
     _, actor = _memdrive_setup(env_id)

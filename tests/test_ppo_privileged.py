@@ -20,7 +20,8 @@ from compact_agent.policy import make_critic
 from compact_agent.train.checkpoint import load_training_state
 from compact_agent.train.cli import train
 from compact_agent.train.logging import read_metrics
-from compact_agent.train.ppo import PRIVILEGED_KEYS, PrivilegedValue, make_train_env
+from compact_agent.train.ppo_envs import PRIVILEGED_KEYS, make_train_env
+from compact_agent.train.ppo_loss import PrivilegedValue
 from compact_agent.train.recipe import parse_recipe
 
 ENV = "memdrive/OccludedCrossing-v0"
@@ -58,9 +59,9 @@ def test_the_flag_is_the_envs_right_of_way() -> None:
     episode (which stops at the line, so the flag is withheld and then granted)."""
     from memdrive.experts import ExpertPolicy
 
-    from compact_agent.train.ppo import _gym_env
+    from compact_agent.train.ppo_envs import gym_train_env
 
-    env = _gym_env(ENV, privileged=True)
+    env = gym_train_env(ENV, privileged=True)
     plain = gym.make(ENV)
     expert = ExpertPolicy(plain)
     td = env.reset(seed=7)

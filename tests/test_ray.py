@@ -171,7 +171,7 @@ def test_ray_collectors_act_with_the_weights_of_the_last_update(tiny_config) -> 
 
     import compact_agent as ca
     from compact_agent.rollout import make_env
-    from compact_agent.train.ppo import make_ray_collector
+    from compact_agent.train.ppo_envs import make_ray_collector
     from compact_agent.train.recipe import PPOSpec
 
     env = make_env("memdrive/OccludedCrossing-v0")

@@ -151,15 +151,15 @@ def test_ppo_env_kwargs_are_validated_and_reach_only_the_training_envs() -> None
     """ppo.env_kwargs overrides the scenario config of PPO's training envs (beside ppo.reward); keys the
     scenario refuses, values out of its range and reward terms are refused at parse time, naming the value."""
     from compact_agent.policy import make_actor
-    from compact_agent.train.ppo import _gym_env, make_train_env, train_env_kwargs
+    from compact_agent.train.ppo_envs import gym_train_env, make_train_env, train_env_kwargs
 
     r = parse_recipe({"env": "memdrive/UnprotectedLeft-v1",
                       "ppo": {"env_kwargs": {"yield_prob": 0.25}, "reward": {"wait": 0.0}}})
     assert r.ppo.env_kwargs == {"yield_prob": 0.25}
-    inner = _gym_env(r.env[0], train_env_kwargs(r.ppo))._env.unwrapped
+    inner = gym_train_env(r.env[0], train_env_kwargs(r.ppo))._env.unwrapped
     assert inner.config["yield_prob"] == 0.25 and inner.reward_terms["wait"] == 0.0
-    assert _gym_env(r.env[0])._env.unwrapped.config["yield_prob"] == 0.5
-    env = make_train_env(r.env, make_actor(_gym_env(r.env[0])), seed=0, envs=2,
+    assert gym_train_env(r.env[0])._env.unwrapped.config["yield_prob"] == 0.5
+    env = make_train_env(r.env, make_actor(gym_train_env(r.env[0])), seed=0, envs=2,
                          env_kwargs=train_env_kwargs(r.ppo))
     assert all(e._env.unwrapped.config["yield_prob"] == 0.25 for e in env.base_env._envs)
     env.close()
@@ -172,15 +172,15 @@ def test_ppo_env_kwargs_are_validated_and_reach_only_the_training_envs() -> None
 
 def test_ppo_reward_overrides_are_validated_and_reach_the_training_envs() -> None:
     """ppo.reward overrides terms of PPO's training envs only; unknown terms and non-numbers are refused."""
-    from compact_agent.train.ppo import _gym_env, train_env_kwargs
+    from compact_agent.train.ppo_envs import gym_train_env, train_env_kwargs
 
     r = parse_recipe({"env": "memdrive/OccludedCrossing-v1", "ppo": {"frames": 64, "frames_per_batch": 32,
                                                                      "minibatch": 16, "reward": {"wait": "-0.1"}}})
     assert r.ppo.reward == {"wait": -0.1}
-    env = _gym_env(r.env[0], train_env_kwargs(r.ppo))
+    env = gym_train_env(r.env[0], train_env_kwargs(r.ppo))
     terms = env._env.unwrapped.reward_terms
     assert terms["wait"] == -0.1 and terms["violation"] == -2.5  # the rest stays version 1
-    assert _gym_env(r.env[0])._env.unwrapped.reward_terms["wait"] == -0.03
+    assert gym_train_env(r.env[0])._env.unwrapped.reward_terms["wait"] == -0.03
     with pytest.raises(ValueError, match=r"ppo.reward.waiting: unknown reward term; expected one of \["):
         parse_recipe({"ppo": {"reward": {"waiting": -0.1}}})
     with pytest.raises(ValueError, match="ppo.reward.wait: expected a number, got 'slow'"):

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from compact_agent.train.bc import BCData, lr_at
-from compact_agent.train.ppo import _kl_categorical
+from compact_agent.train.ppo_loss import kl_categorical as _kl_categorical
 
 
 def _rows(lengths: list[int]) -> TensorDict:

@@ -108,3 +108,16 @@ def test_eval_cli_defaults_to_the_test_range() -> None:
 def test_every_shipped_recipe_keeps_its_seeds_in_their_ranges() -> None:
     for path in sorted((ROOT / "recipes").glob("*.yaml")):
         parse_recipe(yaml.safe_load(path.read_text()))  # the validator checks every range
+
+
+def test_removed_ppo_options_are_refused_and_stored_recipes_with_them_off_still_resume() -> None:
+    from compact_agent.train.recipe import Recipe, with_defaults
+
+    with pytest.raises(ValueError, match="unknown recipe key 'ppo.teacher'"):
+        parse_recipe({"ppo": {"teacher": "expert"}})
+    old = Recipe().to_dict()
+    old["ppo"].update(teacher="", teacher_coef=0.0, teacher_target="action", privileged_aux=0.0)
+    assert with_defaults(old) == Recipe().to_dict()  # a 0.1 run that had them off resumes
+    old["ppo"]["privileged_aux"] = 0.5
+    with pytest.raises(ValueError, match="ppo.privileged_aux=0.5: this option was removed"):
+        with_defaults(old)

@@ -166,7 +166,8 @@ def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int, envs: int = 
     from torchrl.objectives import ClipPPOLoss
 
     from compact_agent.policy import make_critic
-    from compact_agent.train.ppo import _slices, make_train_env
+    from compact_agent.train.ppo import slices as _slices
+    from compact_agent.train.ppo_envs import make_train_env
 
     torch.set_num_threads(threads)
     env = make_train_env(recipe.env, actor, seed=0, envs=envs)

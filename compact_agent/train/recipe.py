@@ -26,7 +26,6 @@ DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
 # ego left within t_tol of its right of way, docs/metrics.md); their mean, which charges a late departure half
 # a failure, so an iterate that buys success by hesitating is not preferred.
 VAL_METRICS: tuple[str, ...] = ("success", "go_sr", "success_go")
-TEACHER_TARGETS: tuple[str, ...] = ("action", "depart")
 
 
 @dataclass
@@ -125,19 +124,9 @@ class PPOSpec:
     # Scenario config overrides (docs/scenarios.md) of PPO's training envs only, e.g. {yield_prob: 0.25} to
     # meet more of the cases BC gets wrong; validation and evaluation keep the recipe's envs as they are.
     env_kwargs: dict[str, Any] = field(default_factory=dict)
-    # Kickstarting: `teacher` (one of DATA_POLICIES; "" for none) labels every state of PPO's rollouts, and
-    # `teacher_coef` x a distance to its action is added to the PPO loss (TEACHER_TARGETS: `action`, the
-    # cross-entropy to the action; `depart`, at stopped steps only, whether to accelerate away).
-    teacher: str = ""
-    teacher_coef: float = 0.0
-    teacher_target: str = "action"
-    # Asymmetric actor-critic: the value head also reads the env's privileged right-of-way flag (ppo.PRIVILEGED_KEYS)
-    # during PPO; the actor, and every checkpoint of it, still reads its observations only.
+    # Asymmetric actor-critic: the value head also reads the env's privileged right-of-way flag
+    # (ppo_envs.PRIVILEGED_KEYS) during PPO; the actor, and every checkpoint of it, still reads its observations only.
     privileged_critic: bool = False
-    # Privileged auxiliary loss: `privileged_aux` x the binary cross-entropy of a linear probe on the decision
-    # features (the trunk both heads read) to the env's right-of-way flag, at the steps where the ego is stopped,
-    # so the memory is taught to tell "a car is still coming" from "the way is clear". The probe is training-only.
-    privileged_aux: float = 0.0
 
 
 @dataclass
@@ -428,16 +417,6 @@ def validate(recipe: Recipe) -> Recipe:
     _positive("ppo.kl_to_bc", p.kl_to_bc, allow_zero=True)
     if not (math.isfinite(p.temperature) and p.temperature > 0):
         raise ValueError(f"ppo.temperature: expected a finite number > 0, got {p.temperature!r}")
-    if p.teacher and p.teacher not in DATA_POLICIES:
-        raise ValueError(f"ppo.teacher: expected '' (none) or one of {list(DATA_POLICIES)}, got {p.teacher!r}")
-    _positive("ppo.teacher_coef", p.teacher_coef, allow_zero=True)
-    if p.teacher_target not in TEACHER_TARGETS:
-        raise ValueError(f"ppo.teacher_target: expected one of {list(TEACHER_TARGETS)}, got {p.teacher_target!r}")
-    if bool(p.teacher) != (p.teacher_coef > 0):
-        raise ValueError(f"ppo.teacher={p.teacher!r} with ppo.teacher_coef={p.teacher_coef!r}: a teacher needs a "
-                         "coefficient > 0, and a coefficient > 0 needs a teacher")
-    if not (math.isfinite(p.privileged_aux) and p.privileged_aux >= 0):
-        raise ValueError(f"ppo.privileged_aux: expected a finite number >= 0, got {p.privileged_aux!r}")
     _positive("ppo.lr", p.lr)
     _positive("ppo.critic_lr", p.critic_lr)
     _positive("ppo.grad_clip", p.grad_clip)
@@ -590,6 +569,30 @@ def recipe_from_dict(data: Mapping[str, Any]) -> Recipe:
     return parse_recipe(data)
 
 
+# Keys removed since 0.1 because their results were negative (docs/findings.md), with the value that meant
+# "off": a stored recipe holding that value computes what it computed without the key.
+REMOVED_KEYS: dict[str, dict[str, Any]] = {
+    "ppo": {"teacher": "", "teacher_coef": 0.0, "teacher_target": "action", "privileged_aux": 0.0},
+}
+
+
+def _drop_removed(data: Mapping[str, Any]) -> dict[str, Any]:
+    """`data` without the REMOVED_KEYS that hold their off value; ValueError for one that was on."""
+    out = dict(data)
+    for section, keys in REMOVED_KEYS.items():
+        if not isinstance(out.get(section), Mapping):
+            continue
+        sec = dict(out[section])
+        for key, off in keys.items():
+            if key in sec:
+                if sec[key] != off:
+                    raise ValueError(f"{section}.{key}={sec[key]!r}: this option was removed after it did not help "
+                                     "(docs/findings.md); the run needs compact-agent 0.1")
+                del sec[key]
+        out[section] = sec
+    return out
+
+
 def with_defaults(data: Mapping[str, Any]) -> dict[str, Any]:
     """A stored recipe dict with the keys added since it was written filled in at their defaults.
 
@@ -597,6 +600,7 @@ def with_defaults(data: Mapping[str, Any]) -> dict[str, Any]:
     computes what it computed); a value that differs is still reported by the resume check.
     """
     defaults = Recipe().to_dict()
+    data = _drop_removed(data)
 
     def fill(d: Any, base: Any) -> Any:
         if not (isinstance(d, Mapping) and isinstance(base, Mapping)):
