@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import gzip
 import hashlib
 import json
 import os
@@ -62,6 +63,23 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 def write_json(path: str | os.PathLike[str], data: Any, indent: int = 1) -> None:
     """Write `data` as strict JSON (no NaN) atomically."""
     atomic_write_text(path, json.dumps(data, indent=indent, allow_nan=False))
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """Read a JSON file, gzipped or not: `X.json.gz` is decompressed, and `X.json` that is absent is read
+    from `X.json.gz` beside it (docs/results keeps per-episode records gzipped; readers keep the plain name)."""
+    path = Path(path)
+    if not path.is_file() and path.suffix != ".gz" and path.with_name(path.name + ".gz").is_file():
+        path = path.with_name(path.name + ".gz")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (nor {path.name}.gz beside it)")
+    try:
+        if path.suffix == ".gz":
+            with gzip.open(path, "rt", encoding="utf-8") as fh:
+                return json.load(fh)
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, gzip.BadGzipFile, EOFError) as exc:
+        raise ValueError(f"{path}: expected a JSON file (gzipped if it ends in .gz), could not read it ({exc})") from exc
 
 
 def write_checksums(directory: Path, names: Iterable[str]) -> dict[str, str]:

@@ -12,13 +12,14 @@ cell is a rate in % with its Wilson 95% interval and the count; the seeds are re
 from __future__ import annotations
 
 import argparse
-import json
 from collections import defaultdict
 from typing import Any
 
 import gymnasium as gym
 import memdrive  # noqa: F401  (registers the memdrive/* ids)
 from memdrive.metrics import wilson_interval
+
+from compact_agent.io import read_json
 
 OUTCOMES = ("success", "late", "violation", "timeout", "collision")
 
@@ -65,8 +66,7 @@ def main() -> None:
     ap.add_argument("results", nargs="+", help="results JSON written by `compact-agent eval --json`")
     args = ap.parse_args()
     for path in args.results:
-        with open(path) as fh:
-            res = json.load(fh)
+        res = read_json(path)  # docs/results keeps these gzipped: X.json is read from X.json.gz
         print(f"{res['env']}  policy={res['policy']}  episodes={len(res['records'])}")
         print(f"  {'case':<22}{'n':>5}" + "".join(f"{k:>26}" for k in OUTCOMES))
         for case, row in breakdown(res).items():

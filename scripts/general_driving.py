@@ -10,12 +10,11 @@ same seeds; `compact - short` is paired by seed, per training seed. Compression 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 from compact_agent.evaluate import compare, evaluate
-from compact_agent.io import atomic_write_text
+from compact_agent.io import atomic_write_text, read_json
 from compact_agent.pretrained import index
 
 # scenario prefix of the pretrained names -> (env id, the env options that switch the memory event off)
@@ -52,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         results: dict[str, Any] = {}
         for name in [*policies, "rule-history"]:
             path = args.out / sc / f"{name}.json"
-            if path.is_file():  # resumable: a finished evaluation is kept
-                results[name] = json.loads(path.read_text())
+            if path.is_file() or path.with_name(path.name + ".gz").is_file():  # resumable: a finished evaluation is kept
+                results[name] = read_json(path)
             else:
                 spec = name if name == "rule-history" else f"pretrained:{name}"
                 results[name] = evaluate(env_id, spec, episodes=args.episodes, seed=args.seed, env_kwargs=kwargs,
