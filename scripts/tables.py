@@ -1,0 +1,334 @@
+"""Regenerate the results tables of README.md and docs/*.md from the result files they cite.
+
+    python scripts/tables.py            # rewrite every marked block in place
+    python scripts/tables.py --check    # exit 1 (naming the blocks) when a published block differs from its files
+
+A table lives between `<!-- table:NAME -->` and `<!-- /table -->` in a Markdown file; NAME is a key of TABLES
+below, each a function that reads result files (docs/results, or the shipped policies' records in
+compact_agent/pretrained/index.json) and returns the Markdown. Every number in such a block comes from a file;
+the file is named in the table or beside it. tests/test_published_numbers.py runs the check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Callable, Iterable, Mapping
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
+INDEX = ROOT / "compact_agent" / "pretrained" / "index.json"
+BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
+
+
+def _read(rel: str) -> Any:
+    """A result file by its path from the repository root (`X.json` is read from `X.json.gz` where gzipped)."""
+    sys.path.insert(0, str(ROOT))
+    from compact_agent.io import read_json
+
+    return read_json(ROOT / rel)
+
+
+@cache
+def _index() -> dict[str, Any]:
+    return json.loads(INDEX.read_text())
+
+
+def pct(x: float | None) -> str:
+    """A rate as a percentage with one decimal; '-' where the metric does not apply."""
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def pct_ci(m: Mapping[str, Any], ci: Mapping[str, Any], key: str) -> str:
+    """`12.3 [10.1, 14.9]`: a rate and its Wilson 95% interval, in %."""
+    if m.get(key) is None:
+        return "-"
+    lo, hi = ci[key]
+    return f"{pct(m[key])} [{pct(lo)}, {pct(hi)}]"
+
+
+def diff_ci(row: Mapping[str, Any]) -> str:
+    """`+12.3 [+8.0, +16.4]`: a paired difference of rates and its 95% interval, in points."""
+    if row.get("diff") is None:
+        return "-"
+    lo, hi = row["ci95"]
+    return f"{100 * row['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
+def _table(header: Iterable[str], rows: Iterable[Iterable[str]]) -> str:
+    head = list(header)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _cell(ladder: str, name: str) -> tuple[dict[str, Any], str]:
+    rel = f"docs/results/{ladder}/cells/{name}.json"
+    return _read(rel), f"`{rel}.gz`"
+
+
+def _pretrained(name: str) -> dict[str, Any]:
+    return _index()[name]["results"]
+
+
+# ---- README ---------------------------------------------------------------------------------------------
+
+HEADLINE = [  # (scenario, policy label, source): the best shipped policy of each scenario and the rule references
+    ("OccludedCrossing", "pretrained:oc-l1x8-compact-ppo-s2", ("pretrained", "oc-l1x8-compact-ppo-s2")),
+    ("OccludedCrossing", "pretrained:oc-l1x8-compact-s0", ("pretrained", "oc-l1x8-compact-s0")),
+    ("OccludedCrossing", "rule-history", ("cell", "ladder-oc", "baseline-rule-history")),
+    ("OccludedCrossing", "rule-memoryless", ("cell", "ladder-oc", "baseline-rule-memoryless")),
+    ("AllWayStop", "pretrained:aws-compact-s0", ("pretrained", "aws-compact-s0")),
+    ("AllWayStop", "rule-history", ("cell", "ladder-aws", "baseline-rule-history")),
+    ("AllWayStop", "rule-memoryless", ("cell", "ladder-aws", "baseline-rule-memoryless")),
+    ("UnprotectedLeft", "pretrained:ul-rh-compact-ppo-s0", ("pretrained", "ul-rh-compact-ppo-s0")),
+    ("UnprotectedLeft", "pretrained:ul-rh-compact-s0", ("pretrained", "ul-rh-compact-s0")),
+    ("UnprotectedLeft", "rule-history", ("cell", "ladder-ul", "baseline-rule-history")),
+    ("UnprotectedLeft", "rule-memoryless", ("cell", "ladder-ul", "baseline-rule-memoryless")),
+]
+
+
+def headline() -> str:
+    """README: success, Go SR and collisions of the shipped headline policies and the rule references."""
+    rows = []
+    for scenario, label, src in HEADLINE:
+        if src[0] == "pretrained":
+            rec, env = _pretrained(src[1]), _index()[src[1]]["env"]
+            where = "`compact-agent pretrained " + src[1] + "`"
+        else:
+            rec, where = _cell(src[1], src[2])
+            env = rec["env"]
+        m, ci = rec["metrics"], rec["ci95"]
+        rows.append([f"`{env}`", f"`{label}`", pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
+                     pct(m.get("collision_rate")), where])
+    return _table(["env", "policy", "success % [95% CI]", "Go SR %", "collision %", "source"], rows)
+
+
+# ---- the ablation ladders (docs/ladder.md) ---------------------------------------------------------------
+
+def _ladder(ladder: str, baselines: Iterable[str] = ("rule-history", "rule-memoryless")) -> str:
+    """One ladder: each trained cell's success and Go SR, and the paired compact - variant difference."""
+    summary = _read(f"docs/results/{ladder}/summary.json")
+    rows = []
+    for v in summary["variants"]:
+        for s, agg in summary["per_seed"][v].items():
+            m, ci = agg["metrics"], agg["ci95"]
+            pair = summary["paired"].get(v, {}).get(s, {}).get("success_rate", {})
+            rows.append([f"`{v}`", s, pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
+                         diff_ci(pair) if pair else "-"])
+    for b in baselines:
+        agg = summary["baselines"].get(b)
+        if agg is not None:
+            rows.append([f"`{b}`", "-", pct_ci(agg["metrics"], agg["ci95"], "success_rate"),
+                         pct(agg["metrics"].get("go_sr")), "-"])
+    note = (f"\n{summary['env']}, {summary['episodes']} episodes per cell, seeds {summary['seeds'][0]}-"
+            f"{summary['seeds'][1]}; source `docs/results/{ladder}/summary.json` (from `cells/*.json.gz`).\n")
+    return _table(["variant", "training seed", "success % [95% CI]", "Go SR %", "compact - variant, success (points)"],
+                  rows) + note
+
+
+# ---- PPO fine-tuning (docs/training.md) ------------------------------------------------------------------
+
+PPO = ["oc-compact-ppo-s0", "oc-compact-ppo-s1", "oc-l1x8-compact-ppo-s1", "oc-l1x8-compact-ppo-s2",
+       "ul-rh-compact-ppo-s0", "ul-rh-compact-ppo-s1"]
+
+
+def ppo() -> str:
+    """The shipped PPO policies against the BC + DAgger policy each started from, on the same 500 seeds."""
+    rows = []
+    for name in PPO:
+        rec = _index()[name]
+        init = rec["recipe"]["init"].removeprefix("pretrained:")
+        a, b = _pretrained(init), rec["results"]
+        rows.append([f"`{name}`", f"`{rec['env']}`", f"`{init}`", pct(a["metrics"]["success_rate"]),
+                     pct(a["metrics"].get("go_sr")), pct_ci(b["metrics"], b["ci95"], "success_rate"),
+                     pct(b["metrics"].get("go_sr")), str(rec["recipe"]["ppo"]["slice_len"])])
+    return _table(["PPO policy", "env", "started from", "BC success %", "BC Go SR %", "PPO success % [95% CI]",
+                   "PPO Go SR %", "update slice"], rows) + (
+        "\nSource: each policy's record in `compact_agent/pretrained/index.json` (`compact-agent pretrained NAME`); "
+        "500 episodes, seeds 100000-100499, for both columns.\n")
+
+
+# ---- SB3 (docs/sb3.md) -----------------------------------------------------------------------------------
+
+def _suite_cells(folder: str) -> list[tuple[str, dict[str, Any]]]:
+    out = []
+    for p in sorted((RESULTS / folder / "cells").glob("*.json.gz")):
+        rel = str(p.relative_to(ROOT)).removesuffix(".gz")
+        out.append((rel, _read(rel)))
+    return out
+
+
+def sb3() -> str:
+    """The SB3 policies against the references, per scenario, from the suite and ladder cells."""
+    rows = []
+    for ladder in ("ladder-oc", "ladder-aws"):
+        for rel, rec in _suite_cells(ladder):
+            pol = rec["policy"]
+            if not pol.startswith("sb3:") and pol not in ("rule-history", "rule-memoryless"):
+                continue
+            m, ci = rec["metrics"], rec["ci95"]
+            rows.append([f"`{rec['env']}`", f"`{pol}`", f"{rec['episodes']} from {rec['seed']}",
+                         pct_ci(m, ci, "success_rate"), pct(m.get("timeout_rate")), f"`{rel}.gz`"])
+    for folder in ("sb3-v1/suite-OccludedCrossing", "sb3-v1/suite-UnprotectedLeft"):
+        for rel, rec in _suite_cells(folder):
+            if rec["policy"] == "expert":
+                continue
+            m, ci = rec["metrics"], rec["ci95"]
+            rows.append([f"`{rec['env']}`", f"`{rec['policy']}`", f"{rec['episodes']} from {rec['seed']}",
+                         pct_ci(m, ci, "success_rate"), pct(m.get("timeout_rate")), f"`{rel}.gz`"])
+    return _table(["env", "policy", "episodes, seeds", "success % [95% CI]", "timeout %", "source"], rows)
+
+
+# ---- efficiency (docs/benchmarks.md) ---------------------------------------------------------------------
+
+def efficiency() -> str:
+    """Decision latency and allocator peak, dense vs compressed memory: median over three idle runs per thread count."""
+    rows = []
+    runs = {t: [_read(f"docs/results/efficiency-idle-s12/threads{t}_run{r}.json")["rows"] for r in (1, 2, 3)]
+            for t in (1, 2)}
+    cases = [r["case"] for r in runs[1][0]]
+    for i, case in enumerate(cases):
+        med = {t: sorted(run[i]["median_ms"] for run in runs[t])[1] for t in (1, 2)}
+        first = runs[1][0][i]
+        rows.append([f"`{case}`", f"{first['memory_tokens']:,}", f"{med[2]:,.1f}", f"{med[1]:,.1f}",
+                     f"{first['alloc_peak_mb']:.1f}"])
+    return _table(["case", "memory tokens", "ms per decision, 2 threads", "ms per decision, 1 thread",
+                   "allocator peak MB"], rows) + (
+        "\nThe median of three runs' medians; source `docs/results/efficiency-idle-s12/threads{1,2}_run{1,2,3}.json`.\n")
+
+
+# ---- findings (docs/findings.md) -------------------------------------------------------------------------
+
+def _paired(spec: Iterable[tuple[str, str, str, str]]) -> str:
+    """Rows of (label, ladder, variant, seed): compact - variant on success and Go SR, from that ladder's summary."""
+    rows = []
+    for label, ladder, variant, seed in spec:
+        s = _read(f"docs/results/{ladder}/summary.json")
+        p = s["paired"][variant][seed]
+        rows.append([label, seed, pct(p["success_rate"]["a"]), pct(p["success_rate"]["b"]), diff_ci(p["success_rate"]),
+                     diff_ci(p["go_sr"]) if p["go_sr"].get("diff") is not None else "-",
+                     f"`docs/results/{ladder}/summary.json`"])
+    return _table(["comparison", "training seed", "compact success %", "other success %", "difference (points)",
+                   "Go SR difference", "source"], rows)
+
+
+def finding_memory() -> str:
+    """compact - short on each scenario."""
+    return _paired([("OccludedCrossing: compact - short", "ladder-oc", "short", "0"),
+                    ("OccludedCrossing: compact - short", "ladder-oc", "short", "1"),
+                    ("AllWayStop: compact - short", "ladder-aws", "short", "0"),
+                    ("AllWayStop: compact - short", "ladder-aws", "short", "1"),
+                    ("UnprotectedLeft: compact - short", "ladder-ul", "short", "0")])
+
+
+def finding_compression() -> str:
+    """compact - dense on each scenario (the ladder's layout)."""
+    return _paired([("OccludedCrossing: compact - dense", "ladder-oc", "dense", "0"),
+                    ("OccludedCrossing: compact - dense", "ladder-oc", "dense", "1"),
+                    ("AllWayStop: compact - dense", "ladder-aws", "dense", "0"),
+                    ("AllWayStop: compact - dense", "ladder-aws", "dense", "1"),
+                    ("UnprotectedLeft: compact - dense", "ladder-ul", "dense", "0")])
+
+
+def finding_intent() -> str:
+    """compact against noplan, naive and compact-cont with the 8-frame layout."""
+    return _paired([(f"8-frame layout: compact - {v}", "ladder-oc-l1x8", v, s)
+                    for v in ("noplan", "naive", "compact-cont") for s in ("0", "1", "2")
+                    if s in _read("docs/results/ladder-oc-l1x8/summary.json")["paired"][v]])
+
+
+def finding_layout() -> str:
+    """The ladder's compact layout against the 8-frame layout, same recipe and seeds."""
+    rows = []
+    for seed in ("0", "1", "2"):
+        old = _pretrained(f"oc-compact-s{seed}") if f"oc-compact-s{seed}" in _index() else None
+        new = _pretrained(f"oc-l1x8-compact-s{seed}")
+        rows.append([seed, pct(old["metrics"]["success_rate"]) if old else "-", pct(old["metrics"]["go_sr"]) if old else "-",
+                     pct(new["metrics"]["success_rate"]), pct(new["metrics"]["go_sr"])])
+    return _table(["training seed", "ladder layout: success %", "Go SR %", "8-frame layout: success %", "Go SR %"],
+                  rows) + ("\nSource: the records of `pretrained:oc-compact-s*` and `pretrained:oc-l1x8-compact-s*` in "
+                           "`compact_agent/pretrained/index.json` (= `docs/results/ladder-oc/cells/compact-s*.json.gz`, "
+                           "`docs/results/ladder-oc-l1x8/cells/compact-s*.json.gz`).\n")
+
+
+def finding_ul_teacher() -> str:
+    """UnprotectedLeft taught by the expert vs by rule-history."""
+    rows = []
+    for label, rel in (("taught by the expert, seed 0", "docs/results/ladder-ul/cells/compact-s0.json"),
+                       ("taught by rule-history, seed 0", "docs/results/ladder-ul-rh/cells/compact-s0.json"),
+                       ("taught by rule-history, seed 1", "docs/results/ladder-ul-rh/cells/compact-s1.json"),
+                       ("rule-history itself", "docs/results/ladder-ul/cells/baseline-rule-history.json")):
+        rec = _read(rel)
+        rows.append([label, pct_ci(rec["metrics"], rec["ci95"], "success_rate"), pct(rec["metrics"]["collision_rate"]),
+                     f"`{rel}.gz`"])
+    return _table(["UnprotectedLeft-v0, compact", "success % [95% CI]", "collision %", "source"], rows)
+
+
+TABLES: dict[str, Callable[[], str]] = {
+    "headline": headline,
+    "ladder-oc": lambda: _ladder("ladder-oc"),
+    "ladder-oc-l1x8": lambda: _ladder("ladder-oc-l1x8"),
+    "ladder-aws": lambda: _ladder("ladder-aws"),
+    "ladder-ul": lambda: _ladder("ladder-ul"),
+    "ladder-ul-rh": lambda: _ladder("ladder-ul-rh"),
+    "ppo": ppo,
+    "sb3": sb3,
+    "efficiency": efficiency,
+    "finding-memory": finding_memory,
+    "finding-compression": finding_compression,
+    "finding-intent": finding_intent,
+    "finding-layout": finding_layout,
+    "finding-ul-teacher": finding_ul_teacher,
+}
+
+
+def default_files() -> list[Path]:
+    """README.md and every docs page."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def regenerate(text: str, where: str = "text") -> str:
+    """`text` with every marked block replaced by its table; an unknown table name is a ValueError."""
+    def one(m: re.Match[str]) -> str:
+        name = m["name"]
+        if name not in TABLES:
+            raise ValueError(f"{where}: table {name!r} is not one of {sorted(TABLES)}")
+        return m[1] + TABLES[name]() + m[4]
+    return BLOCK.sub(one, text)
+
+
+def stale_blocks(path: Path) -> list[str]:
+    """Names of the blocks of `path` whose published text differs from what their files give."""
+    text = path.read_text()
+    new = regenerate(text, str(path))
+    old_blocks = {m["name"]: m["body"] for m in BLOCK.finditer(text)}
+    return [m["name"] for m in BLOCK.finditer(new) if old_blocks.get(m["name"]) != m["body"]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Rewrite the marked blocks in place, or with --check report the stale ones and exit 1."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("files", nargs="*", type=Path, help="Markdown files (default: README.md and docs/*.md)")
+    ap.add_argument("--check", action="store_true", help="change nothing; exit 1 when a block differs from its files")
+    args = ap.parse_args(argv)
+    bad = []
+    for path in args.files or default_files():
+        stale = stale_blocks(path)
+        if args.check:
+            bad += [f"{path.relative_to(ROOT) if path.is_absolute() else path}: table {n}" for n in stale]
+        elif stale:
+            path.write_text(regenerate(path.read_text(), str(path)))
+            print(f"{path}: regenerated {', '.join(stale)}")
+    for line in bad:
+        print(f"stale: {line} (run python scripts/tables.py)")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
