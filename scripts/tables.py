@@ -78,25 +78,25 @@ def _pretrained(name: str) -> dict[str, Any]:
 
 # ---- README ---------------------------------------------------------------------------------------------
 
-HEADLINE = [  # (scenario, policy label, source): the best shipped policy of each scenario and the rule references
-    ("OccludedCrossing", "pretrained:oc-l1x8-compact-ppo-s2", ("pretrained", "oc-l1x8-compact-ppo-s2")),
-    ("OccludedCrossing", "pretrained:oc-l1x8-compact-s0", ("pretrained", "oc-l1x8-compact-s0")),
-    ("OccludedCrossing", "rule-history", ("cell", "ladder-oc", "baseline-rule-history")),
-    ("OccludedCrossing", "rule-memoryless", ("cell", "ladder-oc", "baseline-rule-memoryless")),
-    ("AllWayStop", "pretrained:aws-compact-s0", ("pretrained", "aws-compact-s0")),
-    ("AllWayStop", "rule-history", ("cell", "ladder-aws", "baseline-rule-history")),
-    ("AllWayStop", "rule-memoryless", ("cell", "ladder-aws", "baseline-rule-memoryless")),
-    ("UnprotectedLeft", "pretrained:ul-rh-compact-ppo-s0", ("pretrained", "ul-rh-compact-ppo-s0")),
-    ("UnprotectedLeft", "pretrained:ul-rh-compact-s0", ("pretrained", "ul-rh-compact-s0")),
-    ("UnprotectedLeft", "rule-history", ("cell", "ladder-ul", "baseline-rule-history")),
-    ("UnprotectedLeft", "rule-memoryless", ("cell", "ladder-ul", "baseline-rule-memoryless")),
+HEADLINE = [  # (policy label, source): the best shipped policy of each scenario and the rule references
+    ("pretrained:oc-l1x8-compact-ppo-s2", ("pretrained", "oc-l1x8-compact-ppo-s2")),
+    ("pretrained:oc-l1x8-compact-s0", ("pretrained", "oc-l1x8-compact-s0")),
+    ("rule-history", ("cell", "ladder-oc", "baseline-rule-history")),
+    ("rule-memoryless", ("cell", "ladder-oc", "baseline-rule-memoryless")),
+    ("pretrained:aws-compact-s0", ("pretrained", "aws-compact-s0")),
+    ("rule-history", ("cell", "ladder-aws", "baseline-rule-history")),
+    ("rule-memoryless", ("cell", "ladder-aws", "baseline-rule-memoryless")),
+    ("pretrained:ul-rh-compact-ppo-s0", ("pretrained", "ul-rh-compact-ppo-s0")),
+    ("pretrained:ul-rh-compact-s0", ("pretrained", "ul-rh-compact-s0")),
+    ("rule-history", ("cell", "ladder-ul", "baseline-rule-history")),
+    ("rule-memoryless", ("cell", "ladder-ul", "baseline-rule-memoryless")),
 ]
 
 
 def headline() -> str:
     """README: success, Go SR and collisions of the shipped headline policies and the rule references."""
     rows = []
-    for scenario, label, src in HEADLINE:
+    for label, src in HEADLINE:
         if src[0] == "pretrained":
             rec, env = _pretrained(src[1]), _index()[src[1]]["env"]
             where = "`compact-agent pretrained " + src[1] + "`"
