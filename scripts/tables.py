@@ -203,6 +203,32 @@ def efficiency() -> str:
         "\nThe median of three runs' medians; source `docs/results/efficiency-idle-s12/threads{1,2}_run{1,2,3}.json`.\n")
 
 
+def env_speed() -> str:
+    """memdrive envs against highway-env's intersection-v0, same process, same physics and decision rates."""
+    rel = "docs/results/bench-env/bench_env.json"
+    d = _read(rel)
+    rows = [[f"`{d['baseline']['env']}` (highway-env)", f"{d['baseline']['steps_per_s']:,.1f}",
+             f"{d['baseline']['cpu_ms_per_step']:.2f}", "1.0", "1.0"]]
+    for env, r in d["envs"].items():
+        rows.append([f"`{env}`", f"{r['steps_per_s']:,.1f}", f"{r['cpu_ms_per_step']:.2f}", f"{r['ratio']:.1f}",
+                     f"{r['cpu_ratio']:.1f}"])
+    return _table(["env", "steps/s (wall)", "CPU ms per step", "x intersection-v0 (wall)", "x intersection-v0 (CPU)"],
+                  rows) + f"\nSource: `{rel}`.\n"
+
+
+def train_speed() -> str:
+    """One BC update of the occluded_crossing recipe's model: time, FLOP rate, share of a large matmul's rate."""
+    rows = []
+    for run in (1, 2, 3, 4):
+        d = _read(f"docs/results/train-speed-s13/run{run}.json")
+        for r in d["rows"]:
+            rows.append([str(run), str(r["threads"]), f"{1000 * r['step_s']:.1f}", f"{r['gflop']:.2f}",
+                         f"{r['gflops']:.1f}", f"{r['matmul_gflops']:.1f}", pct(r["fraction_of_matmul"])])
+    return _table(["run", "threads", "BC step ms", "GFLOP per step", "GFLOP/s", "matmul 2048x2048 GFLOP/s",
+                   "share of matmul %"], rows) + (
+        "\nSource: `docs/results/train-speed-s13/run{1,2,3,4}.json`.\n")
+
+
 # ---- findings (docs/findings.md) -------------------------------------------------------------------------
 
 def _paired(spec: Iterable[tuple[str, str, str, str]]) -> str:
@@ -270,6 +296,114 @@ def finding_ul_teacher() -> str:
     return _table(["UnprotectedLeft-v0, compact", "success % [95% CI]", "collision %", "source"], rows)
 
 
+def _runs(spec: Iterable[tuple[str, str, str]]) -> str:
+    """Rows of (label, result file, BC result file): success and Go SR, and the paired differences to BC by seed."""
+    sys.path.insert(0, str(ROOT / "envs"))
+    from memdrive.metrics import paired_difference
+
+    rows = []
+    for label, rel, bc_rel in spec:
+        a, b = _read(rel), _read(bc_rel)
+        d = {k: paired_difference(a["records"], b["records"], k) for k in ("success_rate", "go_sr", "collision_rate")}
+        m = a["metrics"]
+        rows.append([label, pct(m["success_rate"]), pct(m.get("go_sr")), diff_ci(d["success_rate"]),
+                     diff_ci(d["go_sr"]), diff_ci(d["collision_rate"]), f"`{rel}.gz`"])
+    return _table(["run", "success %", "Go SR %", "success - BC", "Go SR - BC", "collision - BC", "source"], rows)
+
+
+L8 = "docs/results/ladder-oc-l1x8/cells"
+PPO_RUNS = "docs/results/ppo"
+
+
+def finding_ppo_oc() -> str:
+    """PPO on OccludedCrossing-v1 from a BC memory that loses the hidden car: update slices decide."""
+    return _runs([
+        ("16-step slices, lr 3e-5", f"{PPO_RUNS}/oc-l1x8-s2-latep/eval/ppo-best.json", f"{L8}/compact-s2.json"),
+        ("16-step slices, lr 1e-4", f"{PPO_RUNS}/oc-l1x8-s2-latep-lr/eval/ppo-best.json", f"{L8}/compact-s2.json"),
+        ("128-step slices, lr 3e-5", f"{PPO_RUNS}/oc-l1x8-s2-lateps128/eval/ppo-best.json", f"{L8}/compact-s2.json"),
+        ("128-step slices, lr 1e-4", f"{PPO_RUNS}/oc-l1x8-s2-lateps128lr/eval/ppo-best.json", f"{L8}/compact-s2.json"),
+        ("128-step slices, lr 1e-4, 48 iterations (shipped)", f"{PPO_RUNS}/oc-l1x8-s2-lateps128lr48/eval/ppo-best.json",
+         f"{L8}/compact-s2.json"),
+        ("the same, PPO seed 12", f"{PPO_RUNS}/oc-l1x8-s2-lateps128lr48-r2/eval/ppo-best.json", f"{L8}/compact-s2.json"),
+        ("the same, from a BC memory that keeps the car (seed 0; last iterate, selection kept BC)",
+         f"{PPO_RUNS}/oc-l1x8-s0-lateps128lr/eval/final.json", f"{L8}/compact-s0.json"),
+    ])
+
+
+def finding_probe() -> str:
+    """A linear probe of each policy's memory at its first stop: is a car hidden behind the wall now?"""
+    rows = []
+    for f in ("probe", "probe2", "probe3"):
+        rel = f"docs/results/probe/{f}.json"
+        for pol, rec in _read(rel)["probes"].items():
+            probes = rec["probes"]
+            oldest = next((k for k in probes if k.startswith("level 3")), None)
+            allm = probes["all memory"]
+            lo, hi = allm["ci95"]
+            name = pol.replace("checkpoint:runs/", "").replace("/checkpoints/final", "").replace("/runs/", " ")
+            rows.append([f"`{name}`", f"{pct(allm['test_accuracy'])} [{pct(lo)}, {pct(hi)}]",
+                         pct(probes[oldest]["test_accuracy"]) if oldest else "-", pct(allm["majority_baseline"]),
+                         f"`{rel}`"])
+    return _table(["policy", "all memory tokens, accuracy %", "oldest level alone %", "always 'not hidden' %",
+                   "source"], rows)
+
+
+def finding_interventions() -> str:
+    """The intent token changed at inference only, paired against the untouched policy."""
+    rows = []
+    for ladder in ("ladder-oc", "ladder-aws"):
+        s = _read(f"docs/results/{ladder}/summary.json")
+        for mode, per in s["interventions"].items():
+            for seed, agg in per.items():
+                p = agg["paired"]
+                rows.append([f"`{s['env']}`", mode, seed, diff_ci(p["success_rate"]), diff_ci(p["go_sr"]),
+                             f"`docs/results/{ladder}/summary.json`"])
+    return _table(["env", "intervention", "training seed", "success (points)", "Go SR (points)", "source"], rows)
+
+
+def finding_ppo_ul() -> str:
+    """PPO on UnprotectedLeft-v1 from the rule-history-taught policies, on training envs with more keep-speed cars."""
+    ul = "docs/results/ladder-ul-rh/cells"
+    return _runs([
+        ("seed 0, T = 1", f"{PPO_RUNS}/ul-rh-s0-k/eval/memdrive_UnprotectedLeft-v1/ppo_best.json",
+         f"{ul}/compact-s0.json"),
+        ("seed 1, T = 1", f"{PPO_RUNS}/ul-rh-s1-k/eval/memdrive_UnprotectedLeft-v1/ppo_best.json",
+         f"{ul}/compact-s1.json"),
+        ("seed 0, T = 0.5 (shipped: ul-rh-compact-ppo-s0)", f"{PPO_RUNS}/ul-rh-s0-t1k/eval/memdrive_UnprotectedLeft-v1/ppo_best.json",
+         f"{ul}/compact-s0.json"),
+        ("seed 1, T = 0.5 (shipped: ul-rh-compact-ppo-s1)", f"{PPO_RUNS}/ul-rh-s1-t1k/eval/memdrive_UnprotectedLeft-v1/ppo_best.json",
+         f"{ul}/compact-s1.json"),
+    ])
+
+
+def general() -> str:
+    """Nominal episodes (the memory event switched off): the shipped compact and short policies and rule-history."""
+    rows = []
+    for sc in ("oc", "aws", "ul"):
+        for p in sorted((RESULTS / "general" / sc).glob("*.json.gz")):
+            rel = str(p.relative_to(ROOT)).removesuffix(".gz")
+            rec = _read(rel)
+            m = rec["metrics"]
+            rows.append([f"`{rec['env']}`", f"`{rec['policy']}`", f"{rec['episodes']}", pct(m["success_rate"]),
+                         pct(m["collision_rate"]), pct(m["timeout_rate"]), f"`{rel}.gz`"])
+    return _table(["env", "policy", "episodes", "success %", "collision %", "timeout %", "source"], rows)
+
+
+def finding_layouts() -> str:
+    """`compact` on OccludedCrossing, training seed 0, with only the model changed: layout, width, history."""
+    rows = []
+    for ladder in ("ladder-oc", "ladder-oc-l1x8", "ladder-oc-r1full", "ladder-oc-old2", "ladder-oc-wide",
+                   "ladder-oc-hist20"):
+        model = _read(f"docs/results/{ladder}/ladder.json")["recipe"]["model"]
+        cell, where = _cell(ladder, "compact-s0")
+        m, ci = cell["metrics"], cell["ci95"]
+        rows.append([f"`{json.dumps(model['levels'], separators=(',', ':'))}`", str(model["d_model"]),
+                     f"{model['history'] / 4:g} s", str(cell["cost"]["memory_tokens"]), pct_ci(m, ci, "success_rate"),
+                     pct(m.get("go_sr")), where])
+    return _table(["levels [frames, tokens per camera]", "d_model", "history", "memory tokens", "success % [95% CI]",
+                   "Go SR %", "source"], rows)
+
+
 TABLES: dict[str, Callable[[], str]] = {
     "headline": headline,
     "ladder-oc": lambda: _ladder("ladder-oc"),
@@ -278,13 +412,21 @@ TABLES: dict[str, Callable[[], str]] = {
     "ladder-ul": lambda: _ladder("ladder-ul"),
     "ladder-ul-rh": lambda: _ladder("ladder-ul-rh"),
     "ppo": ppo,
+    "general": general,
     "sb3": sb3,
     "efficiency": efficiency,
+    "env-speed": env_speed,
+    "train-speed": train_speed,
     "finding-memory": finding_memory,
     "finding-compression": finding_compression,
     "finding-intent": finding_intent,
     "finding-layout": finding_layout,
+    "finding-layouts": finding_layouts,
     "finding-ul-teacher": finding_ul_teacher,
+    "finding-ppo-oc": finding_ppo_oc,
+    "finding-ppo-ul": finding_ppo_ul,
+    "finding-probe": finding_probe,
+    "finding-interventions": finding_interventions,
 }
 
 
@@ -321,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in args.files or default_files():
         stale = stale_blocks(path)
         if args.check:
-            bad += [f"{path.relative_to(ROOT) if path.is_absolute() else path}: table {n}" for n in stale]
+            bad += [f"{path}: table {n}" for n in stale]
         elif stale:
             path.write_text(regenerate(path.read_text(), str(path)))
             print(f"{path}: regenerated {', '.join(stale)}")
