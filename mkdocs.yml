@@ -2,18 +2,21 @@ site_name: compact-agent
 docs_dir: docs
 nav:
   - Home: index.md
-  - Contracts: contracts.md
   - Scenarios: scenarios.md
   - Metrics: metrics.md
   - Data: data.md
   - Model: model.md
-  - torchrl loop: torchrl.md
-  - Ablation ladder: ladder.md
   - Training: training.md
+  - Evaluation: evaluation.md
+  - Ablation ladder: ladder.md
   - Benchmarks: benchmarks.md
   - Suite benchmark: benchmarks_suite.md
-  - Reliability: reliability.md
+  - torchrl loop: torchrl.md
+  - stable-baselines3: sb3.md
   - Scaling on Ray: scaling.md
+  - Reliability and security: reliability.md
+  - Contracts: contracts.md
+  - Findings: findings.md
 # `make docs` builds with --strict: every warning below fails the build (a page left out of nav, a link to
 # a missing page or anchor, a link mkdocs cannot check).
 # Raw result files (JSON and their generated Markdown summaries) are data, not pages.
