@@ -52,3 +52,28 @@ def test_no_reference_to_documents_outside_the_repository() -> None:
     hits = [f"{p.relative_to(ROOT)}:{i}" for p in files
             for i, line in enumerate(p.read_text().splitlines(), 1) if outside.search(line)]
     assert not hits, f"references to the design document outside the repository: {hits}"
+
+
+# Pages another branch owns: they are held to these rules once their owner has edited them (the README and every
+# other page already are). docs/scenarios.md still cites the notebook in two sentences of its text.
+OWNED_ELSEWHERE = {"docs/scenarios.md"}
+USER_PAGES = [p for p in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+              if str(p.relative_to(ROOT)) not in OWNED_ELSEWHERE]
+
+
+def test_no_lab_notebook_in_the_user_docs() -> None:
+    # The docs are for users; the chronological record is git history. No "session N", no dated or numbered log
+    # headings ("## Run of 2026-12-14", "## Measured in ..."), nor references to them.
+    session = re.compile(r"\bsessions? \d+|\bsession-\d+", re.IGNORECASE)
+    dated = re.compile(r"^#+ .*(\b20\d\d-\d\d-\d\d\b|\bRun of\b|\bMeasured in\b)")
+    hits = [f"{p.relative_to(ROOT)}:{i}: {line.strip()[:80]}" for p in USER_PAGES
+            for i, line in enumerate(p.read_text().splitlines(), 1) if session.search(line) or dated.search(line)]
+    assert not hits, "lab-notebook text in the user docs:\n" + "\n".join(hits)
+
+
+def test_readme_is_short_and_has_the_two_commands() -> None:
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 150
+    assert "make quickstart" in text and "make test" in text
+    # A glob inside quotes is not expanded by the shell: `pip install 'dist/*.whl[ray]'` fails as written.
+    assert not re.search(r"""pip install ['"][^'"$]*\*""", text)
