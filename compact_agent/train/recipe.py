@@ -6,8 +6,6 @@ import dataclasses
 import importlib.resources
 import math
 import os
-import types
-import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,12 +13,13 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
+from compact_agent.config import VARIANTS
 from compact_agent.seeds import check_seeds
+from compact_agent.train.schema import build, check_bounds, coerce, field_types, nonneg, one_of, pos, unit
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
-VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont")
 DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
 # PPO model selection scores (`ppo.val_metric`): success rate; Go SR (a stop-required episode counts only if the
 # ego left within t_tol of its right of way, docs/metrics.md); their mean, which charges a late departure half
@@ -35,88 +34,88 @@ class DatasetSpec:
     # A Minari datasets root holding `<env namespace>/<scenario>/<policy>-v0` per env (collected there when missing);
     # None: `<out>/data`. Share one root between runs to train several variants on the same data.
     root: str | None = None
-    policy: str = "expert"
-    episodes: int = 50
-    seed: int = 0
-    workers: int = 1
+    policy: str = one_of("expert", DATA_POLICIES)
+    episodes: int = pos(50)
+    seed: int = nonneg(0)
+    workers: int = pos(1)
 
 
 @dataclass
 class BCSpec:
     """Behaviour cloning: the paper's loss over windows of T history frames and H future steps."""
 
-    steps: int = 1000
-    batch: int = 32
-    lr: float = 3e-4
-    weight_decay: float = 0.01
-    warmup: int = 50
-    lambda_kl: float = 0.1
-    lambda_commit: float = 0.25
-    T: int = 20
-    H: int = 8
-    grad_clip: float = 1.0
-    eval_every: int = 0  # 0: closed-loop evaluation only at the end of the phase
-    eval_episodes: int = 10
-    log_every: int = 10
+    steps: int = nonneg(1000)
+    batch: int = pos(32)
+    lr: float = pos(3e-4)
+    weight_decay: float = nonneg(0.01)
+    warmup: int = nonneg(50)
+    lambda_kl: float = nonneg(0.1)
+    lambda_commit: float = nonneg(0.25)
+    T: int = pos(20)
+    H: int = pos(8)
+    grad_clip: float = pos(1.0)
+    eval_every: int = nonneg(0)  # 0: closed-loop evaluation only at the end of the phase
+    eval_episodes: int = nonneg(10)
+    log_every: int = pos(10)
     # Departures from the paper's uniform loss, all off by default (docs/training.md, "BC weighting"):
-    action_weight: float = 0.0  # extra cross-entropy weight on the action token a1 (what the env executes)
-    change_weight: float = 0.0  # extra weight on steps whose expert action differs from the previous step's
-    start_frac: float = 0.0  # fraction of slices that start at an episode start (every step has exact memory)
+    action_weight: float = nonneg(0.0)  # extra cross-entropy weight on the action token a1 (what the env executes)
+    change_weight: float = nonneg(0.0)  # extra weight on steps whose expert action differs from the previous step's
+    start_frac: float = unit(0.0)  # fraction of slices that start at an episode start (every step has exact memory)
 
 
 @dataclass
 class DaggerSpec:
     """DAgger: the student drives, the privileged expert relabels every state it visits, data is aggregated."""
 
-    rounds: int = 0
-    episodes: int = 10
-    beta: float = 0.5  # probability that the expert's action (not the student's) is executed, decayed per round
-    beta_decay: float = 0.5
-    steps: int = 200  # BC steps on the aggregated data after each round
-    seed: int = 50_000
+    rounds: int = nonneg(0)
+    episodes: int = pos(10)
+    beta: float = unit(0.5)  # probability that the expert's action (not the student's) is executed, decayed per round
+    beta_decay: float = unit(0.5)
+    steps: int = nonneg(200)  # BC steps on the aggregated data after each round
+    seed: int = nonneg(50_000)
     # Who labels the student's states: the privileged `expert`, or `rule-history`, which sees only what the
     # student sees (its own track memory of the observations) and so never acts on what cannot be observed.
-    teacher: str = "expert"
+    teacher: str = one_of("expert", DATA_POLICIES)
 
 
 @dataclass
 class PPOSpec:
     """PPO fine-tuning from the BC checkpoint."""
 
-    frames: int = 0  # 0: no PPO phase
-    frames_per_batch: int = 256
-    epochs: int = 4
-    minibatch: int = 64  # slices of `slice_len` steps per minibatch are `minibatch // slice_len`
-    slice_len: int = 16
-    clip: float = 0.2
-    gamma: float = 0.99
-    lmbda: float = 0.95
-    entropy: float = 0.01
-    critic_coef: float = 0.5
-    critic_warmup_iters: int = 2
-    kl_to_bc: float = 0.0
+    frames: int = nonneg(0)  # 0: no PPO phase
+    frames_per_batch: int = pos(256)
+    epochs: int = pos(4)
+    minibatch: int = pos(64)  # slices of `slice_len` steps per minibatch are `minibatch // slice_len`
+    slice_len: int = pos(16)
+    clip: float = unit(0.2)
+    gamma: float = unit(0.99)
+    lmbda: float = unit(0.95)
+    entropy: float = nonneg(0.01)
+    critic_coef: float = pos(0.5)
+    critic_warmup_iters: int = nonneg(2)
+    kl_to_bc: float = nonneg(0.0)
     # PPO trains and samples softmax(logits / temperature), the KL to BC compares both policies at it, and the
     # greedy policy (evaluation, validation) is the same at any temperature. Below 1 the rollouts stay near
     # the greedy policy, so their outcomes are about its decisions rather than about sampling noise.
     temperature: float = 1.0
-    lr: float = 1e-4
-    critic_lr: float = 3e-4
-    grad_clip: float = 1.0
-    max_episode_steps: int = 0  # 0: the env's own time limit
+    lr: float = pos(1e-4)
+    critic_lr: float = pos(3e-4)
+    grad_clip: float = pos(1.0)
+    max_episode_steps: int = nonneg(0)  # 0: the env's own time limit
     # Model selection on validation seeds (disjoint from eval's): `checkpoints/ppo-best` is the best of BC and
     # every `val_every`-th PPO iteration by `val_metric` (VAL_METRICS); 0 episodes: off.
-    val_episodes: int = 0
-    val_every: int = 1
-    val_seed: int = 200_000
-    val_metric: str = "success"
+    val_episodes: int = nonneg(0)
+    val_every: int = pos(1)
+    val_seed: int = nonneg(200_000)
+    val_metric: str = one_of("success", VAL_METRICS)
     # Collection: `local` (one torchrl Collector in this process) or `ray` (`collectors` torchrl RayCollector
     # workers, each stepping its own envs with a copy of the policy; RAY_ADDRESS picks the cluster).
-    backend: str = "local"
-    collectors: int = 1
+    backend: str = one_of("local", ("local", "ray"))
+    collectors: int = pos(1)
     # Copies of each env id stepped together with one batched policy forward per step (torchrl SerialEnv in
     # this process; `env_workers: true`: each copy in its own worker process, ParallelEnv). Local backend only.
     # The per-step cost is mostly the policy's, so batching pays and worker IPC does not (docs/benchmarks.md).
-    envs: int = 1
+    envs: int = pos(1)
     env_workers: bool = False
     # Reward terms overriding those of the env ids' reward version in PPO's training envs only
     # (docs/scenarios.md, "Reward"), e.g. {wait: -0.1}; validation and evaluation never read the reward.
@@ -133,12 +132,12 @@ class PPOSpec:
 class EvalSpec:
     """Closed-loop evaluation on seeds disjoint from the training data."""
 
-    episodes: int = 20
-    seed: int = 100_000
-    workers: int = 1
+    episodes: int = nonneg(20)
+    seed: int = nonneg(100_000)
+    workers: int = pos(1)
     # Envs stepped in lockstep with one batched forward when evaluating checkpoints: the same per-seed results as
     # 1, x5.4-5.9 the episodes/s at 32 (docs/benchmarks.md).
-    batch: int = 32
+    batch: int = pos(32)
     baselines: list[str] = field(default_factory=lambda: ["rule-memoryless"])
 
 
@@ -155,10 +154,10 @@ class Recipe:
     dagger: DaggerSpec = field(default_factory=DaggerSpec)
     ppo: PPOSpec = field(default_factory=PPOSpec)
     eval: EvalSpec = field(default_factory=EvalSpec)
-    seed: int = 0
-    checkpoint_every: int = 200  # BC/DAgger steps between checkpoints; PPO checkpoints every iteration
-    keep_checkpoints: int = 3
-    threads: int = 0  # 0: leave torch's thread count alone
+    seed: int = nonneg(0)
+    checkpoint_every: int = pos(200)  # BC/DAgger steps between checkpoints; PPO checkpoints every iteration
+    keep_checkpoints: int = pos(3)
+    threads: int = nonneg(0)  # 0: leave torch's thread count alone
     # Start from trained weights instead of a fresh model: "pretrained:NAME" or "checkpoint:PATH", whose model
     # configuration must equal the recipe's. With bc.steps 0 and no DAgger, no dataset is needed (PPO only).
     init: str = ""
@@ -168,105 +167,7 @@ class Recipe:
         return dataclasses.asdict(self)
 
 
-# ----------------------------------------------------------------------------------------------- coercion
-
-
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
-
-
-def _coerce(key: str, value: Any, tp: Any) -> Any:
-    """Convert `value` to type `tp` (YAML or --set input), or raise ValueError naming `key`."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(key, value, arg)
-            except ValueError as exc:
-                errors.append(str(exc))
-        raise ValueError(f"{key}: expected {_type_name(tp)}, got {value!r}")
-    if origin is list:
-        (item_tp,) = typing.get_args(tp)
-        if isinstance(value, str):  # a single item where a list is expected (`env: memdrive/...`)
-            value = [value]
-        if not isinstance(value, Sequence) or isinstance(value, str):
-            raise ValueError(f"{key}: expected a list of {_type_name(item_tp)}, got {value!r}")
-        return [_coerce(f"{key}[{i}]", v, item_tp) for i, v in enumerate(value)]
-    if origin is dict:
-        if not isinstance(value, Mapping):
-            raise ValueError(f"{key}: expected a mapping, got {value!r}")
-        return dict(value)
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no"):
-            return value.lower() in ("true", "yes")
-        raise ValueError(f"{key}: expected true or false, got {value!r}")
-    if tp is int:
-        if isinstance(value, bool):
-            raise ValueError(f"{key}: expected an integer, got {value!r}")
-        if isinstance(value, int):
-            return value
-        if isinstance(value, (float, str)):
-            try:
-                f = float(value)
-            except ValueError:
-                raise ValueError(f"{key}: expected an integer, got {value!r}") from None
-            if f.is_integer():  # `1e5` in YAML is a string; accept integral floats
-                return int(f)
-        raise ValueError(f"{key}: expected an integer, got {value!r}")
-    if tp is float:
-        if isinstance(value, bool):
-            raise ValueError(f"{key}: expected a number, got {value!r}")
-        if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value)  # PyYAML reads `1e-3` (no dot) as a string
-            except ValueError:
-                pass
-        raise ValueError(f"{key}: expected a number, got {value!r}")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise ValueError(f"{key}: expected a string, got {value!r}")
-    raise TypeError(f"{key}: unsupported field type {tp!r}")  # a bug in this file, not bad input
-
-
-def _field_types(cls: type) -> dict[str, Any]:
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
-
-def _build(cls: type, data: Any, prefix: str) -> Any:
-    if not isinstance(data, Mapping):
-        raise ValueError(f"{prefix or 'recipe'}: expected a mapping, got {data!r}")
-    types_ = _field_types(cls)
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        full = f"{prefix}{key}"
-        if key not in types_:
-            raise ValueError(f"unknown recipe key {full!r}; expected one of {sorted(types_)}")
-        tp = types_[key]
-        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-            kwargs[key] = _build(tp, value if value is not None else {}, f"{full}.")
-        else:
-            kwargs[key] = _coerce(full, value, tp)
-    return cls(**kwargs)
-
-
 # ----------------------------------------------------------------------------------------------- checks
-
-
-def _positive(key: str, value: float, allow_zero: bool = False) -> None:
-    if value < 0 or (value == 0 and not allow_zero):
-        raise ValueError(f"{key}: expected {'>= 0' if allow_zero else '> 0'}, got {value!r}")
 
 
 def _check_ppo_env_kwargs(env_ids: list[str], kwargs: dict[str, Any]) -> None:
@@ -297,11 +198,6 @@ def _check_val_metric(env_ids: list[str], metric: str) -> None:
                              "use 'success'")
 
 
-def _unit(key: str, value: float) -> None:
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{key}: expected a value in [0, 1], got {value!r}")
-
-
 # CompactVAConfig fields that the recipe sets from elsewhere, so that one value has one place.
 _MODEL_FROM_RECIPE = {"variant": "variant", "lambda_kl": "bc.lambda_kl", "lambda_commit": "bc.lambda_commit",
                       "horizon": "bc.H"}
@@ -313,7 +209,7 @@ def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
         return {}
     from compact_agent.config import CompactVAConfig  # the model package owns the config schema
 
-    types_ = _field_types(CompactVAConfig)
+    types_ = field_types(CompactVAConfig)
     out = {}
     for key, value in model.items():
         if key in _MODEL_FROM_RECIPE:
@@ -322,7 +218,7 @@ def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(f"unknown recipe key 'model.{key}'; expected a CompactVAConfig field: {sorted(types_)}")
         tp = types_[key]
         try:
-            out[key] = _coerce(f"model.{key}", value, tp)
+            out[key] = coerce(f"model.{key}", value, tp)
         except TypeError:
             out[key] = value  # a structured field (levels, grid_shape): CompactVAConfig validates it itself
     return out
@@ -343,11 +239,80 @@ def model_config(recipe: Recipe) -> Any:
     return cfg
 
 
+def _check_ppo(recipe: Recipe) -> None:
+    """PPO's cross-field constraints: batch geometry, reward terms, env kwargs, selection metric, backend."""
+    p, n_env = recipe.ppo, len(recipe.env)
+    per_env = p.frames_per_batch // n_env
+    if p.frames_per_batch % n_env:
+        raise ValueError(f"ppo.frames_per_batch: expected a multiple of the number of envs ({n_env}), "
+                         f"got {p.frames_per_batch}")
+    if per_env % p.slice_len:
+        raise ValueError(f"ppo.slice_len: expected a divisor of the {per_env} steps per env of a batch "
+                         f"(ppo.frames_per_batch / envs), got {p.slice_len}")
+    if p.minibatch % p.slice_len or p.minibatch > p.frames_per_batch:
+        raise ValueError(f"ppo.minibatch: expected a multiple of ppo.slice_len ({p.slice_len}) and <= "
+                         f"ppo.frames_per_batch ({p.frames_per_batch}), got {p.minibatch}")
+    if not (math.isfinite(p.temperature) and p.temperature > 0):
+        raise ValueError(f"ppo.temperature: expected a finite number > 0, got {p.temperature!r}")
+    from memdrive.scenario import REWARD_TERMS
+
+    for term, value in p.reward.items():
+        if term not in REWARD_TERMS:
+            raise ValueError(f"ppo.reward.{term}: unknown reward term; expected one of {list(REWARD_TERMS)}")
+        try:
+            p.reward[term] = coerce(f"ppo.reward.{term}", value, float)
+        except ValueError:
+            raise ValueError(f"ppo.reward.{term}: expected a number, got {value!r}") from None
+        if not math.isfinite(p.reward[term]):
+            raise ValueError(f"ppo.reward.{term}: expected a finite number, got {value!r}")
+    if p.env_kwargs:
+        _check_ppo_env_kwargs(recipe.env, p.env_kwargs)
+    if p.val_metric != "success" and p.val_episodes and p.frames:
+        _check_val_metric(recipe.env, p.val_metric)
+    if p.collectors > 1 and p.backend != "ray":
+        raise ValueError(f"ppo.collectors: {p.collectors} collectors need ppo.backend 'ray' (got {p.backend!r})")
+    if p.envs > 1 and p.backend != "local":
+        raise ValueError(f"ppo.envs: {p.envs} env copies need ppo.backend 'local' (got {p.backend!r}); "
+                         "with 'ray', ppo.collectors parallelises the collection")
+    if per_env % (p.envs * p.slice_len):
+        raise ValueError(f"ppo.envs: each of the {p.envs} env copies gets a whole number of ppo.slice_len "
+                         f"({p.slice_len}) steps only if they divide the {per_env} steps per env id of a batch")
+    if per_env % (p.collectors * p.slice_len):
+        raise ValueError(f"ppo.collectors: each of the {p.collectors} collectors gets a whole number of "
+                         f"ppo.slice_len ({p.slice_len}) steps per env only if they divide the {per_env} steps "
+                         "per env of a batch")
+
+
+def _check_seeds(recipe: Recipe) -> None:
+    """Training, DAgger, validation and evaluation episodes on disjoint seeds, each inside its named range."""
+    d, g, p, e = recipe.dataset, recipe.dagger, recipe.ppo, recipe.eval
+    e_seeds = range(e.seed, e.seed + e.episodes)
+    v_seeds = range(p.val_seed, p.val_seed + p.val_episodes)
+    if p.val_episodes and e.episodes and e_seeds.start < v_seeds.stop and v_seeds.start < e_seeds.stop:
+        raise ValueError(f"ppo.val_seed: validation seeds {v_seeds.start}..{v_seeds.stop - 1} overlap the evaluation "
+                         f"seeds {e_seeds.start}..{e_seeds.stop - 1}; model selection must not see the test seeds")
+    train_ranges = {"dataset": (d.seed, d.seed + d.episodes)}
+    if g.rounds:
+        train_ranges["dagger"] = (g.seed, g.seed + g.rounds * g.episodes)
+    n_eval = max(e.episodes, recipe.bc.eval_episodes)
+    for name, (lo, hi) in train_ranges.items():
+        if lo < e.seed + n_eval and e.seed < hi:
+            raise ValueError(f"eval.seed: evaluation seeds [{e.seed}, {e.seed + n_eval}) overlap the {name} "
+                             f"seeds [{lo}, {hi}); expected disjoint seeds")
+    if g.rounds and d.seed < g.seed + g.rounds * g.episodes and g.seed < d.seed + d.episodes:
+        raise ValueError(f"dagger.seed: DAgger seeds overlap the dataset seeds [{d.seed}, {d.seed + d.episodes})")
+    # Each purpose draws its episodes from its own named range (compact_agent.seeds, docs/contracts.md).
+    check_seeds("dataset.seed", d.seed, d.episodes if (recipe.bc.steps or g.rounds) else 0, ("data",))
+    check_seeds("dagger.seed", g.seed, g.rounds * g.episodes, ("dagger",))
+    check_seeds("ppo.val_seed", p.val_seed, p.val_episodes if p.frames else 0, ("validation",))
+    check_seeds("eval.seed", e.seed, n_eval, ("test", "report"))
+
+
 def validate(recipe: Recipe) -> Recipe:
     """Check every value's range and cross-field constraints; raise ValueError naming the key."""
     if not recipe.env:
         raise ValueError("env: expected at least one env id")
-    from memdrive import ALL_ENV_IDS  # -v0, the -v1 reward, the -v2 observation (docs/scenarios.md)
+    from memdrive import ALL_ENV_IDS, POLICY_NAMES  # ids: -v0, the -v1 reward, the -v2 observation
 
     for i, env_id in enumerate(recipe.env):
         if env_id not in ALL_ENV_IDS:
@@ -357,145 +322,13 @@ def validate(recipe: Recipe) -> Recipe:
     if not recipe.name or "/" in recipe.name:
         raise ValueError(f"name: expected a non-empty name without '/', got {recipe.name!r}")
     recipe.model = _check_model_overrides(recipe.model)
-
-    d = recipe.dataset
-    if d.policy not in DATA_POLICIES:
-        raise ValueError(f"dataset.policy: expected one of {list(DATA_POLICIES)}, got {d.policy!r}")
-    _positive("dataset.episodes", d.episodes)
-    _positive("dataset.seed", d.seed, allow_zero=True)
-    _positive("dataset.workers", d.workers)
-
-    b = recipe.bc
-    _positive("bc.steps", b.steps, allow_zero=True)
-    _positive("bc.batch", b.batch)
-    _positive("bc.lr", b.lr)
-    _positive("bc.weight_decay", b.weight_decay, allow_zero=True)
-    _positive("bc.warmup", b.warmup, allow_zero=True)
-    _positive("bc.lambda_kl", b.lambda_kl, allow_zero=True)
-    _positive("bc.lambda_commit", b.lambda_commit, allow_zero=True)
-    _positive("bc.T", b.T)
-    _positive("bc.H", b.H)
-    _positive("bc.grad_clip", b.grad_clip)
-    _positive("bc.eval_every", b.eval_every, allow_zero=True)
-    _positive("bc.eval_episodes", b.eval_episodes, allow_zero=True)
-    _positive("bc.log_every", b.log_every)
-    _positive("bc.action_weight", b.action_weight, allow_zero=True)
-    _positive("bc.change_weight", b.change_weight, allow_zero=True)
-    _unit("bc.start_frac", b.start_frac)
-
-    g = recipe.dagger
-    _positive("dagger.rounds", g.rounds, allow_zero=True)
-    _positive("dagger.episodes", g.episodes)
-    _unit("dagger.beta", g.beta)
-    _unit("dagger.beta_decay", g.beta_decay)
-    _positive("dagger.steps", g.steps, allow_zero=True)
-    _positive("dagger.seed", g.seed, allow_zero=True)
-    if g.teacher not in DATA_POLICIES:
-        raise ValueError(f"dagger.teacher: expected one of {list(DATA_POLICIES)}, got {g.teacher!r}")
-
-    p = recipe.ppo
-    _positive("ppo.frames", p.frames, allow_zero=True)
-    _positive("ppo.frames_per_batch", p.frames_per_batch)
-    _positive("ppo.epochs", p.epochs)
-    _positive("ppo.minibatch", p.minibatch)
-    _positive("ppo.slice_len", p.slice_len)
-    if p.frames_per_batch % len(recipe.env):
-        raise ValueError(f"ppo.frames_per_batch: expected a multiple of the number of envs ({len(recipe.env)}), "
-                         f"got {p.frames_per_batch}")
-    if (p.frames_per_batch // len(recipe.env)) % p.slice_len:
-        raise ValueError(f"ppo.slice_len: expected a divisor of the {p.frames_per_batch // len(recipe.env)} "
-                         f"steps per env of a batch (ppo.frames_per_batch / envs), got {p.slice_len}")
-    if p.minibatch % p.slice_len or p.minibatch > p.frames_per_batch:
-        raise ValueError(f"ppo.minibatch: expected a multiple of ppo.slice_len ({p.slice_len}) and <= "
-                         f"ppo.frames_per_batch ({p.frames_per_batch}), got {p.minibatch}")
-    _unit("ppo.clip", p.clip)
-    _unit("ppo.gamma", p.gamma)
-    _unit("ppo.lmbda", p.lmbda)
-    _positive("ppo.entropy", p.entropy, allow_zero=True)
-    _positive("ppo.critic_coef", p.critic_coef)
-    _positive("ppo.critic_warmup_iters", p.critic_warmup_iters, allow_zero=True)
-    _positive("ppo.kl_to_bc", p.kl_to_bc, allow_zero=True)
-    if not (math.isfinite(p.temperature) and p.temperature > 0):
-        raise ValueError(f"ppo.temperature: expected a finite number > 0, got {p.temperature!r}")
-    _positive("ppo.lr", p.lr)
-    _positive("ppo.critic_lr", p.critic_lr)
-    _positive("ppo.grad_clip", p.grad_clip)
-    _positive("ppo.max_episode_steps", p.max_episode_steps, allow_zero=True)
-    from memdrive.scenario import REWARD_TERMS
-
-    for term, value in p.reward.items():
-        if term not in REWARD_TERMS:
-            raise ValueError(f"ppo.reward.{term}: unknown reward term; expected one of {list(REWARD_TERMS)}")
-        try:
-            p.reward[term] = _coerce(f"ppo.reward.{term}", value, float)
-        except ValueError:
-            raise ValueError(f"ppo.reward.{term}: expected a number, got {value!r}") from None
-        if not math.isfinite(p.reward[term]):
-            raise ValueError(f"ppo.reward.{term}: expected a finite number, got {value!r}")
-    if p.env_kwargs:
-        _check_ppo_env_kwargs(recipe.env, p.env_kwargs)
-    _positive("ppo.val_episodes", p.val_episodes, allow_zero=True)
-    _positive("ppo.val_every", p.val_every)
-    _positive("ppo.val_seed", p.val_seed, allow_zero=True)
-    if p.val_metric not in VAL_METRICS:
-        raise ValueError(f"ppo.val_metric: expected one of {list(VAL_METRICS)}, got {p.val_metric!r}")
-    if p.val_metric != "success" and p.val_episodes and p.frames:
-        _check_val_metric(recipe.env, p.val_metric)
-    if p.backend not in ("local", "ray"):
-        raise ValueError(f"ppo.backend: expected 'local' or 'ray', got {p.backend!r}")
-    _positive("ppo.collectors", p.collectors)
-    if p.collectors > 1 and p.backend != "ray":
-        raise ValueError(f"ppo.collectors: {p.collectors} collectors need ppo.backend 'ray' (got {p.backend!r})")
-    _positive("ppo.envs", p.envs)
-    if p.envs > 1 and p.backend != "local":
-        raise ValueError(f"ppo.envs: {p.envs} env copies need ppo.backend 'local' (got {p.backend!r}); "
-                         "with 'ray', ppo.collectors parallelises the collection")
-    if (p.frames_per_batch // len(recipe.env)) % (p.envs * p.slice_len):
-        raise ValueError(f"ppo.envs: each of the {p.envs} env copies gets a whole number of ppo.slice_len "
-                         f"({p.slice_len}) steps only if they divide the {p.frames_per_batch // len(recipe.env)} "
-                         "steps per env id of a batch")
-    if (p.frames_per_batch // len(recipe.env)) % (p.collectors * p.slice_len):
-        raise ValueError(f"ppo.collectors: each of the {p.collectors} collectors gets a whole number of "
-                         f"ppo.slice_len ({p.slice_len}) steps per env only if they divide the "
-                         f"{p.frames_per_batch // len(recipe.env)} steps per env of a batch")
-    e_seeds = range(recipe.eval.seed, recipe.eval.seed + recipe.eval.episodes)
-    v_seeds = range(p.val_seed, p.val_seed + p.val_episodes)
-    if p.val_episodes and recipe.eval.episodes and e_seeds.start < v_seeds.stop and v_seeds.start < e_seeds.stop:
-        raise ValueError(f"ppo.val_seed: validation seeds {v_seeds.start}..{v_seeds.stop - 1} overlap the evaluation "
-                         f"seeds {e_seeds.start}..{e_seeds.stop - 1}; model selection must not see the test seeds")
-
-    e = recipe.eval
-    _positive("eval.episodes", e.episodes, allow_zero=True)
-    _positive("eval.seed", e.seed, allow_zero=True)
-    _positive("eval.workers", e.workers)
-    _positive("eval.batch", e.batch)
-    for i, name in enumerate(e.baselines):
-        if name not in ("expert", "rule-history", "rule-memoryless", "random") and not name.startswith(
-            ("checkpoint:", "sb3:")
-        ):
-            raise ValueError(f"eval.baselines[{i}]: unknown policy {name!r}; expected expert, rule-history, "
-                             "rule-memoryless, random, checkpoint:PATH or sb3:PATH")
-    # Held-out evaluation: the seeds used for training must not overlap the evaluation seeds.
-    train_ranges = {"dataset": (d.seed, d.seed + d.episodes)}
-    if g.rounds:
-        train_ranges["dagger"] = (g.seed, g.seed + g.rounds * g.episodes)
-    eval_range = (e.seed, e.seed + max(e.episodes, b.eval_episodes))
-    for name, (lo, hi) in train_ranges.items():
-        if lo < eval_range[1] and eval_range[0] < hi:
-            raise ValueError(f"eval.seed: evaluation seeds [{eval_range[0]}, {eval_range[1]}) overlap the {name} "
-                             f"seeds [{lo}, {hi}); expected disjoint seeds")
-    if g.rounds and d.seed < g.seed + g.rounds * g.episodes and g.seed < d.seed + d.episodes:
-        raise ValueError(f"dagger.seed: DAgger seeds overlap the dataset seeds [{d.seed}, {d.seed + d.episodes})")
-    # Each purpose draws its episodes from its own named range (compact_agent.seeds, docs/contracts.md).
-    check_seeds("dataset.seed", d.seed, d.episodes if (b.steps or g.rounds) else 0, ("data",))
-    check_seeds("dagger.seed", g.seed, g.rounds * g.episodes, ("dagger",))
-    check_seeds("ppo.val_seed", p.val_seed, p.val_episodes if p.frames else 0, ("validation",))
-    check_seeds("eval.seed", e.seed, max(e.episodes, b.eval_episodes), ("test", "report"))
-
-    _positive("seed", recipe.seed, allow_zero=True)
-    _positive("checkpoint_every", recipe.checkpoint_every)
-    _positive("keep_checkpoints", recipe.keep_checkpoints)
-    _positive("threads", recipe.threads, allow_zero=True)
+    check_bounds(recipe)
+    _check_ppo(recipe)
+    for i, name in enumerate(recipe.eval.baselines):
+        if name not in POLICY_NAMES and not name.startswith(("checkpoint:", "sb3:")):
+            raise ValueError(f"eval.baselines[{i}]: unknown policy {name!r}; expected one of {list(POLICY_NAMES)}, "
+                             "checkpoint:PATH or sb3:PATH")
+    _check_seeds(recipe)
     if recipe.init and not (recipe.init.startswith(("pretrained:", "checkpoint:")) and recipe.init.split(":", 1)[1]):
         raise ValueError(f"init: expected 'pretrained:NAME' or 'checkpoint:PATH' (or empty), got {recipe.init!r}")
     model_config(recipe)  # builds (and so validates) the model configuration
@@ -518,7 +351,7 @@ def _apply_override(data: dict[str, Any], assignment: str) -> None:
         full = ".".join(parts[: i + 1])
         if cls is None:
             raise ValueError(f"--set {key}: {'.'.join(parts[:i])!r} is not a section")
-        types_ = _field_types(cls)
+        types_ = field_types(cls)
         if part not in types_:
             raise ValueError(f"--set: unknown recipe key {full!r}; expected one of {sorted(types_)}")
         if cls is Recipe and part == "model":
@@ -544,7 +377,7 @@ def parse_recipe(data: Mapping[str, Any], overrides: Sequence[str] = ()) -> Reci
     data = plain
     for assignment in overrides:
         _apply_override(data, assignment)
-    return validate(_build(Recipe, data, ""))
+    return validate(build(Recipe, data, ""))
 
 
 def load_recipe(path: str | os.PathLike[str] | Traversable, overrides: Sequence[str] = ()) -> Recipe:
