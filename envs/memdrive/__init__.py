@@ -17,11 +17,20 @@ ENV_IDS: tuple[str, ...] = (
 ENV_IDS_V1: tuple[str, ...] = tuple(e.replace("-v0", "-v1") for e in ENV_IDS)
 # Reward version 1 and observation version 1: every object row adds its velocity in the ego frame.
 ENV_IDS_V2: tuple[str, ...] = tuple(e.replace("-v0", "-v2") for e in ENV_IDS)
-ALL_ENV_IDS: tuple[str, ...] = ENV_IDS + ENV_IDS_V1 + ENV_IDS_V2
+# The long-horizon tier (docs/scenarios.md, "Long-horizon tier"): the decisive event 30-60 s before the decision.
+ENV_IDS_LONG: tuple[str, ...] = (
+    "memdrive/AllWayStopLong-v0",
+    "memdrive/OccludedCrossingLong-v0",
+)
+ALL_ENV_IDS: tuple[str, ...] = ENV_IDS + ENV_IDS_V1 + ENV_IDS_V2 + ENV_IDS_LONG
 _ENTRY_POINTS = {
     "memdrive/AllWayStop-v0": "memdrive.all_way_stop:AllWayStopEnv",
     "memdrive/OccludedCrossing-v0": "memdrive.occluded_crossing:OccludedCrossingEnv",
     "memdrive/UnprotectedLeft-v0": "memdrive.unprotected_left:UnprotectedLeftEnv",
+}
+_LONG_ENTRY_POINTS = {
+    "memdrive/AllWayStopLong-v0": "memdrive.long_tier:AllWayStopLongEnv",
+    "memdrive/OccludedCrossingLong-v0": "memdrive.long_tier:OccludedCrossingLongEnv",
 }
 
 
@@ -37,6 +46,9 @@ def register_envs() -> None:
         if v2 not in gymnasium.registry:
             gymnasium.register(id=v2, entry_point=entry, disable_env_checker=False,
                                kwargs={"reward_version": 1, "observation_version": 1})
+    for env_id, entry in _LONG_ENTRY_POINTS.items():  # one version so far: the short tier's -v0 reward
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry, disable_env_checker=False)
 
 
 register_envs()
@@ -47,5 +59,5 @@ warnings.filterwarnings("ignore", message=r".*memdrive/\w+-v[01] is out of date"
 
 from memdrive.experts import POLICY_NAMES, make_policy  # noqa: E402
 
-__all__ = ["ACCEL_BINS", "ALL_ENV_IDS", "ENV_IDS", "ENV_IDS_V1", "ENV_IDS_V2", "INFO_KEYS", "POLICY_NAMES", "make_policy",
+__all__ = ["ACCEL_BINS", "ALL_ENV_IDS", "ENV_IDS", "ENV_IDS_LONG", "ENV_IDS_V1", "ENV_IDS_V2", "INFO_KEYS", "POLICY_NAMES", "make_policy",
            "register_envs"]

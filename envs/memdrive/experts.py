@@ -25,6 +25,10 @@ BRAKE_START = 2.0  # m/s^2: start braking for the stop point once v^2/(2d) excee
 STOP_POINT = -1.0  # line offset the controller stops at
 SPEED_LIMIT = 12.0  # what a memoryless policy must assume for a vehicle whose speed it cannot see
 TIE = 0.3
+# rule-history drops a track unseen for this long, or extrapolated this far from the box, unless the env names
+# other values (REFERENCE_TRACK_MEMORY_S / REFERENCE_TRACK_RANGE_M: the long tier remembers for a minute).
+TRACK_MEMORY_S = 10.0
+TRACK_RANGE_M = 150.0
 
 
 def _bin(a: float) -> int:
@@ -71,6 +75,8 @@ class _Base(abc.ABC):
     def _start_episode(self) -> None:
         self._fresh = False
         self.scenario = self.u.SCENARIO
+        # The rule set: a long-tier scenario plays by the rules of the scenario it extends.
+        self.rules = getattr(self.u, "RULES", self.scenario)
         self.route = self.u.ego_route
         self.s_target = float(self.u.s_target)
         self.stop_required = bool(self.u.stop_required)
@@ -210,9 +216,9 @@ class _RuleLogic(_Base):
     def may_go(self, obs: dict[str, np.ndarray]) -> bool:
         """Apply the scenario's rule to the current estimates."""
         tracks = self.vehicles(obs)
-        if self.scenario == "AllWayStop":
+        if self.rules == "AllWayStop":
             return self._all_way(obs, tracks)
-        if self.scenario == "OccludedCrossing":
+        if self.rules == "OccludedCrossing":
             return self._crossing(obs, tracks)
         return self._left_turn(obs, tracks)
 
@@ -300,7 +306,19 @@ class _RuleLogic(_Base):
 
 
 class RuleHistoryPolicy(_RuleLogic):
-    """The rules from observations only, tracking every vehicle seen and extrapolating hidden ones."""
+    """The rules from observations only, tracking every vehicle seen and extrapolating hidden ones.
+
+    `track_memory_s`: how long a track is kept unseen (None: the env's REFERENCE_TRACK_MEMORY_S, else 10 s).
+    """
+
+    def __init__(self, env: gym.Env, track_memory_s: float | None = None) -> None:
+        u = env.unwrapped
+        memory = getattr(u, "REFERENCE_TRACK_MEMORY_S", TRACK_MEMORY_S) if track_memory_s is None else track_memory_s
+        if isinstance(memory, bool) or not isinstance(memory, (int, float)) or not (0 < float(memory) < float("inf")):
+            raise ValueError(f"track_memory_s={memory!r}: expected a finite number of seconds > 0")
+        self.track_memory_s = float(memory)
+        self.track_range_m = float(getattr(u, "REFERENCE_TRACK_RANGE_M", TRACK_RANGE_M))
+        super().__init__(env)
 
     def reset(self) -> None:
         """Forget the tracks."""
@@ -342,7 +360,8 @@ class RuleHistoryPolicy(_RuleLogic):
                 tr.departed = True
         # Drop tracks hidden too long or extrapolated far away.
         self.tracks = [tr for tr in self.tracks
-                       if self.t - tr.t_seen < 10.0 and np.linalg.norm(tr.predict(self.t)) < 150.0]
+                       if self.t - tr.t_seen < self.track_memory_s
+                       and np.linalg.norm(tr.predict(self.t)) < self.track_range_m]
 
     def vehicles(self, obs: dict[str, np.ndarray]) -> list[Track]:
         """All tracks, hidden ones extrapolated."""

@@ -1,0 +1,141 @@
+"""The long-horizon tier: the memdrive scenarios with the decisive event 30-60 s before the decision.
+
+Each class extends a scenario of the short tier and keeps its rules (`RULES`), right of way and violations;
+what changes is what the seed draws, so that a short observation window no longer holds the evidence:
+
+- OccludedCrossingLong: the ego queues behind a car held at its stop line for 30-36 s; corner buildings
+  hide the cross street, and a slow vehicle seen far away on the approach is, when the ego reaches its
+  line, hidden and too close to go (last seen >= 30 s earlier).
+- AllWayStopLong: a vehicle stalled in the box holds every approach for 20-40 s after the last of them
+  has stopped; when it leaves, the stop order set before it decides who goes.
+
+Every step's info adds `memory_event_time`: when the decisive evidence was last observed (s; -1.0 while
+the episode has none). docs/scenarios.md, "Long-horizon tier", says what each needs and measures the gap.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from memdrive.all_way_stop import AllWayStopEnv
+from memdrive.occluded_crossing import OccludedCrossingEnv
+from memdrive.vehicles import BOX, LANE_WIDTH, Vehicle, route_from_polyline
+
+LONG_CROSS_LEN = 320.0  # m of cross street before the box on the slow vehicle's lane (the standard lane is 160)
+# Seconds from the held car's release to the ego's stop at the line: the rule policies' mean on 60 seeds
+# (spread +-0.2 s; the expert stops 0.4 s sooner), so the hidden vehicle's time to the conflict is drawn
+# at the moment a memoryless policy would go.
+RELEASE_TO_STOP_S = 4.6
+
+
+def _long_cross_route(side: int) -> Any:
+    """A straight cross-street route from `side` (1 = east, 3 = west) with LONG_CROSS_LEN of approach."""
+    w = LANE_WIDTH / 2
+    x0 = BOX + LONG_CROSS_LEN
+    if side == 1:  # westbound, y = +2
+        pts = np.stack([np.linspace(x0, -BOX - 60.0, 4000), np.full(4000, w)], 1)
+        return route_from_polyline("E-straight-long", 1, 3, pts, LONG_CROSS_LEN, LONG_CROSS_LEN + 2 * BOX)
+    pts = np.stack([np.linspace(-x0, BOX + 60.0, 4000), np.full(4000, -w)], 1)
+    return route_from_polyline("W-straight-long", 3, 1, pts, LONG_CROSS_LEN, LONG_CROSS_LEN + 2 * BOX)
+
+
+class OccludedCrossingLongEnv(OccludedCrossingEnv):
+    """OccludedCrossing where the hidden vehicle was last seen >= 30 s before the ego's decision."""
+
+    SCENARIO = "OccludedCrossingLong"
+    RULES = "OccludedCrossing"
+    REFERENCE_TRACK_MEMORY_S = 90.0  # rule-history must keep a hidden track for the whole episode
+    REFERENCE_TRACK_RANGE_M = 400.0
+    SPEC = {
+        **OccludedCrossingEnv.SPEC,
+        "time_limit": (float, 1.0, 600.0, 80.0),
+        "sensor_range": (float, 10.0, 300.0, 200.0),
+        "ego_start_min": (float, 20.0, 150.0, 45.0),
+        "ego_start_max": (float, 20.0, 150.0, 55.0),
+        "wall_length_min": (float, 10.0, 150.0, 90.0),
+        "wall_length_max": (float, 10.0, 150.0, 105.0),
+        "hold_min": (float, 0.0, 120.0, 30.0),
+        "hold_max": (float, 0.0, 120.0, 36.0),
+        "hidden_speed_min": (float, 1.0, 15.0, 3.0),
+        "hidden_speed_max": (float, 1.0, 15.0, 3.6),
+    }
+    VALIDATED = {"policy_frequency": (3, 12)}
+
+    def _sample(self, rng: np.random.Generator) -> None:
+        c = self.config
+        d0 = float(rng.uniform(c["ego_start_min"], c["ego_start_max"]))
+        v0 = float(rng.uniform(7.5, 9.0))
+        ego_route = self.map.index[(0, "straight")]
+        self._spawn_ego(ego_route, d0, v0)
+        # The car ahead waits at the stop line (a delivery, a stall) and then drives on: the ego queues behind it.
+        self.hold_until = float(rng.uniform(c["hold_min"], c["hold_max"]))
+        self.vehicles.append(Vehicle(route=ego_route, s=self.s_target - 1.0 - 2.25, v=0.0, v_desired=9.0,
+                                     kind="held", wait_until=self.hold_until))
+        if c["occluders"] is not None:
+            self.occluder_rects = c["occluders"].copy()
+        else:
+            rects = []
+            for side in (-1.0, 1.0):  # corner buildings: from the line the cross street is hidden beyond ~8 m
+                near = float(rng.uniform(4.2, 4.6))
+                length = float(rng.uniform(c["wall_length_min"], c["wall_length_max"]))
+                gap = float(rng.uniform(0.5, 1.0))
+                depth = float(rng.uniform(4.0, 8.0))
+                x0, x1 = sorted((side * near, side * (near + length)))
+                rects.append((x0, -4.0 - gap - depth, x1, -4.0 - gap))
+            self.occluder_rects = np.array(rects)
+        t_decide = self.hold_until + RELEASE_TO_STOP_S
+        self.hidden_episode = bool(rng.random() < c["hidden_prob"])
+        main_side = int(rng.choice([1, 3]))
+        self.decisive: int | None = None
+        self.case = "none"
+        if self.hidden_episode or rng.random() < 0.5:
+            # Hidden: 3.4-4.8 s from the conflict at the decision (too close to go; hidden until the ego has
+            # crossed its line, so a peek does not reveal it); control: it reached the
+            # conflict 8-16 s before the decision, in view near the box (going at once is safe).
+            ttc = float(rng.uniform(3.4, 4.8)) if self.hidden_episode else -float(rng.uniform(8.0, 16.0))
+            route = self.map.add_route(_long_cross_route(main_side))
+            v = float(rng.uniform(c["hidden_speed_min"], c["hidden_speed_max"]))
+            conf = self.map.conflict(route, ego_route)
+            assert conf is not None
+            front = conf[0] - 1.2 - v * (t_decide + ttc)
+            if front >= 5.0:
+                self.decisive = len(self.vehicles)
+                self.vehicles.append(Vehicle(route=route, s=front - 2.25, v=v, v_desired=v, kind="slow"))
+                self.case = "hidden" if self.hidden_episode else "control"
+        for _ in range(int(rng.integers(0, c["n_background_max"] + 1))):
+            # Background: normal-speed cross traffic from the other side, past the box long before the release.
+            self._add_background(rng, 4 - main_side, ego_route, float(rng.uniform(3.0, 15.0)))
+        self.memory_event_time = -1.0
+
+    def _add_background(self, rng: np.random.Generator, side: int, ego_route: int, t_cross: float) -> None:
+        c = self.config
+        route = self.map.index[(side, "straight")]
+        v = float(rng.uniform(c["cross_speed_min"], c["cross_speed_max"]))
+        conf = self.map.conflict(route, ego_route)
+        assert conf is not None
+        front = conf[0] - v * t_cross
+        if front < 5.0 or any(o.route == route and abs(o.front - front) < 2.0 * max(v, o.v)
+                              for o in self.vehicles[1:]):
+            return
+        self.vehicles.append(Vehicle(route=route, s=front - 2.25, v=v, v_desired=v))
+
+    def _npc_walls(self, i: int) -> list[float]:
+        v = self.vehicles[i]
+        if v.kind == "held" and self.t < v.wait_until:
+            return [self._route(v).s_line - 1.0]
+        return []
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        obs = super()._observe()
+        if self.decisive is not None and self._last_visible[self.decisive]:
+            self.memory_event_time = float(round(self.t, 6))
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        return {**super()._info(), "memory_event_time": float(self.memory_event_time)}
+
+    def _scenario_extra(self) -> dict[str, Any]:
+        """The case drawn, when the held car is released, and the slow vehicle's index (None if none)."""
+        return {**super()._scenario_extra(), "hold_until": round(self.hold_until, 3), "decisive": self.decisive}
