@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from memdrive.all_way_stop import AllWayStopEnv
+from memdrive.all_way_stop import EGO_BRAKE, AllWayStopEnv
 from memdrive.occluded_crossing import OccludedCrossingEnv
-from memdrive.vehicles import BOX, LANE_WIDTH, Vehicle, route_from_polyline
+from memdrive.vehicles import BOX, LANE_WIDTH, STOP_BRAKE_START, Vehicle, route_from_polyline
 
 LONG_CROSS_LEN = 320.0  # m of cross street before the box on the slow vehicle's lane (the standard lane is 160)
 # Seconds from the held car's release to the ego's stop at the line: the rule policies' mean on 60 seeds
@@ -139,3 +139,67 @@ class OccludedCrossingLongEnv(OccludedCrossingEnv):
     def _scenario_extra(self) -> dict[str, Any]:
         """The case drawn, when the held car is released, and the slow vehicle's index (None if none)."""
         return {**super()._scenario_extra(), "hold_until": round(self.hold_until, 3), "decisive": self.decisive}
+
+
+class AllWayStopLongEnv(AllWayStopEnv):
+    """AllWayStop where a vehicle stalled in the box holds everyone 20-40 s after the last stop."""
+
+    SCENARIO = "AllWayStopLong"
+    RULES = "AllWayStop"
+    REFERENCE_TRACK_MEMORY_S = 90.0
+    SPEC = {
+        **AllWayStopEnv.SPEC,
+        "time_limit": (float, 1.0, 600.0, 100.0),
+        "hold_min": (float, 0.0, 120.0, 20.0),
+        "hold_max": (float, 0.0, 120.0, 40.0),
+    }
+    VALIDATED = {**AllWayStopEnv.VALIDATED}
+
+    def _sample(self, rng: np.random.Generator) -> None:
+        super()._sample(rng)
+        c = self.config
+        b = STOP_BRAKE_START
+        ego = self.ego
+        d0, v0 = self.s_target - ego.front, ego.v
+        t_ego = (d0 - 1.0 - v0**2 / (2 * EGO_BRAKE)) / v0 + v0 / EGO_BRAKE - 0.57  # as AllWayStopEnv plans it
+        # Planned stop time of the first vehicle on each approach (a queued one stops only after its leader left).
+        planned: dict[int, float] = {}
+        for v in self.vehicles[1:]:
+            a = self._route(v).approach
+            if a in planned:
+                continue
+            if v.t_stop is not None:
+                planned[a] = float(v.t_stop)
+            else:
+                dist = self._route(v).s_line - 1.0 - v.front
+                planned[a] = (dist - v.v**2 / (2 * b)) / max(v.v, 0.1) + v.v / b
+        self.case = "alone" if not planned else ("ego_later" if min(planned.values()) < t_ego else "ego_first")
+        t_last = max([t_ego, *planned.values()])
+        # Released `hold` s after the last planned stop (+1 s: a policy may stop a little after the plan).
+        self.hold_until = t_last + 1.0 + float(rng.uniform(c["hold_min"], c["hold_max"]))
+        side = int(rng.choice([1, 2, 3]))
+        route = self.map.index[(side, "straight")]
+        r = self.map.routes[route]
+        self.vehicles.append(Vehicle(route=route, s=r.s_line + BOX, v=0.0, v_desired=8.0, kind="stalled",
+                                     departed=True, wait_until=self.hold_until))
+        self.memory_event_time = -1.0
+
+    def _npc_walls(self, i: int) -> list[float]:
+        v = self.vehicles[i]
+        if v.kind == "stalled":
+            return [v.front] if self.t < v.wait_until else []
+        return super()._npc_walls(i)
+
+    def _post_physics(self) -> None:
+        super()._post_physics()
+        if self.t < self.hold_until:  # the order is what it is when the box clears
+            stops = [s for s in [self.ego_t_stop, *(v.t_stop for v in self.vehicles[1:])] if s is not None]
+            if stops:
+                self.memory_event_time = float(round(max(stops), 6))
+
+    def _info(self) -> dict[str, Any]:
+        return {**super()._info(), "memory_event_time": float(self.memory_event_time)}
+
+    def _scenario_extra(self) -> dict[str, Any]:
+        """The case drawn (who stops first) and when the stalled vehicle leaves the box."""
+        return {**super()._scenario_extra(), "case": self.case, "hold_until": round(self.hold_until, 3)}
