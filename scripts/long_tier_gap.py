@@ -1,0 +1,141 @@
+"""Memory gap of the long-horizon tier: the reference policies on the memdrive/*Long-v0 ids.
+
+    python scripts/long_tier_gap.py --episodes 100 --seed 100000 --json docs/results/long-tier/gap.json
+
+For each env and policy: the docs/metrics.md rates (Wilson 95% intervals, memdrive.metrics) over all episodes
+and over the episodes that need memory, rule-history minus rule-memoryless on the same seeds (bootstrap 95%),
+how old the decisive evidence is at the decision, and what one episode costs in wall time. numpy only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import memdrive
+import numpy as np
+from memdrive.metrics import aggregate, episode_record, paired_difference, wilson_interval
+
+# The episodes whose decision needs the old evidence (scenario_params()["case"]).
+MEMORY_CASES = {"OccludedCrossingLong": "hidden", "AllWayStopLong": "ego_later"}
+RATES = ("success_rate", "go_sr", "violation_rate", "collision_rate", "timeout_rate")
+
+
+def run_episode(env: gym.Env, policy: Any, seed: int) -> dict[str, Any]:
+    """One episode: its metrics record, case, and the age of the decisive evidence at the decision."""
+    u = env.unwrapped
+    obs, info = env.reset(seed=seed)
+    policy.reset()
+    infos, age, window, hidden = [], None, None, None
+    done = False
+    while not done:
+        obs, _, term, trunc, info = env.step(policy.act(obs))
+        infos.append(info)
+        done = term or trunc
+        if age is not None:
+            continue
+        # The decision: the ego's stop at its line (crossing), the moment the box clears (all-way stop).
+        if u.SCENARIO == "OccludedCrossingLong" and u.ego_t_stop is not None:
+            hidden = u.decisive is not None and not bool(u._last_visible[u.decisive])
+        elif not (u.SCENARIO == "AllWayStopLong" and u.t >= u.hold_until):
+            continue
+        event = info["memory_event_time"]
+        age = info["time"] - event if event >= 0 else float("nan")
+        # How far back a window must reach: to the evidence, and for the stop order to the ego's own stop.
+        since = event if u.SCENARIO == "OccludedCrossingLong" else min(u.ego_t_stop or info["time"], event)
+        window = info["time"] - since if event >= 0 else float("nan")
+    return {"record": episode_record(infos), "case": u.case, "age": age, "window": window, "hidden": hidden,
+            "steps": len(infos)}
+
+
+def _rate(k: int, n: int) -> dict[str, Any]:
+    ci = wilson_interval(k, n)
+    return {"value": k / n if n else None, "ci95": list(ci) if ci else None, "counts": [k, n]}
+
+
+def _spread(xs: list[float]) -> dict[str, float] | None:
+    a = np.asarray([x for x in xs if x is not None and np.isfinite(x)], dtype=float)
+    if not a.size:
+        return None
+    return {"min": round(float(a.min()), 2), "median": round(float(np.median(a)), 2), "max": round(float(a.max()), 2)}
+
+
+def measure(env_id: str, policy_name: str, seeds: range) -> dict[str, Any]:
+    """All episodes of one (env, policy) cell, summarised (no per-step data)."""
+    env = gym.make(env_id)
+    policy = memdrive.make_policy(policy_name, env)
+    t0 = time.perf_counter()
+    runs = [run_episode(env, policy, s) for s in seeds]
+    wall = time.perf_counter() - t0
+    case = MEMORY_CASES[env.unwrapped.SCENARIO]
+    mem = [r for r in runs if r["case"] == case]
+    agg = aggregate([r["record"] for r in runs])
+    out: dict[str, Any] = {
+        "episodes": len(runs),
+        "rates": {m: {"value": agg["metrics"][m], "ci95": agg["ci95"][m], "counts": agg["counts"][m]} for m in RATES},
+        "cases": {c: sum(r["case"] == c for r in runs) for c in sorted({r["case"] for r in runs})},
+        "memory_case": case,
+        "memory_success": _rate(sum(r["record"]["success"] for r in mem), len(mem)),
+        "nominal_success": _rate(sum(r["record"]["success"] for r in runs if r["case"] != case),
+                                 sum(r["case"] != case for r in runs)),
+        "evidence_age_s": _spread([r["age"] for r in mem]),
+        "window_needed_s": _spread([r["window"] for r in mem]),
+        "episode_s": _spread([r["record"]["end_time_s"] for r in runs]),
+        "wall_s_per_episode": round(wall / len(runs), 4),
+        "ms_per_step": round(1000 * wall / sum(r["steps"] for r in runs), 3),
+    }
+    if env.unwrapped.SCENARIO == "OccludedCrossingLong":
+        out["hidden_at_decision"] = [sum(bool(r["hidden"]) for r in mem), len(mem)]
+    out["_records"] = [r["record"] for r in runs]
+    out["_memory_seeds"] = [int(r["record"]["seed"]) for r in mem]
+    return out
+
+
+def main() -> None:
+    """Measure every (env, policy) cell and write the JSON."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--envs", nargs="+", default=list(memdrive.ENV_IDS_LONG))
+    p.add_argument("--policies", nargs="+", default=["expert", "rule-history", "rule-memoryless"])
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=100000)
+    p.add_argument("--json", type=Path, default=Path("docs/results/long-tier/gap.json"))
+    args = p.parse_args()
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes {args.episodes}: expected >= 1")
+    for e in args.envs:
+        if e not in memdrive.ENV_IDS_LONG:
+            raise SystemExit(f"--envs {e!r}: expected ids among {list(memdrive.ENV_IDS_LONG)}")
+    seeds = range(args.seed, args.seed + args.episodes)
+    result: dict[str, Any] = {"episodes": args.episodes, "seed": args.seed, "machine": platform.processor() or
+                              platform.machine(), "envs": {}}
+    for env_id in args.envs:
+        cells = {pol: measure(env_id, pol, seeds) for pol in args.policies}
+        gap: dict[str, Any] = {}
+        if {"rule-history", "rule-memoryless"} <= cells.keys():
+            h, m = cells["rule-history"], cells["rule-memoryless"]
+            mem_seeds = set(h["_memory_seeds"])
+            for name, only in (("all", None), ("memory", mem_seeds)):
+                d = paired_difference([r for r in h["_records"] if only is None or int(r["seed"]) in only],
+                                      [r for r in m["_records"] if only is None or int(r["seed"]) in only],
+                                      "success_rate")
+                gap[name] = {"diff": d["diff"], "ci95": d["ci95"], "n_pairs": d["n_pairs"]}
+        for c in cells.values():
+            del c["_records"], c["_memory_seeds"]
+        result["envs"][env_id] = {"policies": cells, "history_minus_memoryless_success": gap}
+        for pol, c in cells.items():
+            print(f"{env_id} {pol}: success {c['rates']['success_rate']['value']:.3f} memory "
+                  f"{c['memory_success']['value']} nominal {c['nominal_success']['value']} age {c['evidence_age_s']} "
+                  f"wall/ep {c['wall_s_per_episode']} s")
+        print(f"{env_id} history - memoryless: {gap}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
