@@ -90,8 +90,9 @@ def test_same_seed_same_episode_within_and_across_processes() -> None:
     for env_id in (OC, AWS):
         a = _digest(env_id, 21)
         assert a == _digest(env_id, 21) and a != _digest(env_id, 22)
-    code = ("import sys; sys.path.insert(0, 'tests'); from test_memdrive_long import _digest, OC, AWS; "
-            "print(_digest(OC, 21), _digest(AWS, 21))")
+    # Another scenario built first adds its own route first: the episode (and scenario_params) must not change.
+    code = ("import sys; sys.path.insert(0, 'tests'); import gymnasium as gym; from test_memdrive_long import _digest, "
+            "OC, AWS; gym.make('memdrive/UnprotectedLeft-v0'); print(_digest(OC, 21), _digest(AWS, 21))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == [_digest(OC, 21), _digest(AWS, 21)]
 

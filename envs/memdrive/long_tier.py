@@ -136,6 +136,13 @@ class OccludedCrossingLongEnv(OccludedCrossingEnv):
     def _info(self) -> dict[str, Any]:
         return {**super()._info(), "memory_event_time": float(self.memory_event_time)}
 
+    def _describe_spawn(self) -> dict[str, Any]:
+        out = super()._describe_spawn()
+        for desc, v in zip(out["vehicles"], self.vehicles, strict=True):
+            if self._route(v).turn == "custom":  # by name: its index depends on which envs the process built first
+                desc["route"] = self._route(v).name
+        return out
+
     def _scenario_extra(self) -> dict[str, Any]:
         """The case drawn, when the held car is released, and the slow vehicle's index (None if none)."""
         return {**super()._scenario_extra(), "hold_until": round(self.hold_until, 3), "decisive": self.decisive}
