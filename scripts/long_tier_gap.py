@@ -2,7 +2,7 @@
 
     python scripts/long_tier_gap.py --episodes 100 --seed 100000 --json docs/results/long-tier/gap.json
 
-For each env and policy: the docs/metrics.md rates (Wilson 95% intervals, memdrive.metrics) over all episodes
+rule-history-10s is rule-history with the short tier's 10 s of track memory. For each env and policy: the docs/metrics.md rates (Wilson 95% intervals, memdrive.metrics) over all episodes
 and over the episodes that need memory, rule-history minus rule-memoryless on the same seeds (bootstrap 95%),
 how old the decisive evidence is at the decision, and what one episode costs in wall time. numpy only.
 """
@@ -19,6 +19,7 @@ from typing import Any
 import gymnasium as gym
 import memdrive
 import numpy as np
+from memdrive.experts import RuleHistoryPolicy
 from memdrive.metrics import aggregate, episode_record, paired_difference, wilson_interval
 
 # The episodes whose decision needs the old evidence (scenario_params()["case"]).
@@ -65,10 +66,17 @@ def _spread(xs: list[float]) -> dict[str, float] | None:
     return {"min": round(float(a.min()), 2), "median": round(float(np.median(a)), 2), "max": round(float(a.max()), 2)}
 
 
+def make(policy_name: str, env: gym.Env) -> Any:
+    """A reference policy by name; `rule-history-<S>s` is rule-history keeping hidden tracks for S seconds."""
+    if policy_name.startswith("rule-history-") and policy_name.endswith("s"):
+        return RuleHistoryPolicy(env, track_memory_s=float(policy_name[len("rule-history-"):-1]))
+    return memdrive.make_policy(policy_name, env)
+
+
 def measure(env_id: str, policy_name: str, seeds: range) -> dict[str, Any]:
     """All episodes of one (env, policy) cell, summarised (no per-step data)."""
     env = gym.make(env_id)
-    policy = memdrive.make_policy(policy_name, env)
+    policy = make(policy_name, env)
     t0 = time.perf_counter()
     runs = [run_episode(env, policy, s) for s in seeds]
     wall = time.perf_counter() - t0
@@ -100,7 +108,8 @@ def main() -> None:
     """Measure every (env, policy) cell and write the JSON."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=list(memdrive.ENV_IDS_LONG))
-    p.add_argument("--policies", nargs="+", default=["expert", "rule-history", "rule-memoryless"])
+    p.add_argument("--policies", nargs="+", default=["expert", "rule-history", "rule-memoryless", "rule-history-10s"],
+                   help="reference policy names, or rule-history-<S>s: rule-history with S s of track memory")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=100000)
     p.add_argument("--json", type=Path, default=Path("docs/results/long-tier/gap.json"))
