@@ -56,7 +56,7 @@ def test_no_reference_to_documents_outside_the_repository() -> None:
 
 # Pages another branch owns: they are held to these rules once their owner has edited them (the README and every
 # other page already are). docs/scenarios.md still cites the notebook in two sentences of its text.
-OWNED_ELSEWHERE = {"docs/scenarios.md"}
+OWNED_ELSEWHERE: set[str] = set()
 USER_PAGES = [p for p in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
               if str(p.relative_to(ROOT)) not in OWNED_ELSEWHERE]
 
