@@ -34,6 +34,7 @@ import numpy as np
 
 from compact_agent.checks import require_int
 from compact_agent.io import atomic_write_text, sha256_file
+from compact_agent.rollout import make_env, resolve_policy
 
 # Pose keys the trajectory tokenizer needs at every step (docs/contracts.md).
 POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
@@ -235,13 +236,6 @@ class _CollectionLock:
         self.fd = None
 
 
-def make_policy(name: str, env: gym.Env) -> Any:
-    """Policy object with `reset()` and `act(obs)`, by name (`compact_agent.rollout.resolve_policy`)."""
-    from compact_agent.rollout import resolve_policy
-
-    return resolve_policy(name, env)
-
-
 # ---------------------------------------------------------------------------------------------- episodes
 
 
@@ -344,13 +338,6 @@ def _episode_path(staging: Path, index: int) -> Path:
 _WORKER: dict[str, Any] = {}
 
 
-def make_env(env_id: str) -> gym.Env:
-    """`gym.make(env_id)` with the memdrive ids registered (`compact_agent.rollout.make_env`)."""
-    from compact_agent.rollout import make_env as _make_env
-
-    return _make_env(env_id)
-
-
 def _worker_init(env_id: str, policy_name: str) -> None:
     # Only remember the job: the env and the policy are built on the first task, where an error
     # propagates to the parent (an initializer that raises would only break the pool).
@@ -365,7 +352,7 @@ def _worker_episode(task: tuple[int, int]) -> tuple[int, dict[str, np.ndarray]]:
     index, seed = task
     if "env" not in _WORKER:
         env = make_env(_WORKER["env_id"])
-        _WORKER.update(env=env, policy=make_policy(_WORKER["policy_name"], env))
+        _WORKER.update(env=env, policy=resolve_policy(_WORKER["policy_name"], env))
     return index, run_episode(_WORKER["env"], _WORKER["policy"], seed)
 
 
@@ -495,7 +482,7 @@ def compress_hdf5(path: Path, level: int = 4) -> None:
     """
     import h5py
 
-    from compact_agent.evaluate import atomic_path
+    from compact_agent.io import atomic_path
 
     def copy(src: Any, dst: Any) -> None:
         for k, v in src.attrs.items():
@@ -562,7 +549,7 @@ def collect(
     cfg = RunConfig(env_id, policy, episodes, seed, dataset_id)
     # Fail on a bad env id or policy name before anything is written.
     probe = make_env(env_id)
-    make_policy(policy, probe)
+    resolve_policy(policy, probe)
     probe.close()
     with _CollectionLock(out, dataset_id):
         return _collect_locked(cfg, out, workers, resume, progress, backend, address)

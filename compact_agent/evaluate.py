@@ -34,11 +34,8 @@ from memdrive.metrics import (
 from tqdm import tqdm
 
 from compact_agent.checks import require_int
-from compact_agent.io import atomic_path, write_json  # noqa: F401  (write_json: re-exported)
+from compact_agent.io import atomic_path, write_json
 from compact_agent.ray_backend import add_backend_arguments, check_backend
-
-# Env and policy plumbing lives in compact_agent.rollout (shared with collect, render, bench, train); these
-# names stay importable from here.
 from compact_agent.rollout import (
     EXPERT,
     PolicySpec,

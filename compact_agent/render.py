@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from compact_agent.checks import require_int
-from compact_agent.evaluate import atomic_path
+from compact_agent.io import atomic_path
 from compact_agent.rollout import PolicySpec, make_env, resolve_policy, to_env_action
 
 

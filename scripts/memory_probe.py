@@ -160,7 +160,7 @@ def main() -> None:
                   f"{100 * r['test_accuracy']:.1f} [{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}] "
                   f"(n={r['n_test']}) | {100 * r['majority_baseline']:.1f} |", flush=True)
     if args.json:
-        from compact_agent.evaluate import write_json
+        from compact_agent.io import write_json
 
         write_json(args.json, {"episodes": args.episodes, "seed": args.seed, "probes": rows})
 

@@ -151,7 +151,7 @@ def test_bad_names_exit_2_before_any_work(
 
 @pytest.mark.parametrize("algo, expected, steps", [("dqn", "DQN", 300), ("recurrent-ppo", "RecurrentPPO", 128)])
 def test_sb3_dqn_and_recurrent_ppo_save_and_load_as_policies(tmp_path: Path, algo: str, expected: str, steps: int) -> None:
-    from compact_agent.evaluate import make_env, resolve_policy, run_episode
+    from compact_agent.rollout import make_env, resolve_policy, run_episode
     from compact_agent.sb3 import sb3_algorithm
 
     model = tmp_path / f"{algo}.zip"

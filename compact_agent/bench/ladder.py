@@ -30,7 +30,9 @@ from memdrive.metrics import aggregate, paired_difference
 
 from compact_agent.bench.suite import PAIRED_METRICS, _diff_cell, _pct, load_cell, slug
 from compact_agent.checks import require_int
-from compact_agent.evaluate import EXPERT, atomic_path, evaluate, write_json
+from compact_agent.evaluate import evaluate
+from compact_agent.io import atomic_path, write_json
+from compact_agent.rollout import EXPERT
 
 LADDER_VERSION = 1
 # Table I columns: metric key, header (rates in %, errors in m / s).

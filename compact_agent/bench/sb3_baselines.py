@@ -110,7 +110,7 @@ def _settings(env_id: str, algo: str, seed: int, n_envs: int, extractor: str, pa
 def _save_checkpoint(path: Path, model: Any, state: dict[str, Any]) -> None:
     from safetensors.torch import save_file
 
-    from compact_agent.evaluate import atomic_path
+    from compact_agent.io import atomic_path
     from compact_agent.train.checkpoint import flatten_optimizers
 
     # Clones: SB3 policies share their features extractor between actor and critic, safetensors refuses aliases.
@@ -170,7 +170,7 @@ def train_baseline(
     import torch
     from stable_baselines3.common.env_util import make_vec_env
 
-    from compact_agent.evaluate import atomic_path, write_json
+    from compact_agent.io import atomic_path, write_json
     from compact_agent.rollout import make_env
     from compact_agent.sb3 import MemDriveExtractor, algo_class
 

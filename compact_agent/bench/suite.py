@@ -27,7 +27,8 @@ from typing import Any
 from memdrive.metrics import RATE_METRICS, aggregate, paired_difference
 
 from compact_agent.checks import require_int
-from compact_agent.evaluate import atomic_path, evaluate, write_json
+from compact_agent.evaluate import evaluate
+from compact_agent.io import atomic_path, write_json
 from compact_agent.rollout import EXPERT, make_env, resolve_policy
 
 CELL_VERSION = 1

@@ -302,7 +302,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{e[f'episodes_per_s_batch{args.eval_batch}_workers{args.eval_workers}']:.2f} episodes/s "
                   f"(x{e['batched_workers_speedup']:.2f} the one-env path)")
     if args.json:
-        from compact_agent.evaluate import write_json
+        from compact_agent.io import write_json
 
         write_json(args.json, result)
     return 0

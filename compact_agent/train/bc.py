@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from compact_agent.policy import get_model
+
 if TYPE_CHECKING:
     from compact_agent.train.run import Run
 
@@ -96,7 +98,7 @@ def bc_data(run: Run) -> BCData:
         return run.cache["bc_data"]
     from compact_agent.trajectory import TrajectoryTokenizer
 
-    cfg = model_of(run.actor).cfg
+    cfg = get_model(run.actor).cfg
     tok_file = run.out / TOKENIZER_FILE
     if tok_file.is_file():  # a resumed run keeps the bins it started with
         tok = TrajectoryTokenizer.load(tok_file)
@@ -151,13 +153,6 @@ def read_rows(path: Path) -> TensorDict:
 
 
 # ----------------------------------------------------------------------------------------------- helpers
-
-
-def model_of(actor: Any) -> Any:
-    """The CompactVA network inside an actor."""
-    from compact_agent.policy import get_model
-
-    return get_model(actor)
 
 
 def make_model(env: Any, recipe: Any) -> Any:
@@ -215,7 +210,7 @@ def _fit(run: Run, data: BCData, opt: torch.optim.Optimizer, counter: str, total
     from compact_agent.backbone import compute_bc_loss, update_codebook
 
     b = run.recipe.bc
-    model = model_of(run.actor)
+    model = get_model(run.actor)
     span = model.cfg.span
     length = 2 * b.T
     step = run.state[counter]
@@ -258,7 +253,7 @@ def train_bc(run: Run) -> None:
     """The BC phase: `bc.steps` updates on the expert datasets (resumes at the saved step)."""
     b = run.recipe.bc
     data = bc_data(run)
-    model = model_of(run.actor)
+    model = get_model(run.actor)
     opt = make_optimizer(model, b.lr, b.weight_decay)
     run.restore("bc", optimizers={"bc": opt})
     t0, c0 = time.perf_counter(), time.process_time()
@@ -274,7 +269,7 @@ def train_dagger(run: Run) -> None:
     """DAgger rounds: roll out the student, relabel with the expert, aggregate, fine-tune `dagger.steps`."""
     g, b = run.recipe.dagger, run.recipe.bc
     data = bc_data(run)
-    model = model_of(run.actor)
+    model = get_model(run.actor)
     opt = make_optimizer(model, b.lr, b.weight_decay)
     run.restore("dagger", optimizers={"dagger": opt})
     t0, c0 = time.perf_counter(), time.process_time()
@@ -307,7 +302,7 @@ def dagger_rollouts(run: Run, round_: int) -> tuple[TensorDict, dict[str, float]
 
     g = run.recipe.dagger
     tok = run.cache["tokenizer"]
-    model = model_of(run.actor)
+    model = get_model(run.actor)
     model.eval()
     beta = g.beta * g.beta_decay**round_
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ROW_KEYS}
