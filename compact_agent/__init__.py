@@ -22,6 +22,8 @@ _EXPORTS = {
     "load": "compact_agent.saving",
     "load_stepper": "compact_agent.stepper",
     "load_pretrained": "compact_agent.saving",
+    "load_policy": "compact_agent.gym_policy",
+    "GymPolicy": "compact_agent.gym_policy",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -55,6 +55,7 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
                          "'pretrained:NAME' or 'module:factory'")
     if ":" in name and not name.startswith(("checkpoint:", "sb3:", "pretrained:")):
         return _from_factory(name, env)
+    label = name  # named in the errors as the user wrote it
     if name.startswith("pretrained:"):
         from compact_agent.pretrained import pretrained_dir
 
@@ -72,9 +73,12 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
             if prefix == "checkpoint:":
                 # Imported here so that evaluating rule policies never pays for importing torch.
                 from compact_agent.checks import resolve_device
+                from compact_agent.scenarios import check_fits
                 from compact_agent.stepper import load_stepper
 
-                return load_stepper(checkpoint_dir(path), env, device=str(resolve_device(device)))
+                directory = checkpoint_dir(path)
+                check_fits(directory, env, label=label)  # another scenario or layout: one line naming it
+                return load_stepper(directory, env, device=str(resolve_device(device)))
             try:
                 import importlib
 

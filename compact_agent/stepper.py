@@ -100,7 +100,13 @@ class BatchStepper:
 
 def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True,
                  device: str = "cpu") -> Stepper:
-    """A Stepper from a checkpoint (on `device`); with `env`, checks its observation/action layout matches."""
+    """A Stepper from a checkpoint directory, `checkpoint:PATH` or `pretrained:NAME` (on `device`); with
+    `env`, checks that it was trained for the env's scenario and observation/action layout."""
+    from compact_agent.scenarios import check_fits, checkpoint_path
+
+    path = checkpoint_path(path)
+    if env is not None:
+        check_fits(path, env)
     model = load_model(path).to(device)
     if env is not None:
         cfg = config_for_env(env, config=model.cfg)

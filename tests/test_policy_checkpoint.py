@@ -94,7 +94,7 @@ def test_load_stepper_checks_the_env_layout(tmp_path) -> None:
             self.observation_space = gym.spaces.Dict({**self.observation_space.spaces,
                                                       "objects": gym.spaces.Box(-1, 1, (6, 7), np.float32)})
 
-    with pytest.raises(ValueError, match="does not match"):
+    with pytest.raises(ValueError, match="the env has 6 object rows, the policy was trained on 8"):
         ca.load_stepper(path, Wider())
     stepper = ca.load_stepper(path, FakeMemdriveEnv())
     obs, _ = FakeMemdriveEnv().reset(seed=0)
