@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 CHECKSUMS = "checksums.json"
+# "1" lets checkpoints without CHECKSUMS load (`--allow-unverified` sets it, so spawned workers inherit it).
+ALLOW_UNVERIFIED_ENV = "COMPACT_AGENT_ALLOW_UNVERIFIED"
 
 
 def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
@@ -92,7 +94,8 @@ def write_checksums(directory: Path, names: Iterable[str]) -> dict[str, str]:
 def verify_checksums(directory: Path, expected: Mapping[str, str] | None = None) -> None:
     """Raise ValueError naming the first file whose sha256 differs from `checksums.json` (or `expected`).
 
-    A directory without a manifest (written before checksums existed) passes: there is nothing to compare.
+    A directory without a manifest passes here (there is nothing to compare): the loaders that must refuse
+    unverified files check for the manifest themselves (`compact_agent.saving.load_model`).
     """
     if expected is None:
         f = directory / CHECKSUMS

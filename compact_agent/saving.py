@@ -18,7 +18,14 @@ from safetensors.torch import load_file, save_file
 
 from compact_agent.backbone import CompactVA
 from compact_agent.config import CompactVAConfig
-from compact_agent.io import CHECKSUMS, verify_checksums, write_checksums
+from compact_agent.io import (
+    ALLOW_UNVERIFIED_ENV,
+    CHECKSUMS,
+    atomic_write_text,
+    sha256_file,
+    verify_checksums,
+    write_checksums,
+)
 from compact_agent.policy import CompactVAActor, actor_from_model, get_model
 
 CONFIG_FILE = "config.json"
@@ -86,8 +93,14 @@ def save(actor: Any, path: str | os.PathLike[str]) -> Path:
     return dest
 
 
-def load_model(path: str | os.PathLike[str]) -> CompactVA:
-    """Load a CompactVA network from a checkpoint directory (safetensors + JSON only, never pickles)."""
+def load_model(path: str | os.PathLike[str], allow_unverified: bool = False) -> CompactVA:
+    """Load a CompactVA network from a checkpoint directory (safetensors + JSON only, never pickles).
+
+    Every file listed in `checksums.json` must match its sha256. A directory without `checksums.json` is
+    refused unless `allow_unverified=True` (or the environment variable COMPACT_AGENT_ALLOW_UNVERIFIED=1,
+    which `--allow-unverified` sets); `compact-agent checkpoint seal DIR` records the checksums of a
+    directory you trust.
+    """
     d = Path(path)
     if not d.is_dir():
         raise FileNotFoundError(f"{d}: checkpoint directory not found")
@@ -100,6 +113,10 @@ def load_model(path: str | os.PathLike[str]) -> CompactVA:
         raise ValueError(f"{d}: unexpected files {sorted(extra)}; refusing to load anything but "
                          f"{CONFIG_FILE}, {WEIGHTS_FILE} (+ {sorted(_ALLOWED_EXTRA)})")
     cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
+    if CHECKSUMS not in names and not (allow_unverified or os.environ.get(ALLOW_UNVERIFIED_ENV) == "1"):
+        raise ValueError(f"{d}: no {CHECKSUMS}, so its files cannot be verified; if you trust this directory, "
+                         f"record them with `compact-agent checkpoint seal {d}` (or load it with "
+                         "allow_unverified=True / --allow-unverified)")
     verify_checksums(d)  # flipped bytes inside the tensor data would otherwise load silently
     try:
         cfg = CompactVAConfig.from_json(cfg_path.read_text())
@@ -121,9 +138,25 @@ def load_model(path: str | os.PathLike[str]) -> CompactVA:
     return model.eval()
 
 
-def load(path: str | os.PathLike[str]) -> CompactVAActor:
-    """Load an actor saved by `save`."""
-    return actor_from_model(load_model(path))
+def load(path: str | os.PathLike[str], allow_unverified: bool = False) -> CompactVAActor:
+    """Load an actor saved by `save` (`allow_unverified`: see `load_model`)."""
+    return actor_from_model(load_model(path, allow_unverified=allow_unverified))
+
+
+def seal(path: str | os.PathLike[str]) -> dict[str, str]:
+    """Write `checksums.json` for a checkpoint directory you trust that has none; return {file: sha256}.
+
+    The directory must load (with its layout and weights consistent). One that already has checksums is
+    verified instead: a mismatch is a ValueError, never re-sealed over.
+    """
+    d = Path(path)
+    if (d / CHECKSUMS).is_file():
+        verify_checksums(d)  # a corrupted file must not be blessed by a fresh manifest
+        return dict(json.loads((d / CHECKSUMS).read_text()))
+    load_model(d, allow_unverified=True)
+    sums = {n: sha256_file(d / n) for n in (CONFIG_FILE, WEIGHTS_FILE)}
+    atomic_write_text(d / CHECKSUMS, json.dumps(sums, indent=1))  # in a directory in use: never half a manifest
+    return sums
 
 
 def load_pretrained(name: str) -> CompactVAActor:

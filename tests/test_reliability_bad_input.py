@@ -132,8 +132,8 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _copy_ck(src: Path, tmp_path: Path) -> Path:
     """A copy without `checksums.json`: these tests edit files by hand to reach the checks behind the
-    checksum (a checkpoint written by an older version has no manifest; tests/test_checkpoint_integrity.py
-    covers the checksum itself)."""
+    checksum (loaded with `allow_unverified=True`, as a checkpoint written by hand has no manifest;
+    tests/test_checkpoint_integrity.py covers the checksum itself)."""
     dst = tmp_path / "ck"
     shutil.copytree(src, dst)
     (dst / "checksums.json").unlink(missing_ok=True)
@@ -154,7 +154,7 @@ def test_latent_size_mismatch_between_config_and_weights(checkpoint: Path, tmp_p
     (ck / "config.json").write_text(json.dumps(cfg))
     before = _snapshot(ck)
     with pytest.raises(Exception) as err:
-        cp.load(ck)
+        cp.load(ck, allow_unverified=True)
     assert "size mismatch" in str(err.value) or "d_latent" in str(err.value)
     assert _snapshot(ck) == before
 
@@ -167,7 +167,7 @@ def test_latent_size_mismatch_is_a_value_error_naming_the_checkpoint(checkpoint:
     cfg["d_latent"] = 16
     (ck / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ValueError, match=str(ck)):
-        cp.load(ck)
+        cp.load(ck, allow_unverified=True)
 
 
 # ------------------------------------------------------------------------------------------- observations
