@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -18,8 +19,11 @@ _COMMANDS: list[tuple[str, str, str]] = [
     ("pretrained", "compact_agent.pretrained_cli", "list the shipped pretrained policies (`pretrained NAME` shows one)"),
     ("eval", "compact_agent.evaluate", "closed-loop evaluation of a policy on a memdrive env"),
     ("bench", "compact_agent.bench.cli", "benchmarks: `bench env | efficiency | suite | ladder | reward | train-speed`"),
-    ("render", "compact_agent.render", "render episodes of a policy to a GIF"),
+    ("render", "compact_agent.render", "render episodes of one or two policies to an annotated GIF"),
+    ("train-sb3", "compact_agent.cli", "train a stable-baselines3 baseline (PPO, RecurrentPPO, DQN) on a memdrive env"),
 ]
+# Commands that load checkpoints by name get `--allow-unverified` (checkpoints without checksums.json).
+_LOADS_CHECKPOINTS = ("collect", "eval", "render")
 
 
 class UsageError(Exception):
@@ -27,13 +31,42 @@ class UsageError(Exception):
 
 
 def _load(module: str) -> tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]:
+    if module == __name__:  # a thin command defined here
+        return _train_sb3_arguments, _train_sb3_run
     mod = importlib.import_module(module)
     return mod.add_arguments, mod.run
 
 
+def _train_sb3_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of `python -m compact_agent.bench.sb3_baselines`, which `train-sb3` runs."""
+    from compact_agent.bench.sb3_baselines import build_parser as sb3_parser
+
+    for action in sb3_parser()._actions:  # its one argument table, so the two cannot drift apart
+        if not isinstance(action, argparse._HelpAction):
+            parser._add_action(action)
+
+
+def _train_sb3_run(args: argparse.Namespace) -> int:
+    """Train, save the zip and its PATH.json sidecar, print the sidecar."""
+    import json
+
+    from compact_agent.bench.sb3_baselines import train_baseline
+
+    meta = train_baseline(
+        args.env, args.algo, args.timesteps, args.seed, args.out, n_envs=args.n_envs, gamma=args.gamma,
+        extractor=args.extractor, tensorboard_log=args.tensorboard_log, verbose=0 if args.quiet else 1,
+        threads=args.threads, checkpoint_every=args.checkpoint_every, resume=args.resume,
+    )
+    print(json.dumps(meta, indent=1))
+    return 0
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """Build the parser; only the module of `command` (all of them when None) is imported."""
+    from compact_agent import __version__
+
     parser = argparse.ArgumentParser(prog="compact-agent", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"compact-agent {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, module, help_text in _COMMANDS:
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -41,6 +74,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             continue  # listed for `--help`, its module not imported
         add_arguments, run = _load(module)
         add_arguments(p)
+        if name in _LOADS_CHECKPOINTS:
+            p.add_argument("--allow-unverified", action="store_true",
+                           help="load checkpoints that have no checksums.json (only directories you trust; "
+                                "`compact-agent checkpoint seal DIR` records their checksums once)")
         p.set_defaults(_run=run)
     return parser
 
@@ -61,6 +98,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # An unknown or missing command imports nothing: argparse then reports it.
     parser = build_parser(command) if command is not None else build_parser("")
     args = parser.parse_args(argv)
+    if getattr(args, "allow_unverified", False):
+        from compact_agent.io import ALLOW_UNVERIFIED_ENV
+
+        os.environ[ALLOW_UNVERIFIED_ENV] = "1"  # read by every checkpoint load, inherited by the workers
     try:
         return int(args._run(args) or 0)
     except (UsageError, FileNotFoundError, ValueError) as exc:

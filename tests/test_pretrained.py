@@ -25,7 +25,7 @@ def test_index_lists_shipped_policies_with_their_provenance(capsys: pytest.Captu
     assert cli_main(["pretrained"]) == 0
     out = capsys.readouterr().out
     assert all(n in out for n in NAMES)
-    assert cli_main(["pretrained", NAMES[0]]) == 0
+    assert cli_main(["pretrained", NAMES[0], "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["variant"] == index()[NAMES[0]]["variant"]
     assert cli_main(["pretrained", "nope"]) == 2
 
