@@ -47,7 +47,9 @@ SB3_LOADER = ("compact_agent.sb3", "load_sb3_policy")  # module, function: loads
 def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Policy:
     """Build a reset()/act(obs) policy for `env` from its name, `checkpoint:PATH`, `sb3:PATH` or a factory.
 
-    `device` is where a `checkpoint:` model runs (`cpu`, `cuda`, `auto`)."""
+    `device` is where a `checkpoint:` model runs (`cpu`, `cuda`, `auto`). A checkpoint trained for another
+    scenario or observation layout than `env`'s is a one-line ValueError naming what differs
+    (`compact_agent.scenarios.check_fits`)."""
     if callable(name):
         return name(env)
     if not isinstance(name, str) or not name:
