@@ -121,3 +121,13 @@ def test_removed_ppo_options_are_refused_and_stored_recipes_with_them_off_still_
     old["ppo"]["privileged_aux"] = 0.5
     with pytest.raises(ValueError, match="ppo.privileged_aux=0.5: this option was removed"):
         with_defaults(old)
+
+
+@pytest.mark.parametrize("text,match", [("", "is empty"), ("{}\n", "is empty"), ("# only a comment\n", "is empty"),
+                                        ("- a\n- b\n", "expected a mapping at the top level, got list"),
+                                        ("42\n", "expected a mapping at the top level, got int")])
+def test_an_empty_or_non_mapping_recipe_file_is_refused(tmp_path: Path, text: str, match: str) -> None:
+    path = tmp_path / "r.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        load_recipe(path)

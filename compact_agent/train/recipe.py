@@ -390,8 +390,10 @@ def load_recipe(path: str | os.PathLike[str] | Traversable, overrides: Sequence[
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise ValueError(f"recipe {str(path)!r} is not valid YAML: {exc}") from None
-    if data is None:
-        data = {}
+    if data is None or data == {}:
+        # An empty file would otherwise start a default run of an hour or more.
+        raise ValueError(f"recipe {str(path)!r} is empty; expected a mapping of recipe keys (`compact-agent recipes "
+                         "quickstart` prints a complete one)")
     if not isinstance(data, Mapping):
         raise ValueError(f"recipe {str(path)!r}: expected a mapping at the top level, got {type(data).__name__}")
     return parse_recipe(data, overrides)
