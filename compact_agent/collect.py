@@ -620,14 +620,3 @@ def _run_tasks(
             bar.update(1)
     finally:
         bar.close()
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m compact_agent.collect ...`: the same as `compact-agent collect ...`."""
-    from compact_agent.cli import main as cli_main
-
-    return cli_main(["collect", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

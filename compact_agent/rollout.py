@@ -75,6 +75,7 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
             if prefix == "checkpoint:":
                 # Imported here so that evaluating rule policies never pays for importing torch.
                 from compact_agent.checks import resolve_device
+                from compact_agent.saving import checkpoint_dir
                 from compact_agent.scenarios import check_fits
                 from compact_agent.stepper import load_stepper
 
@@ -123,16 +124,6 @@ def _from_factory(name: str, env: gym.Env) -> Policy:
     if not (callable(getattr(policy, "reset", None)) and callable(getattr(policy, "act", None))):
         raise ValueError(f"policy {name!r} must have reset() and act(obs), got {type(policy).__name__}")
     return policy
-
-
-def checkpoint_dir(path: Path) -> Path:
-    """A model checkpoint directory, or a training run directory resolved to the checkpoint its `latest` names."""
-    if (path / "config.json").is_file() or not (path / "latest").is_symlink():
-        return path
-    from compact_agent.train.checkpoint import latest_checkpoint
-
-    latest = latest_checkpoint(path)
-    return latest if latest is not None else path
 
 
 def policy_label(spec: PolicySpec) -> str:

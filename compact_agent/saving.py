@@ -28,6 +28,10 @@ from compact_agent.io import (
 )
 from compact_agent.policy import CompactVAActor, actor_from_model, get_model
 
+# A training run's directory: `latest` links to its newest complete checkpoint, each of which holds metadata.json.
+LATEST = "latest"
+METADATA = "metadata.json"
+
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 # Files a checkpoint directory may also hold (written by the trainers); never read by `load`.
@@ -167,3 +171,22 @@ def load_pretrained(name: str) -> CompactVAActor:
 
     with as_file(pretrained_dir(name)) as path:
         return load(path)
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    """The checkpoint `<out>/latest` points at, or None when the run has none yet."""
+    link = Path(out) / LATEST
+    if not link.is_symlink():
+        return None
+    target = (link.parent / os.readlink(link)).resolve()
+    if not (target / METADATA).is_file():
+        raise ValueError(f"{link} points at {target}, which is not a complete checkpoint")
+    return target
+
+
+def checkpoint_dir(path: Path) -> Path:
+    """A model checkpoint directory, or a training run directory resolved to the checkpoint its `latest` names."""
+    if (path / "config.json").is_file() or not (path / "latest").is_symlink():
+        return path
+    latest = latest_checkpoint(path)
+    return latest if latest is not None else path

@@ -169,6 +169,6 @@ def checkpoint_path(spec: str | os.PathLike[str]) -> Path:
     path = Path(s)
     if not path.exists():
         raise FileNotFoundError(f"{path}: checkpoint directory not found")
-    from compact_agent.rollout import checkpoint_dir
+    from compact_agent.saving import checkpoint_dir
 
     return checkpoint_dir(path)

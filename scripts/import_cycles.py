@@ -1,6 +1,8 @@
-"""List pairs of package modules that import each other (at any level: lazy and TYPE_CHECKING imports count).
+"""The import graph's house rules: no cycles, and no arrow up from a lower floor to train/, bench/ or a CLI.
 
-    python scripts/import_cycles.py      # exit 1 if any pair exists
+Every import counts, at any level (lazy and TYPE_CHECKING imports too).
+
+    python scripts/import_cycles.py      # exit 1 if there is a cycle or an arrow up
 
 Also run by tests/test_layout.py.
 """
@@ -38,13 +40,59 @@ def mutual_pairs() -> list[tuple[str, str]]:
     return sorted({tuple(sorted((a, b))) for a in edges for b in edges[a] if a in edges.get(b, ())})
 
 
+def cycles() -> list[list[str]]:
+    """The strongly connected components of more than one module (each holds at least one import cycle)."""
+    edges = module_imports()
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's algorithm; the graph is a few dozen modules deep at most
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in edges[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def _upper(module: str) -> bool:
+    """Top floors: the training pipeline, benchmarks and experiment runners, and every command-line module."""
+    return (module.startswith(("compact_agent.train", "compact_agent.bench"))
+            or module in ("compact_agent.cli", "compact_agent.__main__", "compact_agent.quickstart")
+            or module.endswith("_cli"))
+
+
+def arrows_up() -> list[tuple[str, str]]:
+    """(a, b): a module of a lower floor (model, policy, running, data, io) importing an upper one."""
+    edges = module_imports()
+    return sorted((a, b) for a in edges for b in edges[a] if not _upper(a) and _upper(b))
+
+
 def main() -> int:
-    """Print the pairs; exit 1 if there are any."""
-    pairs = mutual_pairs()
-    for a, b in pairs:
-        print(f"{a} <-> {b}")
-    print(f"{len(pairs)} mutual imports")
-    return 1 if pairs else 0
+    """Print cycles and arrows up; exit 1 if there are any."""
+    found = [" -> ".join(c) for c in cycles()] + [f"{a} -> {b} (up)" for a, b in arrows_up()]
+    for line in found:
+        print(line)
+    print(f"{len(cycles())} import cycles, {len(arrows_up())} arrows up")
+    return 1 if found else 0
 
 
 if __name__ == "__main__":

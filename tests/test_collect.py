@@ -355,7 +355,7 @@ def test_bad_input(tmp_path) -> None:
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "compact_agent.collect", "--env", "test_collect:FakeDriveSlow-v0",
+    return [sys.executable, "-m", "compact_agent", "collect", "--env", "test_collect:FakeDriveSlow-v0",
             "--policy", POLICY, "--no-progress", *args]  # fmt: skip
 
 

@@ -9,11 +9,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from import_cycles import module_imports, mutual_pairs  # noqa: E402
+from import_cycles import arrows_up, cycles, module_imports, mutual_pairs  # noqa: E402
 
 
 def test_no_module_imports_one_that_imports_it_back() -> None:
-    assert mutual_pairs() == []
+    assert mutual_pairs() == [] and cycles() == []
+    # Lower floors (model, policy, running policies, data, io) never import train/, bench/ or a CLI.
+    assert arrows_up() == []
     assert module_imports()["compact_agent.sb3"] >= {"compact_agent.rollout"}  # the check sees lazy imports
 
 

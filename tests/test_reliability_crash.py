@@ -62,7 +62,7 @@ def _wait_for(cond: object, timeout: float, proc: subprocess.Popen) -> None:
 
 
 def _collect_cmd(out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "compact_agent.collect", "--env", ENV, "--policy", "rule-history",
+    return [sys.executable, "-m", "compact_agent", "collect", "--env", ENV, "--policy", "rule-history",
             "--episodes", "40", "--seed", "5", "--out", str(out), "--dataset-id", "crash-v0", "--no-progress",
             *extra]
 
@@ -265,7 +265,8 @@ def test_policy_save_killed_after_any_rename_leaves_a_loadable_checkpoint(tmp_pa
 
 def test_train_checkpoint_resave_killed_after_any_rename_is_resumable(tmp_path: Path) -> None:
     from compact_agent import saving as cp
-    from compact_agent.train.checkpoint import latest_checkpoint, read_metadata
+    from compact_agent.saving import latest_checkpoint
+    from compact_agent.train.checkpoint import read_metadata
 
     def check(out: Path) -> None:
         latest = latest_checkpoint(out)

@@ -10,9 +10,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
+from compact_agent.saving import latest_checkpoint
 from compact_agent.train.checkpoint import (
     RunState,
-    latest_checkpoint,
     list_checkpoints,
     load_actor_weights,
     load_training_state,

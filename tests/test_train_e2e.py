@@ -20,8 +20,8 @@ from safetensors.torch import load_file
 
 import compact_agent
 from compact_agent.cli import main as cli_main
+from compact_agent.saving import latest_checkpoint
 from compact_agent.train.checkpoint import (
-    latest_checkpoint,
     list_checkpoints,
     load_training_state,
     read_metadata,

@@ -32,11 +32,9 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from compact_agent.io import CHECKSUMS, plain, sha256_file, verify_checksums
-from compact_agent.saving import replace_dir
+from compact_agent.saving import LATEST, METADATA, replace_dir
 
 CHECKPOINTS = "checkpoints"
-LATEST = "latest"
-METADATA = "metadata.json"
 OPTIMIZER = "optimizer.safetensors"
 _PERIODIC = re.compile(r"[a-z]+[0-9]*-[0-9]+")
 
@@ -197,17 +195,6 @@ def _prune(root: Path, keep: int, protect: Path) -> None:
     for p in periodic[:-keep] if keep > 0 else []:
         if p != protect:
             remove_dir(p)
-
-
-def latest_checkpoint(out: str | Path) -> Path | None:
-    """The checkpoint `<out>/latest` points at, or None when the run has none yet."""
-    link = Path(out) / LATEST
-    if not link.is_symlink():
-        return None
-    target = (link.parent / os.readlink(link)).resolve()
-    if not (target / METADATA).is_file():
-        raise ValueError(f"{link} points at {target}, which is not a complete checkpoint")
-    return target
 
 
 def list_checkpoints(out: str | Path) -> list[Path]:

@@ -137,8 +137,9 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
     import numpy as np
     import torch
 
+    from compact_agent.saving import latest_checkpoint
     from compact_agent.train import bc
-    from compact_agent.train.checkpoint import RunState, latest_checkpoint, read_metadata
+    from compact_agent.train.checkpoint import RunState, read_metadata
     from compact_agent.train.logging import RunLogger
 
     out = Path(out)
