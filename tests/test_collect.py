@@ -19,14 +19,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from compact_agent.collect import (
-    collect,
-    default_dataset_id,
-    legacy_dataset_id,
-    namespace_levels,
-    parse_dataset_id,
-    scenario_name,
-)
+from compact_agent.collect import collect
+from compact_agent.dataset_ids import default_dataset_id, namespace_levels, parse_dataset_id, scenario_name
 
 ACCEL_BINS = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
 FAKE_ID = "test_collect:FakeDrive-v0"
@@ -144,7 +138,6 @@ def test_names() -> None:
     assert default_dataset_id(FAKE_ID, POLICY) == "fake-drive/fake-expert-v0"  # no env namespace: one level
     assert default_dataset_id("ALE/Pong-v5", "checkpoint:runs/x/checkpoints/final") == "ale/pong/final-v0"
     assert default_dataset_id("X-v0", "expert") == "gym/x/expert-v0"  # Minari refuses a 1-letter namespace
-    assert legacy_dataset_id("memdrive/AllWayStop-v0", "expert") == "allwaystop-expert-v0"  # the old default
     # -v1 has the -v0 observations (its data is interchangeable); -v2's object rows are wider: their own name.
     assert default_dataset_id("memdrive/OccludedCrossing-v1", "expert") == "memdrive/occluded-crossing/expert-v0"
     assert default_dataset_id("memdrive/UnprotectedLeft-v2", "expert") == "memdrive/unprotected-left/expert-obs1-v0"

@@ -346,7 +346,8 @@ def test_training_killed_at_random_points_resumes_to_the_uninterrupted_result(tm
     from safetensors.torch import load_file
     from test_train_e2e import _check_all_checkpoints_load, _spawn, tiny_recipe
 
-    from compact_agent.collect import collect, default_dataset_id
+    from compact_agent.collect import collect
+    from compact_agent.dataset_ids import default_dataset_id
     from compact_agent.train.cli import train
     from compact_agent.train.recipe import load_recipe
 

@@ -65,7 +65,8 @@ def tiny_recipe(root: Path, **sections: dict) -> dict:
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One tiny expert dataset shared by the tests of this file (collected through the first run)."""
-    from compact_agent.collect import collect, default_dataset_id
+    from compact_agent.collect import collect
+    from compact_agent.dataset_ids import default_dataset_id
 
     root = tmp_path_factory.mktemp("data")
     collect(ENV, "expert", 2, 0, root, workers=1, dataset_id=default_dataset_id(ENV, "expert"), progress=False)
@@ -311,20 +312,6 @@ def test_datasets_live_under_nested_minari_ids(tmp_path: Path, monkeypatch: pyte
     # Without dataset.root the run's own <out>/data is the root.
     bare = parse_recipe({k: v for k, v in tiny_recipe(root).items() if k != "dataset"})
     assert dataset_path(bare, tmp_path / "run", ENV) == tmp_path / "run" / "data" / "memdrive/occluded-crossing/expert-v0"
-
-
-def test_dataset_collected_under_the_old_flat_id_is_reused(tmp_path: Path) -> None:
-    from compact_agent.collect import STAGING_PREFIX
-    from compact_agent.train.cli import dataset_path
-
-    recipe = parse_recipe(tiny_recipe(tmp_path))
-    (tmp_path / "occludedcrossing-expert-v0" / "data").mkdir(parents=True)  # a run started before nested ids
-    assert dataset_path(recipe, tmp_path / "run", ENV) == tmp_path / "occludedcrossing-expert-v0"
-    other = tmp_path / "other"
-    (other / f"{STAGING_PREFIX}occludedcrossing-expert-v0").mkdir(parents=True)  # ... or its interrupted collection
-    assert dataset_path(parse_recipe(tiny_recipe(other)), tmp_path / "run", ENV) == other / "occludedcrossing-expert-v0"
-    (tmp_path / "memdrive" / "occluded-crossing" / "expert-v0").mkdir(parents=True)  # the nested one wins when both
-    assert dataset_path(recipe, tmp_path / "run", ENV) == tmp_path / "memdrive" / "occluded-crossing" / "expert-v0"
 
 
 def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path) -> None:

@@ -67,19 +67,10 @@ def dataset_root(recipe: Any, out: Path) -> Path:
 
 
 def dataset_path(recipe: Any, out: Path, env_id: str) -> Path:
-    """Where the dataset of `env_id` lives: `<dataset root>/<env namespace>/<scenario>/<policy>-v0`.
+    """Where the dataset of `env_id` lives: `<dataset root>/<env namespace>/<scenario>/<policy>-v0`."""
+    from compact_agent.dataset_ids import default_dataset_id
 
-    A dataset already collected there under the flat id of earlier versions (`<scenario>-<policy>-v0`) is
-    used instead, so that runs started before the nested ids resume on the same data.
-    """
-    from compact_agent.collect import default_dataset_id, legacy_dataset_id, staging_dir
-
-    root = dataset_root(recipe, out)
-    path = root / default_dataset_id(env_id, recipe.dataset.policy)
-    legacy_id = legacy_dataset_id(env_id, recipe.dataset.policy)
-    if not path.exists() and ((root / legacy_id / "data").exists() or staging_dir(root, legacy_id).exists()):
-        return root / legacy_id
-    return path
+    return dataset_root(recipe, out) / default_dataset_id(env_id, recipe.dataset.policy)
 
 
 def collect_datasets(recipe: Any, out: Path, progress: bool = True, backend: str = "local",
