@@ -314,13 +314,28 @@ def test_datasets_live_under_nested_minari_ids(tmp_path: Path, monkeypatch: pyte
     assert dataset_path(bare, tmp_path / "run", ENV) == tmp_path / "run" / "data" / "memdrive/occluded-crossing/expert-v0"
 
 
-def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path) -> None:
+def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
     """ppo-best is the best of BC and each validated PPO iteration on seeds disjoint from the test seeds;
-    the evaluation reports it beside the last iterate."""
+    the evaluation reports it beside the last iterate, running each distinct set of weights once."""
+    import compact_agent.evaluate as evaluate_mod
+    from compact_agent.io import sha256_file
+
     rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 2, "val_seed": 200_000},
                       eval={"episodes": 1, "seed": 100_000, "baselines": []})
     out = tmp_path / "run"
+    final_evals: list[str] = []
+    real = evaluate_mod.evaluate
+
+    def spy(env_id: str, policy: Any, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        if kwargs.get("json_path"):
+            final_evals.append(policy)
+        return real(env_id, policy, *args, **kwargs)
+
+    monkeypatch.setattr(evaluate_mod, "evaluate", spy)
     summary = train(parse_recipe(rec), out, progress=False)
+    digests = {sha256_file(out / "checkpoints" / c / "model.safetensors") for c in ("final", "bc", "ppo-best")}
+    assert len(final_evals) == len(digests)
     vals = read_metrics(out, "ppo_val")
     assert [r["iter"] for r in vals] == [0, 1, 2]  # BC first, then every iteration
     best = max(vals, key=lambda r: (r["val_success"], -r["iter"]))
@@ -330,6 +345,13 @@ def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path
     assert (out / "checkpoints" / "ppo-best" / "model.safetensors").is_file()
     ev = json.loads((out / "eval.json").read_text())[ENV]
     assert {"final", "bc", "ppo_best"} <= set(ev) and "ppo_best - bc" in ev["paired"]
+    # ppo-best holds the weights of BC (iteration 0) or of the last iterate (2): its evaluation is theirs.
+    saved = {k: json.loads((out / "eval" / ENV.replace("/", "_") / f"{k}.json").read_text())
+             for k in ("bc", "final", "ppo_best")}
+    twin = {0: "bc", 2: "final"}.get(best["iter"])
+    if twin is not None:
+        assert saved["ppo_best"]["records"] == saved[twin]["records"]
+        assert saved["ppo_best"]["policy"].endswith("ppo-best") and saved[twin]["policy"].endswith(twin.replace("_", "-"))
     with pytest.raises(ValueError, match="overlap the evaluation seeds"):
         parse_recipe({**rec, "ppo": {**rec["ppo"], "val_seed": 100_000}})
     with pytest.raises(ValueError, match=r"ppo.val_metric: expected one of \['success', 'go_sr', 'success_go'\], got 'go'"):

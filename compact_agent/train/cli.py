@@ -12,7 +12,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from compact_agent.io import atomic_write_text
+from compact_agent.io import atomic_write_text, sha256_file, write_json
 from compact_agent.train.run import Run
 
 # Only light imports at module level: `compact-agent --help` builds every subcommand's parser.
@@ -275,13 +275,22 @@ def evaluate_run(run_: Run) -> dict[str, Any]:
         results[env_id] = {}
         full = {}
         expert_records = None  # the expert's reference episodes, run once per env and reused by every policy
+        by_weights: dict[str, dict[str, Any]] = {}  # weights sha256 -> results: ppo-best is often bc or final
         for label, policy in policies.items():
             # The full results (every episode's record) are kept so that any pair can be compared later.
             path = run_.out / "eval" / env_id.replace("/", "_") / f"{label}.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             batch = r.eval.batch if policy.startswith("checkpoint:") else 1
-            res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers,
-                           json_path=path, progress=run_.progress, batch=batch, expert_records=expert_records)
+            digest = (sha256_file(Path(policy.split(":", 1)[1]) / "model.safetensors")
+                      if policy.startswith("checkpoint:") else None)
+            if digest in by_weights:  # the same weights on the same seeds give the same episodes (deterministic)
+                res = {**by_weights[digest], "policy": policy}
+                write_json(path, res)
+            else:
+                res = evaluate(env_id, policy, episodes=r.eval.episodes, seed=r.eval.seed, workers=r.eval.workers,
+                               json_path=path, progress=run_.progress, batch=batch, expert_records=expert_records)
+            if digest is not None:
+                by_weights.setdefault(digest, res)
             expert_records = expert_records or reference_records(res)
             full[label] = res
             results[env_id][label] = {"metrics": res["metrics"], "ci95": res.get("ci95", {})}
