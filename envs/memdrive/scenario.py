@@ -640,8 +640,3 @@ class MemDriveEnv(gym.Env, abc.ABC):
 
     def close(self) -> None:
         """Nothing to release (rendering is pure numpy)."""
-
-
-def within_box(xy: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """Boolean mask of points inside the intersection square."""
-    return (np.abs(xy[..., 0]) < BOX + margin) & (np.abs(xy[..., 1]) < BOX + margin)
