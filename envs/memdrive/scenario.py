@@ -17,7 +17,6 @@ import memdrive.perception as P
 from memdrive.metrics import DEFAULT_CONFIG as METRICS_DEFAULTS
 from memdrive.vehicles import (
     B_MAX,
-    BOX,
     LANE_WIDTH,
     V_MAX,
     RoadMap,
