@@ -13,30 +13,56 @@ from compact_agent.backbone import OBS_KEYS, CompactVA
 from compact_agent.config import CompactVAConfig
 from compact_agent.policy import CompactVAModule, config_for_env
 from compact_agent.saving import load_model
+from compact_agent.streaming import StreamingDecider
 
 
 class Stepper:
-    """Gymnasium-side policy: `reset()` then `act(obs) -> int` per step, carrying the memory itself."""
+    """Gymnasium-side policy: `reset()` then `act(obs) -> int` per step, carrying the memory itself.
 
-    def __init__(self, model: CompactVA, deterministic: bool = True, seed: int | None = None) -> None:
+    `fast=True` (default) decides through `compact_agent.streaming.StreamingDecider` (the same logits as
+    `CompactVA.steps` up to float rounding, several times fewer torch ops); `fast=False` calls
+    `CompactVA.steps` (the reference path). `trace=True` also runs the fast decision through `torch.jit.trace`
+    graphs (one per batch size and memory phase, ~0.1 s to trace; fewer Python calls per decision).
+    """
+
+    def __init__(self, model: CompactVA, deterministic: bool = True, seed: int | None = None,
+                 fast: bool = True, trace: bool = False) -> None:
         self.model = model.eval()
         self.deterministic = deterministic
         self.gen = torch.Generator().manual_seed(seed) if seed is not None else None
         self.module = CompactVAModule(model, role="actor")
+        if trace and not fast:
+            raise ValueError("trace=True needs fast=True (it traces the streaming decision)")
+        self.fast = StreamingDecider(model, 1, trace=trace) if fast else None
         self.reset()
 
     def reset(self) -> None:
         """Forget the episode (empty memory)."""
-        self.state = self.model.initial_state(1, 1)
+        if self.fast is not None:
+            self.fast.reset()
+        else:
+            self._state = self.model.initial_state(1, 1)
+
+    @property
+    def state(self) -> dict[str, torch.Tensor]:
+        """The recurrent state (`CompactVA.state_spec` entries; batch dims [1, 1] on the reference path, [1] fast)."""
+        return self.fast.state if self.fast is not None else self._state
+
+    def logits(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
+        """One decision's action logits [n_accel] from a numpy observation dict (the memory moves on)."""
+        dev = self.model.bos.device
+        x = obs_tensors(obs, self.model.cfg)
+        if self.fast is not None:
+            return self.fast.decide({k: v[None].to(dev) for k, v in x.items()})[0]
+        with torch.no_grad():
+            out = self.model.steps({k: v[None, None].to(dev) for k, v in x.items()}, self._state,
+                                   torch.zeros(1, 1, dtype=torch.bool, device=dev))
+        self._state = {k: out[f"next_{k}"] for k in self._state}
+        return out["accel_logits"][0, 0]
 
     def act(self, obs: dict[str, np.ndarray]) -> int:
         """One decision from a numpy observation dict (argmax unless deterministic=False)."""
-        dev = self.model.bos.device
-        x = {k: v[None, None].to(dev) for k, v in obs_tensors(obs, self.model.cfg).items()}
-        with torch.no_grad():
-            out = self.model.steps(x, self.state, torch.zeros(1, 1, dtype=torch.bool, device=dev))
-        self.state = {k: out[f"next_{k}"] for k in self.state}
-        logits = out["accel_logits"][0, 0]
+        logits = self.logits(obs)
         if self.deterministic:
             return int(logits.argmax())
         return int(torch.multinomial(torch.softmax(logits.cpu(), -1), 1, generator=self.gen))
@@ -66,36 +92,58 @@ class BatchStepper:
     """N episodes at once (deterministic): one batched forward per step over the slots that act.
 
     Each slot carries its own memory; slot i's decisions are those a `Stepper` would take on its episode
-    (the model treats batch rows independently).
+    (the model treats batch rows independently). `fast` and `trace` as for `Stepper`.
     """
 
-    def __init__(self, model: CompactVA, n: int) -> None:
+    def __init__(self, model: CompactVA, n: int, fast: bool = True, trace: bool = False) -> None:
         if n < 1:
             raise ValueError(f"n={n!r}: expected >= 1 slots")
+        if trace and not fast:
+            raise ValueError("trace=True needs fast=True (it traces the streaming decision)")
         self.model = model.eval()
         self.n = n
-        self.state = self.model.initial_state(n, 1)
+        self.fast = StreamingDecider(model, n, trace=trace) if fast else None
+        if self.fast is None:
+            self._state = self.model.initial_state(n, 1)
+
+    @property
+    def state(self) -> dict[str, torch.Tensor]:
+        """The recurrent state of every slot (`CompactVA.state_spec` entries, slot first)."""
+        return self.fast.state if self.fast is not None else self._state
 
     def reset(self, slot: int) -> None:
         """Forget slot `slot`'s episode (empty memory)."""
+        if not 0 <= slot < self.n:
+            raise ValueError(f"slot={slot!r}: expected 0..{self.n - 1}")
+        if self.fast is not None:
+            self.fast.reset(slot)
+            return
         for k, v in self.model.initial_state(1, 1).items():
-            self.state[k][slot] = v[0]
+            self._state[k][slot] = v[0]
 
-    def act(self, slots: list[int], obs: list[dict[str, np.ndarray]]) -> list[int]:
-        """One argmax decision for each slot in `slots`, from its observation."""
+    def logits(self, slots: list[int], obs: list[dict[str, np.ndarray]]) -> torch.Tensor:
+        """Action logits [len(slots), n_accel] for each slot in `slots`, from its observation."""
         if len(slots) != len(obs) or not slots:
             raise ValueError(f"act: {len(slots)} slots and {len(obs)} observations; expected the same, >= 1")
+        if len(set(slots)) != len(slots) or not all(0 <= s < self.n for s in slots):
+            raise ValueError(f"act: slots {slots}: expected distinct slots in 0..{self.n - 1}")
         cfg = self.model.cfg
         rows = [obs_tensors(o, cfg) for o in obs]
         dev = self.model.bos.device
+        if self.fast is not None:
+            return self.fast.decide({k: torch.stack([r[k] for r in rows]).to(dev) for k in OBS_KEYS}, slots)
         x = {k: torch.stack([r[k] for r in rows])[:, None].to(dev) for k in OBS_KEYS}
         idx = torch.as_tensor(slots, device=dev)
-        state = {k: v[idx] for k, v in self.state.items()}
+        state = {k: v[idx] for k, v in self._state.items()}
         with torch.no_grad():
             out = self.model.steps(x, state, torch.zeros(len(slots), 1, dtype=torch.bool, device=dev))
-        for k in self.state:
-            self.state[k][idx] = out[f"next_{k}"]
-        return [int(a) for a in out["accel_logits"][:, 0].argmax(-1).cpu()]
+        for k in self._state:
+            self._state[k][idx] = out[f"next_{k}"]
+        return out["accel_logits"][:, 0]
+
+    def act(self, slots: list[int], obs: list[dict[str, np.ndarray]]) -> list[int]:
+        """One argmax decision for each slot in `slots`, from its observation."""
+        return [int(a) for a in self.logits(slots, obs).argmax(-1).cpu()]
 
 
 def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True,
