@@ -22,18 +22,19 @@ class Stepper:
     `fast=True` (default) decides through `compact_agent.streaming.StreamingDecider` (the same logits as
     `CompactVA.steps` up to float rounding, several times fewer torch ops); `fast=False` calls
     `CompactVA.steps` (the reference path). `trace=True` also runs the fast decision through `torch.jit.trace`
-    graphs (one per batch size and memory phase, ~0.1 s to trace; fewer Python calls per decision).
+    graphs (one per batch size and memory phase, ~0.1 s to trace; fewer Python calls per decision);
+    `compile=True` `torch.compile`s the full-memory decision instead (opt-in: it compiles for 10 s to minutes).
     """
 
     def __init__(self, model: CompactVA, deterministic: bool = True, seed: int | None = None,
-                 fast: bool = True, trace: bool = False) -> None:
+                 fast: bool = True, trace: bool = False, compile: bool = False) -> None:
         self.model = model.eval()
         self.deterministic = deterministic
         self.gen = torch.Generator().manual_seed(seed) if seed is not None else None
         self.module = CompactVAModule(model, role="actor")
-        if trace and not fast:
-            raise ValueError("trace=True needs fast=True (it traces the streaming decision)")
-        self.fast = StreamingDecider(model, 1, trace=trace) if fast else None
+        if (trace or compile) and not fast:
+            raise ValueError("trace=True or compile=True needs fast=True (they run the streaming decision)")
+        self.fast = StreamingDecider(model, 1, trace=trace, compile=compile) if fast else None
         self.reset()
 
     def reset(self) -> None:
@@ -68,8 +69,8 @@ class Stepper:
         return int(torch.multinomial(torch.softmax(logits.cpu(), -1), 1, generator=self.gen))
 
 
-def obs_tensors(obs: Any, cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
-    """Check a numpy observation dict against the config's layout; return float32 tensors (no batch dims)."""
+def _check_obs_layout(obs: Any, cfg: CompactVAConfig) -> dict[str, np.ndarray]:
+    """Keys, shapes and float dtypes of one numpy observation dict (finiteness is checked by the callers)."""
     if not isinstance(obs, dict):
         raise ValueError(f"obs: expected a dict with keys {OBS_KEYS}, got {type(obs).__name__}")
     expected = {"ego": (cfg.ego_dim,), "objects": (cfg.n_objects, cfg.object_dim), "grid": cfg.grid_shape}
@@ -82,27 +83,48 @@ def obs_tensors(obs: Any, cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
             raise ValueError(f"obs[{k!r}]: shape {a.shape}, expected {tuple(shape)}")
         if not np.issubdtype(a.dtype, np.floating):
             raise ValueError(f"obs[{k!r}]: dtype {a.dtype}, expected float")
+        x[k] = a
+    return x
+
+
+def obs_tensors(obs: Any, cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
+    """Check a numpy observation dict against the config's layout; return float32 tensors (no batch dims)."""
+    x = _check_obs_layout(obs, cfg)
+    for k, a in x.items():
         if not np.isfinite(a).all():
             raise ValueError(f"obs[{k!r}]: contains NaN or inf")
-        x[k] = torch.as_tensor(a, dtype=torch.float32)
-    return x
+    return {k: torch.as_tensor(a, dtype=torch.float32) for k, a in x.items()}
+
+
+def obs_batch_tensors(obs: list[Any], cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
+    """`obs_tensors` for a list of observations, stacked: float32 tensors [len(obs), ...] (one check per key)."""
+    rows = [_check_obs_layout(o, cfg) for o in obs]
+    out = {}
+    for k in OBS_KEYS:
+        a = np.stack([r[k] for r in rows]).astype(np.float32, copy=False)
+        if not np.isfinite(a).all():
+            bad = int(np.flatnonzero(~(np.isfinite(a.reshape(len(rows), -1)).all(axis=1)))[0])
+            raise ValueError(f"obs[{k!r}]: contains NaN or inf (observation {bad})")
+        out[k] = torch.from_numpy(a)
+    return out
 
 
 class BatchStepper:
     """N episodes at once (deterministic): one batched forward per step over the slots that act.
 
     Each slot carries its own memory; slot i's decisions are those a `Stepper` would take on its episode
-    (the model treats batch rows independently). `fast` and `trace` as for `Stepper`.
+    (the model treats batch rows independently). `fast`, `trace` and `compile` as for `Stepper`.
     """
 
-    def __init__(self, model: CompactVA, n: int, fast: bool = True, trace: bool = False) -> None:
+    def __init__(self, model: CompactVA, n: int, fast: bool = True, trace: bool = False,
+                 compile: bool = False) -> None:
         if n < 1:
             raise ValueError(f"n={n!r}: expected >= 1 slots")
-        if trace and not fast:
-            raise ValueError("trace=True needs fast=True (it traces the streaming decision)")
+        if (trace or compile) and not fast:
+            raise ValueError("trace=True or compile=True needs fast=True (they run the streaming decision)")
         self.model = model.eval()
         self.n = n
-        self.fast = StreamingDecider(model, n, trace=trace) if fast else None
+        self.fast = StreamingDecider(model, n, trace=trace, compile=compile) if fast else None
         if self.fast is None:
             self._state = self.model.initial_state(n, 1)
 
@@ -127,12 +149,11 @@ class BatchStepper:
             raise ValueError(f"act: {len(slots)} slots and {len(obs)} observations; expected the same, >= 1")
         if len(set(slots)) != len(slots) or not all(0 <= s < self.n for s in slots):
             raise ValueError(f"act: slots {slots}: expected distinct slots in 0..{self.n - 1}")
-        cfg = self.model.cfg
-        rows = [obs_tensors(o, cfg) for o in obs]
         dev = self.model.bos.device
+        xb = {k: v.to(dev) for k, v in obs_batch_tensors(obs, self.model.cfg).items()}
         if self.fast is not None:
-            return self.fast.decide({k: torch.stack([r[k] for r in rows]).to(dev) for k in OBS_KEYS}, slots)
-        x = {k: torch.stack([r[k] for r in rows])[:, None].to(dev) for k in OBS_KEYS}
+            return self.fast.decide(xb, slots)
+        x = {k: v[:, None] for k, v in xb.items()}
         idx = torch.as_tensor(slots, device=dev)
         state = {k: v[idx] for k, v in self._state.items()}
         with torch.no_grad():

@@ -13,7 +13,9 @@ episodes), but:
 * the backbone's last block runs only at the decision position (the only one whose output is read), the
   ego-history features of a state are computed once when it arrives, not at every step it stays in the FIFO;
 * it runs under `torch.inference_mode`; with `trace=True` the decision is also traced (`torch.jit.trace`,
-  one graph per batch size and memory phase, about 0.1 s each), which removes most of Python's share of it.
+  one graph per batch size and memory phase, about 0.1 s each), which removes most of Python's share of it;
+  with `compile=True` (opt-in) the full-memory decision is `torch.compile`d (inductor, one graph per batch
+  size; the first full-memory decision compiles, which took 10 s to 2 min on our 2-core CPU).
 
 The dense (raw-frame) variants take the same path without the Q-formers: every optimisation here that is
 not about compression applies to them alike, so dense vs compact latencies compare the methods.
@@ -111,17 +113,24 @@ class StreamingDecider:
     """N episodes' memories and one fast decision per call (see the module docstring); `state` is the
     reference recurrent state (`CompactVA.state_spec` layout), equal to what `CompactVA.steps` carries."""
 
-    def __init__(self, model: CompactVA, n: int = 1, trace: bool = False) -> None:
+    def __init__(self, model: CompactVA, n: int = 1, trace: bool = False, compile: bool = False) -> None:
         if n < 1:
             raise ValueError(f"n={n!r}: expected >= 1 episodes")
+        if trace and compile:
+            raise ValueError("trace=True and compile=True: expected at most one of them")
         self.model = model.eval()
         self.n = n
-        with torch.inference_mode():
+        self.compile = compile
+        # torch.compile runs under no_grad with ordinary tensors: fed inference-mode tensors, its graphs gave
+        # wrong decisions in our runs (torch 2.13, CPU).
+        self._mode: Any = torch.no_grad if compile else torch.inference_mode
+        with self._mode():
             self._build()
             self._bufs, self._ego_feat = self._empty(n)
         self._seen = [0] * n  # frames seen per episode (mem_step), mirrored in Python for the validity masks
         self.trace = trace
         self._traces: dict[tuple[int, bool], Any] = {}  # (rows, memory full) -> traced decision
+        self._compiled: dict[int, Any] = {}  # rows -> torch.compile'd decision (memory full)
 
     # ------------------------------------------------------------------ constants
     def _build(self) -> None:
@@ -221,7 +230,7 @@ class StreamingDecider:
 
     def reset(self, slot: int | None = None) -> None:
         """Forget episode `slot`'s memory (all episodes with None)."""
-        with torch.inference_mode():
+        with self._mode():
             if slot is None:
                 self._bufs, self._ego_feat = self._empty(self.n)
                 self._seen = [0] * self.n
@@ -238,7 +247,7 @@ class StreamingDecider:
         """One decision for the episodes `slots` (all with None) from obs tensors [n, ...]: logits [n, n_accel]."""
         rows = list(range(self.n)) if slots is None else list(slots)
         everyone = rows == list(range(self.n))
-        with torch.inference_mode():
+        with self._mode():
             if everyone:
                 bufs, ego_feat = self._bufs, self._ego_feat
             else:
@@ -266,8 +275,19 @@ class StreamingDecider:
              ego_feat: torch.Tensor, valid: list[torch.Tensor] | None
              ) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
         """The decision, eager or through its trace for this batch size and memory phase."""
-        if not self.trace or (self.latent is not None and self.latent.intervention != "none"):
+        if (not self.trace and not self.compile) or (self.latent is not None and self.latent.intervention != "none"):
             return self._decide(ego, objects, grid, bufs, ego_feat, valid)
+        if self.compile:
+            if valid is not None:  # the first `span` decisions of an episode: eager (one graph only)
+                return self._decide(ego, objects, grid, bufs, ego_feat, valid)
+            rows = int(ego.shape[0])
+            if rows not in self._compiled:
+                def full(*a: Any) -> Any:
+                    return self._decide(a[0], a[1], a[2], a[3], a[4], None)
+
+                self._compiled[rows] = torch.compile(full, fullgraph=True, dynamic=False)
+            logits, new_bufs, new_ego = self._compiled[rows](ego, objects, grid, bufs, ego_feat)
+            return logits, list(new_bufs), new_ego
         args: tuple[Any, ...] = (ego, objects, grid, bufs, ego_feat) + (() if valid is None else (valid,))
         key = (int(ego.shape[0]), valid is None)
         fn = self._traces.get(key)

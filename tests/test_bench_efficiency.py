@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 import pytest
+import torch
 
 from compact_agent.bench import efficiency
 
@@ -31,7 +33,7 @@ def test_tiny_run_writes_rows_and_ratios(tmp_path) -> None:
     out = tmp_path / "eff.json"
     args = parser.parse_args(["--json", str(out), "--reps", "2", "--warmup", "0", "--long-reps", "1",
                               "--histories", "20", "40", "--d-model", "32", "--n-layers", "1", "--n-heads", "2",
-                              "--threads", "1"])
+                              "--threads", "1", "--allow-loaded"])
     assert efficiency.run(args) == 0
     res = json.loads(out.read_text())
     cases = {r["case"] for r in res["rows"]}
@@ -58,3 +60,68 @@ def test_alloc_peak_counts_only_what_a_call_keeps_live_at_once() -> None:
         del b, c
 
     assert efficiency.alloc_peak_mb(two_live_then_one) == pytest.approx(2.0, rel=0.01)
+
+
+# ---------------------------------------------------------------------------------------------- --policies
+def _tiny_checkpoints(tmp_path: Any, tiny_config: Any) -> list[str]:
+    import gymnasium as gym
+    import memdrive  # noqa: F401  (registers the env ids)
+
+    import compact_agent as cp
+    from compact_agent.policy import actor_from_model, config_for_env
+
+    env = gym.make("memdrive/OccludedCrossing-v0")
+    names = []
+    for variant in ("dense", "compact"):
+        torch.manual_seed(0)
+        model = cp.CompactVA(config_for_env(env, config=tiny_config(variant)))
+        names.append("checkpoint:" + str(cp.save(actor_from_model(model), tmp_path / variant)))
+    env.close()
+    return names
+
+
+def _policy_args(extra: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    efficiency.add_arguments(parser)
+    return parser.parse_args(extra)
+
+
+def test_policies_run_times_every_path_and_batch_and_pairs_dense(tmp_path: Any, tiny_config: Any) -> None:
+    names = _tiny_checkpoints(tmp_path, tiny_config)
+    out = tmp_path / "pol.json"
+    args = _policy_args(["--policies", *names, "--env", "memdrive/OccludedCrossing-v0", "--rounds", "1",
+                         "--decisions", "1", "--policy-threads", "1", "--no-rss", "--json", str(out),
+                         "--allow-loaded"])
+    assert efficiency.run(args) == 0
+    res = json.loads(out.read_text())
+    got = {(r["variant"], r["path"], r["batch"]) for r in res["rows"]}
+    assert got == {(v, p, b) for v in ("dense", "compact") for p in efficiency.PATHS for b in (1, 32)}
+    assert all(r["decision_ms"] > 0 and r["alloc_peak_mb"] > 0 for r in res["rows"])
+    # The fast path dispatches fewer aten ops than the reference, for either method.
+    ops = {(r["variant"], r["path"]): r["aten_ops"] for r in res["rows"] if r["batch"] == 1}
+    assert ops[("compact", "fast")] < ops[("compact", "reference")]
+    assert ops[("dense", "fast")] < ops[("dense", "reference")]
+    (pair,) = res["summary"].values()
+    assert pair["dense"] == names[0] and pair["other"] == names[1]
+    assert "latency_fast_b32_t1" in pair and "alloc_peak_fast_b1" in pair
+    assert set(res["load"]) == {"start", "end", "max_load_per_core", "loaded"}
+
+
+def test_loaded_machine_refuses_json_unless_allowed(tmp_path: Any) -> None:
+    out = tmp_path / "x.json"
+    start = efficiency.load_average()
+    # --max-load -1: any machine counts as loaded.
+    assert efficiency._write_checked(_policy_args(["--json", str(out), "--max-load", "-1"]), {}, start) == 2
+    assert not out.exists()
+    assert efficiency._write_checked(_policy_args(["--json", str(out), "--max-load", "-1", "--allow-loaded"]),
+                                     {}, start) == 0
+    assert json.loads(out.read_text())["load"]["loaded"] is True
+    assert efficiency._write_checked(_policy_args(["--json", str(out), "--max-load", "1e9"]), {}, start) == 0
+    assert json.loads(out.read_text())["load"]["loaded"] is False
+
+
+def test_bad_policy_names_are_refused() -> None:
+    with pytest.raises(ValueError, match="expected 'pretrained:NAME' or 'checkpoint:PATH'"):
+        efficiency.resolve_named_model("expert")
+    with pytest.raises(ValueError, match="needs --env"):
+        efficiency.resolve_named_model("checkpoint:/nowhere")

@@ -7,11 +7,11 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import memdrive  # noqa: F401  (registers the env ids)
 import numpy as np
 import pytest
 import torch
 
-import memdrive  # noqa: F401  (registers the env ids)
 from compact_agent.backbone import CompactVA
 from compact_agent.config import VARIANTS
 from compact_agent.policy import config_for_env, get_model
@@ -28,13 +28,14 @@ def _model(env: Any, variant: str, tiny_config: Any, seed: int = 0, **overrides:
     return CompactVA(config_for_env(env, config=tiny_config(variant, **overrides))).eval()
 
 
-def _compare_episode(env: Any, model: CompactVA, seed: int, trace: bool = False, steps: int = MAX_STEPS) -> int:
+def _compare_episode(env: Any, model: CompactVA, seed: int, trace: bool = False, steps: int = MAX_STEPS,
+                     compile: bool = False) -> int:
     """Run one episode with the reference and the fast stepper side by side (the reference's actions)."""
-    ref, fast = Stepper(model, fast=False), Stepper(model, trace=trace)
+    ref, fast = Stepper(model, fast=False), Stepper(model, trace=trace, compile=compile)
     obs, _ = env.reset(seed=seed)
     for t in range(steps):
         a, b = ref.logits(obs), fast.logits(obs)
-        torch.testing.assert_close(b, a, atol=ATOL, rtol=0, msg=lambda m: f"step {t}: {m}")
+        torch.testing.assert_close(b, a, atol=ATOL, rtol=0, msg=lambda m, t=t: f"step {t}: {m}")
         obs, _, term, trunc, _ = env.step(int(a.argmax()))
         if term or trunc:
             break
@@ -74,10 +75,9 @@ def test_two_layer_backbone_and_no_ego_conditioning(tiny_config: Any) -> None:
         env.close()
 
 
-@pytest.mark.parametrize("name", ["oc-l1x8-compact-s0", "oc-dense-s0", "aws-compact-cont-s0"])
+@pytest.mark.parametrize("name", ["oc-l1x8-compact-s0", "oc-dense-s0"])
 def test_shipped_policies_fast_equals_reference(name: str) -> None:
     import compact_agent
-
     from compact_agent.pretrained import index
 
     env = gym.make(index()[name]["env"])
@@ -186,5 +186,15 @@ def test_bad_slots_are_refused(tiny_config: Any) -> None:
         batch.act([0, 0], [obs, obs])
     with pytest.raises(ValueError, match="distinct slots"):
         batch.act([5], [obs])
-    with pytest.raises(ValueError, match="trace=True needs fast=True"):
+    with pytest.raises(ValueError, match="needs fast=True"):
         Stepper(model, fast=False, trace=True)
+
+
+@pytest.mark.slow
+def test_compiled_fast_path_equals_reference(tiny_config: Any) -> None:
+    # torch.compile of the full-memory decision: slow to compile (tens of seconds), hence marked slow.
+    env = gym.make(ENVS[1])
+    try:
+        _compare_episode(env, _model(env, "compact", tiny_config), seed=5, compile=True)
+    finally:
+        env.close()

@@ -7,7 +7,7 @@ import importlib
 
 _BENCHES = {
     "env": ("compact_agent.bench.env_speed", "steps/s of memdrive envs vs highway-env intersection-v0"),
-    "efficiency": ("compact_agent.bench.efficiency", "latency and peak memory: dense vs compact memory"),
+    "efficiency": ("compact_agent.bench.efficiency", "latency and peak memory: dense vs compact memory (paper configuration, or --policies)"),
     "suite": ("compact_agent.bench.suite", "behavioural benchmark of policies across the scenario suite"),
     "ladder": ("compact_agent.bench.ladder", "train and evaluate the ablation ladder with one recipe (Table I)"),
     "reward": ("compact_agent.bench.reward", "does the return rank policies as success does (per reward version)"),
