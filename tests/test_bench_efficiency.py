@@ -125,3 +125,12 @@ def test_bad_policy_names_are_refused() -> None:
         efficiency.resolve_named_model("expert")
     with pytest.raises(ValueError, match="needs --env"):
         efficiency.resolve_named_model("checkpoint:/nowhere")
+
+
+def test_peak_rss_rises_with_what_the_process_touches() -> None:
+    import numpy as np
+
+    before = efficiency.peak_rss_kb()
+    block = np.ones((before + 64 * 1024) * 1024 // 8)  # touched: the live set alone passes the old peak
+    assert efficiency.peak_rss_kb() >= before + 60 * 1024
+    del block

@@ -20,8 +20,9 @@ A decision is one step: tokenize the new frame, update the memory, one backbone 
   over the 1,424 memory tokens.
 - `compact-stream`: the state carried; only the new frame goes through the Q-formers.
 
-Peak memory: each configuration runs in a fresh subprocess; its RSS high-water mark
-(`resource.getrusage(RUSAGE_SELF).ru_maxrss`) is read after the timed decisions, and the RSS just before the
+Peak memory: each configuration runs in a fresh subprocess; its RSS high-water mark (`peak_rss_kb`: VmHWM on
+Linux, which unlike `ru_maxrss` does not carry the parent's peak across fork + exec) is read after the timed
+decisions, and the RSS just before the
 first decision (model, weights and inputs built) is reported too, so the activation peak is the difference.
 """
 
@@ -86,6 +87,21 @@ def _random_obs(cfg: Any, length: int, seed: int = 0) -> dict[str, Any]:
             "grid": torch.rand(1, length, *cfg.grid_shape, generator=g)}
 
 
+def peak_rss_kb() -> int:
+    """This process's RSS high-water mark in KiB: VmHWM on Linux (reset by exec), else ru_maxrss.
+
+    `ru_maxrss` survives fork + exec, so a fresh worker would report its parent's peak if that is higher;
+    VmHWM belongs to the new address space.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def alloc_peak_mb(fn: Any) -> float:
     """Peak of the bytes allocated and still live during one call of `fn`, from torch.profiler's memory
     timeline (CPU allocator events): tensors that existed before the call (weights, the stored state) are
@@ -136,7 +152,7 @@ def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int,
 
         def decide() -> Any:
             return model.steps(last, state, is_init)["accel_logits"]
-    rss_before_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_before_kb = peak_rss_kb()
     times = []
     cuda = dev.type == "cuda"
     with torch.inference_mode():
@@ -160,7 +176,7 @@ def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int,
             alloc_peak = alloc_peak_mb(decide)
     if not torch.isfinite(logits).all():
         raise RuntimeError(f"{case.name}: non-finite logits")
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak_kb = peak_rss_kb()
     return {"case": case.name, "mode": case.mode, "history": case.history,
             "memory_tokens": cfg.memory_tokens(), "median_ms": 1e3 * statistics.median(times),
             "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times), "reps": reps,
@@ -315,11 +331,11 @@ def _policy_rss_worker(name: str, env_id: str | None, path: str, batch: int, dec
     torch.set_num_threads(threads)
     model, env = resolve_named_model(name, env_id)
     obs = record_observations(env, 64)
-    rss_before_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_before_kb = peak_rss_kb()
     feed = _Feed(model, path, batch, obs)
     for _ in range(decisions):
         feed.decide()
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak_kb = peak_rss_kb()
     return {"policy": name, "path": path, "batch": batch, "peak_rss_mb": peak_kb / 1024,
             "rss_before_mb": rss_before_kb / 1024}
 
@@ -514,7 +530,8 @@ def _run_policies(args: argparse.Namespace) -> int:
                                "BatchStepper.logits over 32 slots), memory full, numpy observation checks included",
                     "alloc_peak": "live bytes allocated during one decision (torch.profiler memory timeline)",
                     "aten_ops": "aten ops per decision at batch 1 (TorchDispatchMode counter, 10 decisions)",
-                    "peak_rss": "ru_maxrss of a fresh process after 20 decisions of the fast path"}
+                    "peak_rss": "RSS high-water mark (VmHWM) of a fresh process after 20 decisions of the fast "
+                                "path (its 120 observations recorded first)"}
     return _write_checked(args, res, load_start)
 
 
@@ -563,7 +580,7 @@ def run(args: argparse.Namespace) -> int:
                          "dtype": "float32", "batch": 1, "threads": args.threads, "device": device,
                          "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
                          "attention": "F.scaled_dot_product_attention(is_causal=True)",
-                         "peak_memory": "ru_maxrss of a fresh subprocess per case",
+                         "peak_memory": "RSS high-water mark (VmHWM) of a fresh subprocess per case",
                          "alloc_peak": "live bytes allocated during one decision (torch.profiler memory timeline "
                                        "on CPU, torch.cuda.max_memory_allocated on CUDA), weights excluded"}}
     return _write_checked(args, payload, load_start)
