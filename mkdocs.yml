@@ -10,6 +10,7 @@ nav:
   - Evaluation: evaluation.md
   - Ablation ladder: ladder.md
   - Benchmarks: benchmarks.md
+  - Per-decision efficiency: efficiency.md
   - Suite benchmark: benchmarks_suite.md
   - torchrl loop: torchrl.md
   - stable-baselines3: sb3.md
