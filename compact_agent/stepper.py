@@ -46,8 +46,10 @@ class Stepper:
 
     @property
     def state(self) -> dict[str, torch.Tensor]:
-        """The recurrent state (`CompactVA.state_spec` entries; batch dims [1, 1] on the reference path, [1] fast)."""
-        return self.fast.state if self.fast is not None else self._state
+        """The recurrent state: `CompactVA.state_spec` entries with batch dims [1, 1] (either path)."""
+        if self.fast is not None:
+            return {k: v[:, None] for k, v in self.fast.state.items()}
+        return self._state
 
     def logits(self, obs: dict[str, np.ndarray]) -> torch.Tensor:
         """One decision's action logits [n_accel] from a numpy observation dict (the memory moves on)."""
@@ -130,8 +132,10 @@ class BatchStepper:
 
     @property
     def state(self) -> dict[str, torch.Tensor]:
-        """The recurrent state of every slot (`CompactVA.state_spec` entries, slot first)."""
-        return self.fast.state if self.fast is not None else self._state
+        """The recurrent state of every slot: `CompactVA.state_spec` entries with batch dims [n, 1] (either path)."""
+        if self.fast is not None:
+            return {k: v[:, None] for k, v in self.fast.state.items()}
+        return self._state
 
     def reset(self, slot: int) -> None:
         """Forget slot `slot`'s episode (empty memory)."""

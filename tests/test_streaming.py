@@ -198,3 +198,16 @@ def test_compiled_fast_path_equals_reference(tiny_config: Any) -> None:
         _compare_episode(env, _model(env, "compact", tiny_config), seed=5, compile=True)
     finally:
         env.close()
+
+
+def test_state_layout_is_the_reference_one(tiny_config: Any) -> None:
+    # Code that reads `stepper.state` (e.g. memory probes) sees the same shapes and dtypes on either path.
+    env = gym.make(ENVS[0])
+    model = _model(env, "compact", tiny_config)
+    env.close()
+
+    def layout(st: Any) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        return {k: (tuple(v.shape), v.dtype) for k, v in st.state.items()}
+
+    assert layout(Stepper(model)) == layout(Stepper(model, fast=False))
+    assert layout(BatchStepper(model, 3)) == layout(BatchStepper(model, 3, fast=False))
