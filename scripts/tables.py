@@ -404,8 +404,45 @@ def finding_layouts() -> str:
                    "Go SR %", "source"], rows)
 
 
+# ---- v1 recipes --------------------------------------------------------------------------------------------
+
+V1 = "docs/results/v1"
+PHASES = ("collect", "bc", "dagger", "ppo", "eval")
+
+
+def v1() -> str:
+    """Each v1 recipe on its report seeds, per training seed: the selected policy, BC + DAgger alone, the rule
+    references on the same episodes, and the CPU minutes of each phase (the cells of `scripts/v1_cells.sh`)."""
+    import statistics
+
+    rows = []
+    for recipe_dir in sorted((ROOT / V1).iterdir()) if (ROOT / V1).is_dir() else []:
+        if not recipe_dir.is_dir():
+            continue
+        succ = []
+        for cell in sorted(p for p in recipe_dir.iterdir() if p.is_dir()):
+            rel = cell.relative_to(ROOT).as_posix()
+            ev = next(iter(_read(f"{rel}/eval.json").values()))
+            phases = _read(f"{rel}/summary.json").get("phases", {})
+            label = "ppo_best" if "ppo_best" in ev else "final"
+            m, ci = ev[label]["metrics"], ev[label]["ci95"]
+            succ.append(m["success_rate"])
+            cpu = [f"{phases[k]['cpu_s'] / 60:.1f}" if k in phases else "-" for k in PHASES]
+            bc = pct(ev["bc"]["metrics"]["success_rate"]) if "bc" in ev else "-"
+            refs = [pct(ev[b]["metrics"]["success_rate"]) if b in ev else "-" for b in ("rule-history", "rule-memoryless")]
+            rows.append([f"`{recipe_dir.name}`", cell.name, pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
+                         pct(m["collision_rate"]), bc, *refs, *cpu, f"`{rel}/eval.json`"])
+        if len(succ) > 1:
+            rows.append([f"`{recipe_dir.name}`", f"mean +- sd ({len(succ)} seeds; worst {pct(min(succ))})",
+                         f"{pct(statistics.mean(succ))} +- {pct(statistics.stdev(succ))}", *["-"] * 10, "-"])
+    head = ["recipe", "training seed", "success % [95% CI]", "Go SR %", "collision %", "BC + DAgger success %",
+            "rule-history %", "rule-memoryless %", *(f"{k} CPU-min" for k in PHASES), "source"]
+    return _table(head, rows)
+
+
 TABLES: dict[str, Callable[[], str]] = {
     "headline": headline,
+    "v1": v1,
     "ladder-oc": lambda: _ladder("ladder-oc"),
     "ladder-oc-l1x8": lambda: _ladder("ladder-oc-l1x8"),
     "ladder-aws": lambda: _ladder("ladder-aws"),
