@@ -10,8 +10,8 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "CompactVAConfig": "compact_agent.config",
     "VARIANTS": "compact_agent.config",
-    "CompactVA": "compact_agent.backbone",
-    "compute_bc_loss": "compact_agent.backbone",
+    "CompactVA": "compact_agent.model.backbone",
+    "compute_bc_loss": "compact_agent.model.backbone",
     "make_actor": "compact_agent.policy",
     "CompactVAActor": "compact_agent.policy",
     "make_critic": "compact_agent.policy",

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from compact_agent.trajectory import TrajectoryTokenizer, poses_to_controls
+from compact_agent.model.trajectory import TrajectoryTokenizer, poses_to_controls
 
 TOKENS_FILE = "tokens.npz"
 TOKENIZER_FILE = "tokenizer.json"

@@ -21,8 +21,8 @@ from torchrl.data import Categorical, Unbounded
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 from torchrl.modules import ProbabilisticActor, recurrent_mode
 
-from compact_agent.backbone import OBS_KEYS, CompactVA
 from compact_agent.config import VARIANTS, CompactVAConfig
+from compact_agent.model.backbone import OBS_KEYS, CompactVA
 
 
 def _under_vmap(x: torch.Tensor) -> bool:

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from compact_agent.backbone import OBS_KEYS, CompactVA
 from compact_agent.config import CompactVAConfig
+from compact_agent.model.backbone import OBS_KEYS, CompactVA
 from compact_agent.policy import CompactVAModule, config_for_env
 from compact_agent.saving import load_model
 from compact_agent.streaming import StreamingDecider

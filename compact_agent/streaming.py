@@ -32,8 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from compact_agent.backbone import CompactVA
-from compact_agent.memory import QFormer, apply_rope
+from compact_agent.model.backbone import CompactVA
+from compact_agent.model.memory import QFormer, apply_rope
 
 
 def _rotate_pairs_weight(w: torch.Tensor) -> torch.Tensor:

@@ -27,37 +27,37 @@ DEFAULT_TESTS = ("tests/test_model_mechanisms.py", "tests/test_model_intent.py",
 # name -> (file, original text, mutated text): each removes one mechanism of the method section.
 MUTANTS: dict[str, tuple[str, str, str]] = {
     "no KL(q||p) in the loss": (
-        "compact_agent/backbone.py", "loss = l_traj + cfg.lambda_kl * kl + ", "loss = l_traj + "),
+        "compact_agent/model/backbone.py", "loss = l_traj + cfg.lambda_kl * kl + ", "loss = l_traj + "),
     "no commitment loss": (
-        "compact_agent/backbone.py", "+ cfg.lambda_commit * commit ", ""),
+        "compact_agent/model/backbone.py", "+ cfg.lambda_commit * commit ", ""),
     "Q-former never sees the ego history (noplan == naive)": (
-        "compact_agent/backbone.py", "self.memory.compress(frame, ego_tok if cfg.qformer_ego else None)",
+        "compact_agent/model/backbone.py", "self.memory.compress(frame, ego_tok if cfg.qformer_ego else None)",
         "self.memory.compress(frame, None)"),
     "compact acts on the unquantised prior (== compact-cont)": (
-        "compact_agent/latent.py",
+        "compact_agent/model/latent.py",
         "            z, idx, vq_loss = self.vq(mu)\n            out.update(code_p=idx, vq_loss_p=vq_loss)",
         "            _, idx, vq_loss = self.vq(mu)\n            z = mu\n            out.update(code_p=idx, vq_loss_p=vq_loss)"),
     "posterior ignores the future trajectory": (
-        "compact_agent/latent.py", "e = torch.stack([self.accel(", "e = 0 * torch.stack([self.accel("),
+        "compact_agent/model/latent.py", "e = torch.stack([self.accel(", "e = 0 * torch.stack([self.accel("),
     "backbone uses unscaled positions": (
-        "compact_agent/backbone.py", "Backbone(cfg, torch.cat([self.memory.positions, tail]))",
+        "compact_agent/model/backbone.py", "Backbone(cfg, torch.cat([self.memory.positions, tail]))",
         "Backbone(cfg, torch.arange(self.memory.n_tokens + len(tail), dtype=torch.float32))"),
     "no RoPE in the Q-former": (
-        "compact_agent/memory.py", "rots = [self.rot_q, torch.cat([self.rot_in, unrotated])]",
+        "compact_agent/model/memory.py", "rots = [self.rot_q, torch.cat([self.rot_in, unrotated])]",
         "rots = [torch.zeros_like(self.rot_q) + torch.tensor([1.0, 0.0]), "
         "torch.cat([torch.zeros_like(self.rot_in) + torch.tensor([1.0, 0.0]), unrotated])]"),
     "one weight set shared by both MMDiT streams": (
-        "compact_agent/memory.py", "self.qkv = nn.ModuleList(nn.Linear(d, 3 * d) for _ in range(n_streams))",
+        "compact_agent/model/memory.py", "self.qkv = nn.ModuleList(nn.Linear(d, 3 * d) for _ in range(n_streams))",
         "self.qkv = nn.ModuleList([nn.Linear(d, 3 * d)] * n_streams)"),
     "no re-applied age / camera embeddings": (
-        "compact_agent/memory.py",
+        "compact_agent/model/memory.py",
         "x = x.view(n, a, cfg.n_cam, m, -1) + self.sensor[:, None, :] + self.age(ages_t)[:, None, None, :]",
         "x = x.view(n, a, cfg.n_cam, m, -1)"),
     "no time token in the Q-former": (
-        "compact_agent/memory.py", "cond = [times[k].expand(n, 1, -1)]",
+        "compact_agent/model/memory.py", "cond = [times[k].expand(n, 1, -1)]",
         "cond = [torch.zeros_like(times[k]).expand(n, 1, -1)]"),
     "the intent token does not reach the action": (
-        "compact_agent/backbone.py", "seq = [mem, ego_tok[:, None], intent[:, None]]",
+        "compact_agent/model/backbone.py", "seq = [mem, ego_tok[:, None], intent[:, None]]",
         "seq = [mem, ego_tok[:, None], torch.zeros_like(intent)[:, None]]"),
 }
 

@@ -434,7 +434,7 @@ def test_real_env_through_the_cli(tmp_path, capsys) -> None:
     import minari
 
     from compact_agent.cli import main
-    from compact_agent.trajectory import CONTRACT_ACCEL_BINS
+    from compact_agent.model.trajectory import CONTRACT_ACCEL_BINS
 
     out = tmp_path / "real"
     rc = main(["collect", "--env", "memdrive/OccludedCrossing-v0", "--policy", "expert", "--episodes", "3",

@@ -10,7 +10,7 @@ import torch
 
 from compact_agent.collect import collect
 from compact_agent.data import SequenceData, compute_tokens, future_pose_windows
-from compact_agent.trajectory import TrajectoryTokenizer, ade_fde
+from compact_agent.model.trajectory import TrajectoryTokenizer, ade_fde
 
 FAKE_ID = "test_collect:FakeDrive-v0"
 POLICY = "test_collect:fake_expert"

@@ -7,9 +7,9 @@ import pytest
 import torch
 from test_model_latent import TINY
 
-from compact_agent.backbone import CompactVA
 from compact_agent.config import CompactVAConfig
-from compact_agent.latent import INTERVENTIONS
+from compact_agent.model.backbone import CompactVA
+from compact_agent.model.latent import INTERVENTIONS
 
 
 def _model() -> CompactVA:

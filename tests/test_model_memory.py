@@ -6,9 +6,16 @@ import pytest
 import torch
 from conftest import TINY  # the shared test-sized model
 
-from compact_agent.backbone import CompactVA
 from compact_agent.config import CompactVAConfig
-from compact_agent.memory import apply_rope, compressed_positions, push, replay, rope_rotation, segment_starts
+from compact_agent.model.backbone import CompactVA
+from compact_agent.model.memory import (
+    apply_rope,
+    compressed_positions,
+    push,
+    replay,
+    rope_rotation,
+    segment_starts,
+)
 
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.
 torch.set_num_threads(1)

@@ -196,7 +196,7 @@ BAD_OBS = [
 def test_stepper_rejects_bad_observations_and_keeps_its_memory(key: str, value: np.ndarray, match: str) -> None:
     import torch
 
-    from compact_agent.backbone import CompactVA
+    from compact_agent.model.backbone import CompactVA
     from compact_agent.stepper import Stepper
 
     torch.manual_seed(0)
@@ -217,7 +217,7 @@ def test_torchrl_module_rejects_bad_observations(key: str, value: np.ndarray, ma
     import torch
     from tensordict import TensorDict
 
-    from compact_agent.backbone import CompactVA
+    from compact_agent.model.backbone import CompactVA
     from compact_agent.policy import CompactVAModule
 
     model = CompactVA(_tiny())
@@ -236,7 +236,7 @@ def test_torchrl_module_rejects_bad_observations(key: str, value: np.ndarray, ma
 
 
 def test_stepper_rejects_non_dict_observation() -> None:
-    from compact_agent.backbone import CompactVA
+    from compact_agent.model.backbone import CompactVA
     from compact_agent.stepper import Stepper
 
     with pytest.raises(ValueError, match="dict"):

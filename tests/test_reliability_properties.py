@@ -75,7 +75,7 @@ def test_metrics_on_real_env_traces(env_id: str, policy: str, seeds: list[int], 
 
 @st.composite
 def tokenizers(draw: st.DrawFn) -> Any:
-    from compact_agent.trajectory import TrajectoryTokenizer
+    from compact_agent.model.trajectory import TrajectoryTokenizer
 
     lo = draw(st.floats(-1.0, 0.5))
     hi = lo + draw(st.floats(0.01, 1.0))
@@ -107,7 +107,7 @@ def test_quantised_round_trip_error_is_bounded_by_half_a_bin(tok: Any, data: st.
 @FAST
 @given(tok=tokenizers())
 def test_tokenizer_json_round_trip(tok: Any, tmp_path_factory: pytest.TempPathFactory) -> None:
-    from compact_agent.trajectory import TrajectoryTokenizer
+    from compact_agent.model.trajectory import TrajectoryTokenizer
 
     path = tmp_path_factory.mktemp("tok") / "tokenizer.json"
     tok.save(path)

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from compact_agent.backbone import CompactVA
 from compact_agent.config import VARIANTS
+from compact_agent.model.backbone import CompactVA
 from compact_agent.policy import config_for_env, get_model
 from compact_agent.stepper import BatchStepper, Stepper
 from compact_agent.streaming import StreamingDecider

@@ -1,5 +1,5 @@
 """BC departures from the uniform loss: decoding only the counted steps, per-step weights, the action term,
-key-frame weights and episode-start slices (compact_agent.backbone.compute_bc_loss, train.bc.BCData)."""
+key-frame weights and episode-start slices (compact_agent.model.backbone.compute_bc_loss, train.bc.BCData)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import torch
 from tensordict import TensorDict
 from test_model_latent import TINY, _batch  # the latent tests' tiny model and random batch
 
-from compact_agent.backbone import CompactVA, compute_bc_loss
 from compact_agent.config import CompactVAConfig
+from compact_agent.model.backbone import CompactVA, compute_bc_loss
 from compact_agent.train.bc import BCData
 from compact_agent.train.recipe import parse_recipe
 

@@ -99,11 +99,11 @@ def test_dagger_labels_are_the_experts_next_h_actions_and_the_student_drives(mon
     import numpy as np
     from test_train_e2e import tiny_recipe
 
+    from compact_agent.model.trajectory import TrajectoryTokenizer
     from compact_agent.train import bc
     from compact_agent.train.cli import build_actor
     from compact_agent.train.recipe import parse_recipe
     from compact_agent.train.run import Run
-    from compact_agent.trajectory import TrajectoryTokenizer
 
     recipe = parse_recipe(tiny_recipe(tmp_path, dagger={"rounds": 1, "episodes": 2, "beta": 0.0, "steps": 1},
                                       env="memdrive/OccludedCrossing-v0"))

@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from compact_agent.trajectory import (
+from compact_agent.model.trajectory import (
     CONTRACT_ACCEL_BINS,
     TrajectoryTokenizer,
     ade_fde,

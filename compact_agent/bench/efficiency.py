@@ -127,7 +127,7 @@ def _worker(case: BenchCase, reps: int, warmup: int, threads: int, d_model: int,
     """Time `reps` decisions of one case in this process; read its RSS high-water mark and allocator peak."""
     import torch
 
-    from compact_agent.backbone import CompactVA
+    from compact_agent.model.backbone import CompactVA
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)

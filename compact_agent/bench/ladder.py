@@ -101,7 +101,7 @@ def decision_latency_ms(model: Any, reps: int = 30) -> float:
     """Median wall time of one streaming decision (batch 1, full memory) of `model`, in ms."""
     import torch
 
-    from compact_agent.backbone import decision_cost_inputs
+    from compact_agent.model.backbone import decision_cost_inputs
 
     _, inputs = decision_cost_inputs(model.cfg)
     model.eval()
@@ -148,7 +148,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     parallel Ray tasks (`workers` at a time; OUT must be a directory every Ray node sees) after collecting
     the dataset once, and evaluates episodes as Ray tasks. `train_missing=False` trains nothing: the summary
     covers the complete cells only (a variant without any is left out)."""
-    from compact_agent.latent import INTERVENTIONS
+    from compact_agent.model.latent import INTERVENTIONS
     from compact_agent.ray_backend import check_backend
 
     check_backend(backend, address)

@@ -116,7 +116,7 @@ def gemm_ceiling(shapes: dict[tuple[int, int, int, int], int], threads: int, rep
 
 def bc_update_step(model: Any, batch: Any, action_weight: float = 1.0) -> Callable[[], None]:
     """A closure doing one full BC update (loss, backward, clip, AdamW, codebook) of `model` on `batch`."""
-    from compact_agent.backbone import compute_bc_loss, update_codebook
+    from compact_agent.model.backbone import compute_bc_loss, update_codebook
     from compact_agent.train.bc import make_optimizer
 
     model.train()

@@ -96,7 +96,7 @@ def bc_data(run: Run) -> BCData:
     """The run's training rows: the expert datasets plus any DAgger rounds already on disk (cached)."""
     if "bc_data" in run.cache:
         return run.cache["bc_data"]
-    from compact_agent.trajectory import TrajectoryTokenizer
+    from compact_agent.model.trajectory import TrajectoryTokenizer
 
     cfg = get_model(run.actor).cfg
     tok_file = run.out / TOKENIZER_FILE
@@ -207,7 +207,7 @@ def closed_loop_eval(run: Run, ckpt: Path, episodes: int, label: str, step: int)
 def _fit(run: Run, data: BCData, opt: torch.optim.Optimizer, counter: str, total: int, lr: float,
          warmup: int, phase: str, tag: str) -> None:
     """The BC update loop shared by BC and each DAgger round: sample, loss, clip, step, log, checkpoint."""
-    from compact_agent.backbone import compute_bc_loss, update_codebook
+    from compact_agent.model.backbone import compute_bc_loss, update_codebook
 
     b = run.recipe.bc
     model = get_model(run.actor)
@@ -296,9 +296,9 @@ def dagger_rollouts(run: Run, round_: int) -> tuple[TensorDict, dict[str, float]
     import memdrive
 
     from compact_agent.data import future_pose_windows
+    from compact_agent.model.trajectory import poses_to_controls
     from compact_agent.rollout import make_env
     from compact_agent.stepper import Stepper
-    from compact_agent.trajectory import poses_to_controls
 
     g = run.recipe.dagger
     tok = run.cache["tokenizer"]

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from compact_agent.config import CompactVAConfig
-from compact_agent.frames import mlp
+from compact_agent.model.frames import mlp
 
 
 class AttentionPool(nn.Module):

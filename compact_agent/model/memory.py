@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from compact_agent.config import CompactVAConfig
-from compact_agent.frames import TimeEmbedding, mlp
+from compact_agent.model.frames import TimeEmbedding, mlp
 
 
 # ---------------------------------------------------------------------------------------------- RoPE

@@ -15,9 +15,9 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from compact_agent.config import CompactVAConfig
-from compact_agent.frames import EgoHistoryEncoder, FrameTokenizer, mlp
-from compact_agent.latent import IntentLatent, gaussian_kl
-from compact_agent.memory import (
+from compact_agent.model.frames import EgoHistoryEncoder, FrameTokenizer, mlp
+from compact_agent.model.latent import IntentLatent, gaussian_kl
+from compact_agent.model.memory import (
     HierarchicalMemory,
     apply_rope,
     replay,
@@ -247,7 +247,7 @@ def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: floa
     `batch` is a TensorDict with batch dims [B, L] (or [L]) holding, per step:
       "ego", "objects", "grid" (observations as in docs/contracts.md), "is_init" [.., 1] bool (episode or
       slice start; optional, default: only step 0), "traj_tokens" [.., 2H] int64 (future [a1, k1, ...],
-      from compact_agent.trajectory), optional "loss_mask" [..] bool (steps that count, e.g. False during a
+      from compact_agent.model.trajectory), optional "loss_mask" [..] bool (steps that count, e.g. False during a
       burn-in), optional "loss_weight" [..] float >= 0 (per-step weights, e.g. key frames), optional state
       entries (`mem_l0`, ... as in CompactVA.state_spec; default: empty memory at step 0, so slices should
       start at episode starts or mask a burn-in of `history` steps).
