@@ -157,7 +157,7 @@ def test_ppo_recipe_refuses_collectors_without_ray_backend(tmp_path: Path) -> No
 
     with pytest.raises(ValueError, match="ppo.collectors: 2 collectors need ppo.backend 'ray'"):
         parse_recipe(tiny_recipe(tmp_path, ppo={"collectors": 2}))
-    with pytest.raises(ValueError, match="ppo.backend: expected 'local' or 'ray', got 'dask'"):
+    with pytest.raises(ValueError, match=r"ppo.backend: expected one of \['local', 'ray'\], got 'dask'"):
         parse_recipe(tiny_recipe(tmp_path, ppo={"backend": "dask"}))
 
 
