@@ -38,8 +38,8 @@ def _load(module: str) -> tuple[Callable[[argparse.ArgumentParser], None], Calla
 
 
 def _train_sb3_arguments(parser: argparse.ArgumentParser) -> None:
-    """The arguments of `python -m compact_agent.bench.sb3_baselines`, which `train-sb3` runs."""
-    from compact_agent.bench.sb3_baselines import build_parser as sb3_parser
+    """The arguments of `python -m compact_agent.experiments.sb3_baselines`, which `train-sb3` runs."""
+    from compact_agent.experiments.sb3_baselines import build_parser as sb3_parser
 
     for action in sb3_parser()._actions:  # its one argument table, so the two cannot drift apart
         if not isinstance(action, argparse._HelpAction):
@@ -50,7 +50,7 @@ def _train_sb3_run(args: argparse.Namespace) -> int:
     """Train, save the zip and its PATH.json sidecar, print the sidecar."""
     import json
 
-    from compact_agent.bench.sb3_baselines import train_baseline
+    from compact_agent.experiments.sb3_baselines import train_baseline
 
     meta = train_baseline(
         args.env, args.algo, args.timesteps, args.seed, args.out, n_envs=args.n_envs, gamma=args.gamma,

@@ -9,8 +9,8 @@ import pytest
 import yaml
 from test_train_e2e import tiny_recipe
 
-from compact_agent.bench.ladder import cell_recipe, format_summary, run_ladder
 from compact_agent.cli import main as cli_main
+from compact_agent.experiments.ladder import cell_recipe, format_summary, run_ladder
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +139,7 @@ def test_resume_accepts_a_ladder_started_before_a_recipe_key_existed(ladder: tup
 
 
 def test_baseline_cell_files_stay_in_cells(tmp_path: Path) -> None:
-    from compact_agent.bench.ladder import baseline_cell_path
+    from compact_agent.experiments.ladder import baseline_cell_path
 
     assert baseline_cell_path(tmp_path, "rule-history") == tmp_path / "cells" / "baseline-rule-history.json"
     a = baseline_cell_path(tmp_path, "sb3:runs/sb3/OccludedCrossing_ppo.zip")

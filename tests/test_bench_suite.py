@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 from memdrive.metrics import episode_values
 
-from compact_agent.bench import suite
-from compact_agent.bench.sb3_baselines import train_baseline
+from compact_agent.experiments import suite
 from compact_agent.cli import main
+from compact_agent.experiments.sb3_baselines import train_baseline
 
 ENVS = ["memdrive/OccludedCrossing-v0", "memdrive/UnprotectedLeft-v0"]
 POLICIES = ["expert", "rule-memoryless"]

@@ -131,8 +131,8 @@ def test_v1_margins_violation_costs_more_than_the_time_it_can_save() -> None:
 
 
 def test_bench_reward_table_and_ranking(capsys: pytest.CaptureFixture) -> None:
-    from compact_agent.bench.reward import rank_agreement, run_reward_bench
     from compact_agent.cli import main as cli_main
+    from compact_agent.experiments.reward import rank_agreement, run_reward_bench
 
     rows = {"a": {"success": 0.9, "return": 0.1}, "b": {"success": 0.5, "return": 0.4},
             "c": {"success": 0.5, "return": -1.0}}

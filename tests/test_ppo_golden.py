@@ -22,8 +22,8 @@ KEYS = ("loss_objective", "loss_critic", "loss_entropy", "kl_to_bc", "grad_norm"
 
 def _run(tmp: Path) -> dict:
     from compact_agent.saving import save
-    from compact_agent.train.cli import build_actor, train
     from compact_agent.train.logging import read_metrics
+    from compact_agent.train.pipeline import build_actor, train
     from compact_agent.train.recipe import parse_recipe
 
     # KL to BC, the `late` reward term, the privileged critic, temperature 0.5, a critic warm-up iteration and

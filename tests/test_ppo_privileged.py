@@ -18,8 +18,8 @@ from torchrl.modules import set_recurrent_mode
 import compact_agent
 from compact_agent.policy import make_critic
 from compact_agent.train.checkpoint import load_training_state
-from compact_agent.train.cli import train
 from compact_agent.train.logging import read_metrics
+from compact_agent.train.pipeline import train
 from compact_agent.train.ppo_envs import PRIVILEGED_KEYS, make_train_env
 from compact_agent.train.ppo_loss import PrivilegedValue
 from compact_agent.train.recipe import parse_recipe

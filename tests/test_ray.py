@@ -107,7 +107,7 @@ def test_collect_on_ray_gives_the_same_dataset(tmp_path: Path) -> None:
 
 
 def test_two_cell_suite_on_ray_equals_local(tmp_path: Path) -> None:
-    from compact_agent.bench.suite import run_suite
+    from compact_agent.experiments.suite import run_suite
 
     kw = dict(envs=[ENV], policies=["rule-history", "rule-memoryless"], episodes=4, seed=3, workers=2,
               progress=False)
@@ -123,7 +123,7 @@ def test_two_cell_suite_on_ray_equals_local(tmp_path: Path) -> None:
 def test_ladder_cells_train_as_parallel_ray_tasks_and_equal_local(tmp_path: Path) -> None:
     import yaml
 
-    from compact_agent.bench.ladder import run_ladder
+    from compact_agent.experiments.ladder import run_ladder
 
     rec = tiny_recipe(tmp_path / "unused", bc={"steps": 2}, ppo={"frames": 0})
     recipe = tmp_path / "tiny.yaml"
@@ -140,8 +140,8 @@ def test_ladder_cells_train_as_parallel_ray_tasks_and_equal_local(tmp_path: Path
 
 
 def test_tiny_ppo_collects_through_ray_collectors(tmp_path: Path, data_root: Path) -> None:  # noqa: F811
-    from compact_agent.train.cli import train
     from compact_agent.train.logging import read_metrics
+    from compact_agent.train.pipeline import train
     from compact_agent.train.recipe import parse_recipe
 
     rec = tiny_recipe(data_root, ppo={"frames": 32, "frames_per_batch": 32, "slice_len": 8, "minibatch": 8,

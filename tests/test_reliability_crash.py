@@ -348,7 +348,7 @@ def test_training_killed_at_random_points_resumes_to_the_uninterrupted_result(tm
 
     from compact_agent.collect import collect
     from compact_agent.dataset_ids import default_dataset_id
-    from compact_agent.train.cli import train
+    from compact_agent.train.pipeline import train
     from compact_agent.train.recipe import load_recipe
 
     env_id = "memdrive/OccludedCrossing-v0"

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from compact_agent.bench.sb3_baselines import _load_checkpoint, checkpoint_path, main, train_baseline
+from compact_agent.experiments.sb3_baselines import _load_checkpoint, checkpoint_path, main, train_baseline
 
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("sb3_contrib")

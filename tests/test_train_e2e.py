@@ -26,8 +26,8 @@ from compact_agent.train.checkpoint import (
     load_training_state,
     read_metadata,
 )
-from compact_agent.train.cli import train
 from compact_agent.train.logging import read_metrics
+from compact_agent.train.pipeline import train
 from compact_agent.train.recipe import load_recipe, parse_recipe
 
 ENV = "memdrive/OccludedCrossing-v0"
@@ -291,7 +291,7 @@ def test_datasets_live_under_nested_minari_ids(tmp_path: Path, monkeypatch: pyte
     import minari
     from minari.namespace import list_local_namespaces
 
-    from compact_agent.train.cli import dataset_path, ensure_datasets
+    from compact_agent.train.pipeline import dataset_path, ensure_datasets
     from compact_agent.train.run import Run
 
     root = tmp_path / "root"
@@ -384,7 +384,7 @@ def test_ppo_from_init_weights_needs_no_dataset(tmp_path: Path) -> None:
     """init=checkpoint:PATH with bc.steps 0 and no DAgger: PPO starts from those weights, no data collected;
     a checkpoint of another model is refused before the run directory is written."""
     from compact_agent.saving import save
-    from compact_agent.train.cli import build_actor
+    from compact_agent.train.pipeline import build_actor
 
     base = parse_recipe(tiny_recipe(tmp_path / "no-data", eval={"episodes": 0}))
     torch.manual_seed(123)  # weights unlike the run's own seeded init

@@ -14,7 +14,7 @@ import compact_agent as ca
 from compact_agent.collect import collect
 from compact_agent.data import dataset_to_tensordict
 from compact_agent.policy import get_model
-from compact_agent.train.cli import train
+from compact_agent.train.pipeline import train
 from compact_agent.train.recipe import parse_recipe
 
 ENV = "memdrive/OccludedCrossing-v0"

@@ -129,7 +129,7 @@ def test_model_config_takes_bc_values() -> None:
 def test_shipped_ppo_recipes_start_from_a_matching_pretrained_policy() -> None:
     """The *_ppo recipes fine-tune a shipped policy on the -v1 reward: their init loads into their model."""
     from compact_agent.policy import get_model
-    from compact_agent.train.cli import build_actor, load_init_weights
+    from compact_agent.train.pipeline import build_actor, load_init_weights
 
     files = sorted(RECIPES.glob("*_ppo.yaml"))
     assert files

@@ -101,7 +101,7 @@ def test_dagger_labels_are_the_experts_next_h_actions_and_the_student_drives(mon
 
     from compact_agent.model.trajectory import TrajectoryTokenizer
     from compact_agent.train import bc
-    from compact_agent.train.cli import build_actor
+    from compact_agent.train.pipeline import build_actor
     from compact_agent.train.recipe import parse_recipe
     from compact_agent.train.run import Run
 

@@ -8,9 +8,9 @@ import importlib
 _BENCHES = {
     "env": ("compact_agent.bench.env_speed", "steps/s of memdrive envs vs highway-env intersection-v0"),
     "efficiency": ("compact_agent.bench.efficiency", "latency and peak memory: dense vs compact memory (paper configuration, or --policies)"),
-    "suite": ("compact_agent.bench.suite", "behavioural benchmark of policies across the scenario suite"),
-    "ladder": ("compact_agent.bench.ladder", "train and evaluate the ablation ladder with one recipe (Table I)"),
-    "reward": ("compact_agent.bench.reward", "does the return rank policies as success does (per reward version)"),
+    "suite": ("compact_agent.experiments.suite", "behavioural benchmark of policies across the scenario suite"),
+    "ladder": ("compact_agent.experiments.ladder", "train and evaluate the ablation ladder with one recipe (Table I)"),
+    "reward": ("compact_agent.experiments.reward", "does the return rank policies as success does (per reward version)"),
     "train-speed": ("compact_agent.bench.train_speed", "BC step time and GFLOP/s against the same core's matmul"),
 }
 

@@ -234,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
     """Print BC step time, GFLOP/s and the ratio to matmul GFLOP/s for each thread count."""
     from compact_agent.checks import require_int
     from compact_agent.policy import get_model
-    from compact_agent.train.cli import build_actor
+    from compact_agent.train.pipeline import build_actor
     from compact_agent.train.recipe import load_recipe, model_config, resolve_recipe
 
     require_int("--steps", args.steps, 1)

@@ -28,9 +28,9 @@ from typing import Any
 
 from memdrive.metrics import aggregate, paired_difference
 
-from compact_agent.bench.suite import PAIRED_METRICS, _diff_cell, _pct, load_cell, slug
 from compact_agent.checks import require_int
 from compact_agent.evaluate import evaluate
+from compact_agent.experiments.suite import PAIRED_METRICS, _diff_cell, _pct, load_cell, slug
 from compact_agent.io import atomic_path, write_json
 from compact_agent.rollout import EXPERT
 
@@ -77,7 +77,7 @@ def _settings(recipe_data: Mapping[str, Any], episodes: int, seed: int) -> dict[
 
 def check_settings(out: Path, settings: Mapping[str, Any], resume: bool) -> None:
     """Write `OUT/ladder.json`, or refuse a run whose settings differ from the ones already there."""
-    from compact_agent.train.cli import _diff
+    from compact_agent.train.pipeline import recipe_diff
 
     path = out / "ladder.json"
     if path.is_file():
@@ -89,7 +89,7 @@ def check_settings(out: Path, settings: Mapping[str, Any], resume: bool) -> None
         # Recipe keys added since the ladder started count at their defaults (`with_defaults`).
         stored["recipe"] = {k: v for k, v in with_defaults(stored.get("recipe", {})).items()
                             if k not in ("variant", "seed")}
-        diff = _diff(stored, json.loads(json.dumps(settings)))
+        diff = recipe_diff(stored, json.loads(json.dumps(settings)))
         if diff:
             raise ValueError(f"--resume: the ladder in {out} was run with other settings at {diff}; "
                              "cells trained differently cannot share a table (use another --out)")
@@ -209,7 +209,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                 if not (out / "cells" / f"{cell_name(v, s)}.json").is_file()]
         if todo:
             # Once, before the cells train in parallel: they would race to collect the shared OUT/data.
-            from compact_agent.train.cli import collect_datasets
+            from compact_agent.train.pipeline import collect_datasets
 
             collect_datasets(cell_recipe(recipe_data, *todo[0], out), out, progress=False, backend="ray",
                              address=address)
@@ -260,7 +260,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
 
 def _train_cell(job: tuple[Mapping[str, Any], str, int, str, str, bool]) -> tuple[str, float, float]:
     """One cell's training (in the driver, or as a Ray task): returns its name, wall and CPU seconds."""
-    from compact_agent.train.cli import train
+    from compact_agent.train.pipeline import train
 
     recipe_data, variant, seed, out, device, progress = job
     name = cell_name(variant, seed)

@@ -1,6 +1,6 @@
 """Train stable-baselines3 baselines on a memdrive env, for `compact-agent bench suite --policies sb3:PATH`.
 
-    python -m compact_agent.bench.sb3_baselines --env memdrive/OccludedCrossing-v0 --algo ppo \
+    python -m compact_agent.experiments.sb3_baselines --env memdrive/OccludedCrossing-v0 --algo ppo \
         --timesteps 50000 --seed 0 --out runs/sb3/occluded_ppo.zip
 
 Settings follow highway-env's own `scripts/sb3_highway_{ppo,dqn}.py` (rl-baselines3-zoo has none for
@@ -278,8 +278,8 @@ def train_baseline(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Command-line arguments of `python -m compact_agent.bench.sb3_baselines`."""
-    p = argparse.ArgumentParser(prog="python -m compact_agent.bench.sb3_baselines", description=__doc__.split("\n")[0])
+    """Command-line arguments of `python -m compact_agent.experiments.sb3_baselines`."""
+    p = argparse.ArgumentParser(prog="python -m compact_agent.experiments.sb3_baselines", description=__doc__.split("\n")[0])
     p.add_argument("--env", required=True, help="memdrive env id, e.g. memdrive/OccludedCrossing-v0")
     p.add_argument("--algo", required=True, choices=ALGOS)
     p.add_argument("--timesteps", type=int, required=True, help="environment steps to train for")
