@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from memdrive.metrics import episode_values
 
-from compact_agent.experiments import suite
 from compact_agent.cli import main
+from compact_agent.experiments import suite
 from compact_agent.experiments.sb3_baselines import train_baseline
 
 ENVS = ["memdrive/OccludedCrossing-v0", "memdrive/UnprotectedLeft-v0"]
