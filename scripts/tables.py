@@ -440,6 +440,26 @@ def v1() -> str:
     return _table(head, rows)
 
 
+def efficiency_policies() -> str:
+    """Shipped compact vs shipped dense per decision, one torch thread: ms at batch 1 and 32 per path, and the ratio."""
+    rel = "docs/results/efficiency-v1/policies.json"
+    d = _read(rel)
+    ms = {(r["policy"], r["path"], r["batch"]): r["decision_ms"] for r in d["rows"] if r["threads"] == 1}
+    rows = []
+    for pair in d["summary"].values():
+        dense, other = pair["dense"], pair["other"]
+        paths = sorted({p for (pol, p, _b) in ms if pol == other}, key=["reference", "fast", "fast-trace"].index)
+        for i, path in enumerate(paths):
+            cells = []
+            for b in (1, 32):
+                dn, cp = ms[(dense, path, b)], ms[(other, path, b)]
+                cells += [f"{dn:.2f}", f"{cp:.2f}", f"x{dn / cp:.2f}"]
+            name = f"`{other.split(':', 1)[1]}` vs `{dense.split(':', 1)[1]}`" if i == 0 else ""
+            rows.append([name, path, *cells])
+    return _table(["compact vs dense", "path", "dense b1 ms", "compact b1 ms", "dense / compact b1", "dense b32 ms",
+                   "compact b32 ms", "dense / compact b32"], rows) + f"\nSource: `{rel}`.\n"
+
+
 TABLES: dict[str, Callable[[], str]] = {
     "headline": headline,
     "v1": v1,
@@ -452,6 +472,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "general": general,
     "sb3": sb3,
     "efficiency": efficiency,
+    "efficiency-policies": efficiency_policies,
     "env-speed": env_speed,
     "train-speed": train_speed,
     "finding-memory": finding_memory,
