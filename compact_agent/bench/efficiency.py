@@ -470,7 +470,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "size: minutes on a small CPU)")
     parser.add_argument("--max-load", type=float, default=0.5,
                         help="1-minute load average per core above which the machine counts as loaded (at the "
-                             "start or the end); a loaded run's --json is refused unless --allow-loaded")
+                             "start, or at the end beyond the run's own one thread per core); a loaded run's "
+                             "--json is refused unless --allow-loaded")
     parser.add_argument("--allow-loaded", action="store_true",
                         help="write --json even from a loaded machine (the file then says loaded: true)")
     parser.add_argument("--reps", type=int, default=20, help="timed decisions per case (median reported)")
@@ -496,7 +497,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _write_checked(args: argparse.Namespace, payload: dict[str, Any], load_start: dict[str, float]) -> int:
     """Record the load at the end; write --json unless the machine was loaded (then only with --allow-loaded)."""
     load_end = load_average()
-    loaded = max(load_start["load1_per_core"], load_end["load1_per_core"]) > args.max_load
+    # The run's own last rounds use every core, so at the end up to one runnable thread per core is its own:
+    # only what exceeds that counts against the machine (else an idle machine is always flagged).
+    loaded = (load_start["load1_per_core"] > args.max_load
+              or load_end["load1_per_core"] - 1.0 > args.max_load)
     payload["load"] = {"start": load_start, "end": load_end, "max_load_per_core": args.max_load, "loaded": loaded}
     print(f"load average (1 min) at start {load_start['load1']:.2f}, at end {load_end['load1']:.2f} on "
           f"{load_end['cores']} cores" + (" -- LOADED: timings are not fair" if loaded else ""))
