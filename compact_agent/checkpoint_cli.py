@@ -26,31 +26,24 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "seal":
         from compact_agent.saving import seal
 
-        for raw in args.paths:
+        for raw in args.paths:  # every path checked before anything is written
             if not Path(raw).is_dir():
                 raise FileNotFoundError(f"{raw}: checkpoint directory not found")
-        bad = 0
-        for raw in args.paths:
-            path = checkpoint_dir(Path(raw))
-            try:
-                sums = seal(path)
-            except (ValueError, FileNotFoundError) as exc:
-                print(f"FAIL {path}: {exc}", file=sys.stderr)
-                bad += 1
-                continue
-            print(f"OK   {path}: checksums.json lists {', '.join(sorted(sums))}")
-        return 1 if bad else 0
 
-    from compact_agent.train.checkpoint import verify_checkpoint
+        def act(path: Path) -> str:
+            return f"checksums.json lists {', '.join(sorted(seal(path)))}"
+    else:
+        from compact_agent.train.checkpoint import verify_checkpoint
+
+        def act(path: Path) -> str:
+            return ", ".join(verify_checkpoint(path))
 
     bad = 0
     for raw in args.paths:
         path = checkpoint_dir(Path(raw))
         try:
-            files = verify_checkpoint(path)
+            print(f"OK   {path}: {act(path)}")
         except (ValueError, FileNotFoundError) as exc:
             print(f"FAIL {path}: {exc}", file=sys.stderr)
             bad += 1
-            continue
-        print(f"OK   {path}: {', '.join(files)}")
     return 1 if bad else 0
