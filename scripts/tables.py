@@ -428,7 +428,7 @@ def v1() -> str:
             m, ci = ev[label]["metrics"], ev[label]["ci95"]
             succ.append(m["success_rate"])
             cpu = [f"{phases[k]['cpu_s'] / 60:.1f}" if k in phases else "-" for k in PHASES]
-            bc = pct(ev["bc"]["metrics"]["success_rate"]) if "bc" in ev else "-"
+            bc = pct(ev.get("bc", ev["final"])["metrics"]["success_rate"])  # without PPO, final is BC + DAgger
             refs = [pct(ev[b]["metrics"]["success_rate"]) if b in ev else "-" for b in ("rule-history", "rule-memoryless")]
             rows.append([f"`{recipe_dir.name}`", cell.name, pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
                          pct(m["collision_rate"]), bc, *refs, *cpu, f"`{rel}/eval.json`"])
