@@ -99,7 +99,7 @@ def _record(name: str) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Print one line per shipped policy, or one policy's card, record (`--json`) or recipe (`--recipe`)."""
-    from compact_agent.pretrained import index
+    from compact_agent.pretrained import WHEEL, index, installed
 
     if (args.json or args.recipe) and not args.name:
         raise ValueError(f"--{'json' if args.json else 'recipe'}: expected a policy NAME (`compact-agent pretrained` lists them)")
@@ -112,12 +112,14 @@ def run(args: argparse.Namespace) -> int:
             print(model_card(args.name))
         return 0
     entries = index()
-    print(f"{'name':<28}{'env':<30}{'variant':<14}{'seed':>5}  {'success':>8} {'Go SR':>7}  commit")
+    print(f"{'name':<28}{'env':<30}{'variant':<14}{'seed':>5}  {'success':>8} {'Go SR':>7}  {'commit':<10}  where")
     for name, e in sorted(entries.items()):
         m = e["results"]["metrics"]
         go = "-" if m.get("go_sr") is None else f"{100 * m['go_sr']:.1f}%"  # no stop sign: no Go SR
+        where = "wheel" if name in WHEEL else "checkout" if installed(name) else "repository only"
         print(f"{name:<28}{e['env']:<30}{e['variant']:<14}{e['train_seed']:>5}  {100 * m['success_rate']:>7.1f}% "
-              f"{go:>7}  {e['commit'][:10]}")
-    print(f"({len(entries)} policies; one's model card: compact-agent pretrained NAME; evaluate one: "
-          "compact-agent eval --env ENV --policy pretrained:NAME --episodes 500 --seed 100000 --batch 16)")
+              f"{go:>7}  {e['commit'][:10]}  {where}")
+    print(f"({len(entries)} policies, {sum(map(installed, entries))} in this install; one's model card: compact-agent "
+          "pretrained NAME; evaluate one: compact-agent eval --env ENV --policy pretrained:NAME --episodes 500 "
+          "--seed 100000 --batch 16)")
     return 0

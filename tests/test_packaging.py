@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from compact_agent.cli import main as cli_main
+from compact_agent.pretrained import WHEEL, index
 from compact_agent.train.recipe import load_recipe, resolve_recipe, shipped_recipe, shipped_recipes
 from compact_agent.train.recipes_cli import describe
 
@@ -148,7 +149,9 @@ def test_wheel_works_outside_the_checkout(tmp_path: Path) -> None:
     (wheel,) = (tmp_path / "dist").glob("compact_agent-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert {f"compact_agent/recipes/{n}.yaml" for n in shipped_recipes()} <= set(names)
-    assert "compact_agent/pretrained/index.json" in names and any(n.endswith("/model.safetensors") for n in names)
+    assert "compact_agent/pretrained/index.json" in names
+    assert {n.split("/")[2] for n in names if n.endswith("/model.safetensors")} == set(WHEEL)
+    assert wheel.stat().st_size < 10e6, f"wheel is {wheel.stat().st_size / 1e6:.1f} MB; expected under 10 MB"
     python = _fresh_venv(tmp_path / "venv", wheel)
     work = tmp_path / "work"  # outside the checkout: no recipes/ and no sources in reach
     work.mkdir()
@@ -157,6 +160,9 @@ def test_wheel_works_outside_the_checkout(tmp_path: Path) -> None:
                                    "print(json.dumps([compact_agent.__file__, memdrive.__file__]))"], work, python).stdout)
     assert all(Path(p).is_relative_to(tmp_path / "venv") for p in where), where
 
+    research = next(n for n in sorted(index()) if n not in WHEEL)
+    err = _run(["-m", "compact_agent.cli", "pretrained", research], work, python, rc=2).stderr
+    assert "not in the wheel" in err and f"checkpoint:compact_agent/pretrained/{research}" in err
     listing = _run(["-m", "compact_agent.cli", "recipes"], work, python).stdout
     assert "quickstart" in listing and "occluded_crossing" in listing
     # The quickstart finds its default recipe in the package (it used to look for <site>/../recipes/).

@@ -10,7 +10,7 @@ import pytest
 import compact_agent as ca
 from compact_agent import evaluate as ev
 from compact_agent.cli import main as cli_main
-from compact_agent.pretrained import index, pretrained_dir
+from compact_agent.pretrained import WHEEL, index, pretrained_dir
 from compact_agent.train.checkpoint import verify_checkpoint
 
 NAMES = sorted(index())
@@ -48,3 +48,24 @@ def test_load_pretrained_and_unknown_names() -> None:
         ca.load_pretrained("nope")
     with pytest.raises(ValueError, match="unknown pretrained policy"):
         ev.evaluate(index()[NAMES[0]]["env"], "pretrained:nope", episodes=1, seed=0, progress=False)
+
+
+def test_the_wheel_ships_only_the_headline_policies_under_10_mb() -> None:
+    import tomllib
+    from pathlib import Path
+
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    globs = pyproject["tool"]["setuptools"]["package-data"]["compact_agent.pretrained"]
+    assert {g.split("/")[0] for g in globs if "/" in g} == set(WHEEL) and set(WHEEL) <= set(NAMES)
+    size = sum(f.stat().st_size for n in WHEEL for f in Path(str(pretrained_dir(n))).iterdir())
+    assert size < 8e6, f"the wheel's policies take {size / 1e6:.1f} MB; the wheel must stay under 10 MB"
+
+
+def test_a_policy_outside_the_install_is_refused_with_where_to_find_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    import compact_agent.pretrained as pretrained
+
+    name = next(n for n in NAMES if n not in WHEEL)
+    monkeypatch.setattr(pretrained, "installed", lambda n: n in WHEEL)  # what a wheel install sees
+    with pytest.raises(ValueError, match=f"not in the wheel.*checkpoint:compact_agent/pretrained/{name}"):
+        pretrained.pretrained_dir(name)
+    assert pretrained.pretrained_dir(WHEEL[0]).is_dir()
