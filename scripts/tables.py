@@ -428,16 +428,36 @@ def v1() -> str:
             m, ci = ev[label]["metrics"], ev[label]["ci95"]
             succ.append(m["success_rate"])
             cpu = [f"{phases[k]['cpu_s'] / 60:.1f}" if k in phases else "-" for k in PHASES]
+            cpu.append(f"{sum(p['cpu_s'] for p in phases.values()) / 60:.1f}" if phases else "-")
             bc = pct(ev.get("bc", ev["final"])["metrics"]["success_rate"])  # without PPO, final is BC + DAgger
             refs = [pct(ev[b]["metrics"]["success_rate"]) if b in ev else "-" for b in ("rule-history", "rule-memoryless")]
             rows.append([f"`{recipe_dir.name}`", cell.name, pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
                          pct(m["collision_rate"]), bc, *refs, *cpu, f"`{rel}/eval.json`"])
         if len(succ) > 1:
             rows.append([f"`{recipe_dir.name}`", f"mean +- sd ({len(succ)} seeds; worst {pct(min(succ))})",
-                         f"{pct(statistics.mean(succ))} +- {pct(statistics.stdev(succ))}", *["-"] * 10, "-"])
+                         f"{pct(statistics.mean(succ))} +- {pct(statistics.stdev(succ))}", *["-"] * 11, "-"])
     head = ["recipe", "training seed", "success % [95% CI]", "Go SR %", "collision %", "BC + DAgger success %",
-            "rule-history %", "rule-memoryless %", *(f"{k} CPU-min" for k in PHASES), "source"]
+            "rule-history %", "rule-memoryless %", *(f"{k} CPU-min" for k in PHASES), "total CPU-min", "source"]
     return _table(head, rows)
+
+
+def seed_level() -> str:
+    """compact - X over training seeds in every ladder: each method's per-seed success, and the difference with
+    an interval that resamples training seeds and episodes (`scripts/seed_level.py`)."""
+    rel = "docs/results/seed-level/ladders.json"
+    rows = []
+    for ladder, lad in _read(rel).items():
+        seeds = lad["train_seeds"]
+        for variant, comp in lad["comparisons"].items():
+            sr, go = comp["success_rate"], comp["go_sr"]
+            per = lambda xs: " / ".join(pct(x) for x in xs)  # noqa: E731
+            rows.append([f"`{ladder}`", f"`{variant}`", f"{len(seeds['compact'])}, {len(seeds[variant])}",
+                         per(sr["a_per_seed"]), per(sr["b_per_seed"]), diff_ci(sr), diff_ci(go),
+                         "one training seed: no claim" if min(sr["train_seeds"]) < 2
+                         else "excludes 0" if sr["ci95"][0] > 0 or sr["ci95"][1] < 0 else "includes 0"])
+    head = ["ladder", "variant X", "training seeds (compact, X)", "compact success per seed %", "X success per seed %",
+            "compact - X success, points [95% CI]", "compact - X Go SR", "success interval"]
+    return _table(head, rows) + f"\nSource: `{rel}` (from the cells of each ladder's `docs/results/<ladder>/cells`).\n"
 
 
 def efficiency_policies() -> str:
@@ -473,6 +493,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "sb3": sb3,
     "efficiency": efficiency,
     "efficiency-policies": efficiency_policies,
+    "seed-level": seed_level,
     "env-speed": env_speed,
     "train-speed": train_speed,
     "finding-memory": finding_memory,

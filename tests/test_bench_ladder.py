@@ -53,6 +53,10 @@ def test_summary_tables(ladder: tuple[Path, Path, dict]) -> None:
     assert "| short | 0 | 1 / 4 |" in md and "| rule-memoryless |" in md and "compact - variant" in md
     pooled = summary["pooled"]["compact"]["success_rate"]
     assert pooled["n_seeds"] == 1 and pooled["std"] is None
+    # Over training seeds: with one seed each the difference is the paired one (same episodes, same means).
+    level = summary["seed_level"]["short"]["success_rate"]
+    assert level["train_seeds"] == [1, 1] and level["diff"] == pytest.approx(pair["diff"])
+    assert "Over training seeds, compact - variant" in md and "| short | 1, 1 |" in md
     # The pooled row counts the trained seeds, also where Go SR is undefined (UnprotectedLeft has no stop sign).
     no_go = json.loads(json.dumps(summary))
     no_go["pooled"]["compact"]["go_sr"] = {"mean": None, "std": None, "n_seeds": 0}

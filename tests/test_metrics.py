@@ -336,3 +336,45 @@ def test_aggregate_properties(data: st.DataObject) -> None:
     assert c["stop_sr_v01"][0] <= c["stop_sr"][0]
     assert c["success_rate"][0] + c["timeout_rate"][0] + c["collision_rate"][0] <= n_eps
     assert agg["metrics"]["stop_dur_err_s"] in (None, 0.0)
+
+
+def _cell(outcomes: str, start: int = 0) -> list[dict]:
+    """Records with only success set, one per episode seed start, start+1, ..."""
+    base = {"stop_required": False, "collision": False, "violation": False, "timeout": False,
+            "background_crash": False}
+    return [base | {"seed": start + i, "success": c == "1"} for i, c in enumerate(outcomes)]
+
+
+def test_seed_level_difference_against_a_hand_computed_case() -> None:
+    from memdrive.metrics import seed_level_difference
+
+    # A: one training seed always succeeds, the other never; B: every seed succeeds on half the episodes.
+    # Resampling A's two seeds gives a mean of 0, 0.5 or 1 (probabilities 1/4, 1/2, 1/4) whatever episodes are
+    # drawn, and B's mean is about 0.5: a quarter of the replicates fall near -0.5 and a quarter near +0.5, so
+    # the 95% interval reaches both, where an episode-only interval would be far narrower.
+    a = [_cell("1111"), _cell("0000")]
+    b = [_cell("1010"), _cell("1010")]
+    res = seed_level_difference(a, b, "success_rate")
+    assert res["diff"] == 0.0 and res["a_per_seed"] == [1.0, 0.0] and res["b_per_seed"] == [0.5, 0.5]
+    assert res["a_sd"] == pytest.approx(0.7071, abs=1e-4) and res["b_sd"] == 0.0
+    assert res["ci95"][0] <= -0.5 and res["ci95"][1] >= 0.5 and res["train_seeds"] == [2, 2]
+
+
+def test_seed_level_difference_with_identical_seeds_is_the_paired_episode_interval() -> None:
+    from memdrive.metrics import paired_difference, seed_level_difference
+
+    a1, b1 = _cell("1101101111" * 5), _cell("1001001011" * 5)
+    res = seed_level_difference([a1, a1, a1], [b1, b1], "success_rate")
+    paired = paired_difference(a1, b1, "success_rate")
+    assert res["diff"] == pytest.approx(paired["diff"]) and res["n_pairs"] == 50
+    # Training-seed resampling is a no-op here, so the interval is an episode bootstrap of the same pairs.
+    assert res["ci95"] == pytest.approx(paired["ci95"], abs=0.05) and res["ci95"][0] > 0
+
+
+def test_seed_level_difference_uses_shared_episodes_only_and_refuses_empty_methods() -> None:
+    from memdrive.metrics import seed_level_difference
+
+    res = seed_level_difference([_cell("11", start=0)], [_cell("00", start=1)], "success_rate")
+    assert res["n_pairs"] == 1 and res["diff"] == 1.0  # only seed 1 is in both
+    with pytest.raises(ValueError, match="expected >= 1 training seed per method, got 0 and 1"):
+        seed_level_difference([], [_cell("1")], "success_rate")

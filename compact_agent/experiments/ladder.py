@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from memdrive.metrics import aggregate, paired_difference
+from memdrive.metrics import aggregate, paired_difference, seed_level_difference
 
 from compact_agent.checks import require_int
 from compact_agent.evaluate import evaluate
@@ -43,6 +43,8 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ("timeout_rate", "timeout"),
 )
 MEANS = ("stop_pos_err_m", "stop_dur_err_s")
+# Compared over training seeds (the bootstrap resamples training seeds too): the two headline rates.
+SEED_LEVEL_METRICS: tuple[str, ...] = ("success_rate", "go_sr")
 
 
 def cell_name(variant: str, train_seed: int) -> str:
@@ -310,9 +312,15 @@ def summarise(cells: Mapping[str, Mapping[int, Mapping[str, Any]]], base_cells: 
             if s in cells[reference]:
                 ref_recs = cells[reference][s]["records"]
                 paired[v][str(s)] = {m: paired_difference(ref_recs, c["records"], m, expert) for m in PAIRED_METRICS}
+    # Over training seeds: each variant's cells as one sample of training seeds (see docs/metrics.md).
+    seed_level = {v: {m: seed_level_difference([c["records"] for c in cells[reference].values()],
+                                               [c["records"] for c in row.values()], m, expert)
+                      for m in SEED_LEVEL_METRICS}
+                  for v, row in cells.items() if v != reference and row and cells.get(reference)}
     return {"env": env_id, "episodes": episodes, "seed": seed, "seeds": [seed, seed + episodes - 1],
             "reference": reference, "variants": list(cells), "per_seed": per_seed, "pooled": pooled,
-            "baselines": baselines, "paired": paired, "paired_direction": f"{reference} - variant, by episode seed"}
+            "baselines": baselines, "paired": paired, "paired_direction": f"{reference} - variant, by episode seed",
+            "seed_level": seed_level}
 
 
 def summarise_interventions(plain: Mapping[int, Mapping[str, Any]], intervened: Mapping[str, Mapping[int, Any]],
@@ -380,6 +388,15 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         for v, row in summary["paired"].items():
             for s, rows in row.items():
                 lines.append(f"| {v} | {s} | " + " | ".join(_diff_cell(rows[m], m) for m in PAIRED_METRICS) + " |")
+    if summary.get("seed_level"):
+        lines += ["", f"Over training seeds, {summary['reference']} - variant: the difference of the means over "
+                  "training seeds; the 95% interval resamples training seeds and episodes (points):", "",
+                  "| variant | training seeds (ref, variant) | " + " | ".join(SEED_LEVEL_METRICS) + " |",
+                  "|---|---|" + "---|" * len(SEED_LEVEL_METRICS)]
+        for v, rows in summary["seed_level"].items():
+            n = rows[SEED_LEVEL_METRICS[0]]["train_seeds"]
+            lines.append(f"| {v} | {n[0]}, {n[1]} | " + " | ".join(_diff_cell(rows[m], m) for m in SEED_LEVEL_METRICS)
+                         + " |")
     if summary.get("interventions"):
         lines += ["", "Intent interventions on the trained `compact` cells (z_skill changed at inference only), "
                   "and paired by episode seed, intervention - none (points):", "",

@@ -385,3 +385,50 @@ def paired_difference(
         "diff": float(diffs.mean()) if diffs.size else None,
         "ci95": None if interval is None else [interval[0], interval[1]],
     }
+
+
+def _seed_matrix(cells: Sequence[Sequence[Mapping[str, Any]]], metric: str, seeds: Sequence[int],
+                 expert_records: Sequence[Mapping[str, Any]] | None) -> np.ndarray:
+    values = [episode_values(c, metric, expert_records) for c in cells]
+    return np.asarray([[v[s] for s in seeds] for v in values], dtype=float)
+
+
+def seed_level_difference(
+    cells_a: Sequence[Sequence[Mapping[str, Any]]],
+    cells_b: Sequence[Sequence[Mapping[str, Any]]],
+    metric: str,
+    expert_records: Sequence[Mapping[str, Any]] | None = None,
+    config: MetricsConfig = DEFAULT_CONFIG,
+) -> dict[str, Any]:
+    """a - b where each method is several training seeds (one records list each), with a 95% interval that
+    carries training-seed variance: every bootstrap replicate resamples each method's training seeds and,
+    shared by both, the episode seeds (so episodes stay paired).
+
+    Only episode seeds in every cell's population count. Returns the per-training-seed means of each method,
+    their mean and sd, the difference of the means, its interval and the counts.
+    """
+    if not cells_a or not cells_b:
+        raise ValueError(f"seed_level_difference: expected >= 1 training seed per method, got "
+                         f"{len(cells_a)} and {len(cells_b)}")
+    pops = [set(episode_values(c, metric, expert_records)) for c in (*cells_a, *cells_b)]
+    seeds = sorted(set.intersection(*pops))
+    out: dict[str, Any] = {"metric": metric, "n_pairs": len(seeds), "train_seeds": [len(cells_a), len(cells_b)]}
+    if not seeds:
+        return out | {"a": None, "b": None, "diff": None, "ci95": None}
+    a, b = _seed_matrix(cells_a, metric, seeds, expert_records), _seed_matrix(cells_b, metric, seeds, expert_records)
+    rng = np.random.default_rng(config.bootstrap_seed)
+    reps = np.empty(config.n_bootstrap)
+    for i in range(config.n_bootstrap):
+        e = rng.integers(0, len(seeds), size=len(seeds))
+        ia = rng.integers(0, len(cells_a), size=len(cells_a))
+        ib = rng.integers(0, len(cells_b), size=len(cells_b))
+        reps[i] = a[ia][:, e].mean() - b[ib][:, e].mean()
+    lo, hi = np.quantile(reps, [0.025, 0.975])
+    per_a, per_b = a.mean(axis=1), b.mean(axis=1)
+    return out | {
+        "a_per_seed": per_a.tolist(), "b_per_seed": per_b.tolist(),
+        "a": float(per_a.mean()), "b": float(per_b.mean()),
+        "a_sd": float(per_a.std(ddof=1)) if per_a.size > 1 else None,
+        "b_sd": float(per_b.std(ddof=1)) if per_b.size > 1 else None,
+        "diff": float(per_a.mean() - per_b.mean()), "ci95": [float(lo), float(hi)],
+    }
