@@ -107,7 +107,10 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(_record(args.name), indent=1))
         elif args.recipe:
-            print(json.dumps(_record(args.name)["recipe"], indent=1))  # JSON is YAML: `compact-agent train` reads it
+            from compact_agent.train.recipe import upgrade_recipe
+
+            # JSON is YAML: `compact-agent train` reads it (in today's schema, whatever version trained it).
+            print(json.dumps(upgrade_recipe(_record(args.name)["recipe"]), indent=1))
         else:
             print(model_card(args.name))
         return 0

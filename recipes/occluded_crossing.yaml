@@ -16,6 +16,9 @@ model:
   n_layers: 1
   history: 40
   levels: [[8, 2], [8, 2], [24, 1]]   # 10 s / 40 frames; 112 memory tokens
+  lambda_kl: 0.1        # the paper's loss: L_traj + lambda_kl KL(q || p) + lambda_commit L_commit
+  lambda_commit: 0.25
+  horizon: 8            # future steps the trajectory head predicts (8 = 2 s)
 dataset:
   policy: expert
   episodes: 2000
@@ -27,10 +30,7 @@ bc:
   lr: 1.0e-3
   weight_decay: 0.01
   warmup: 100
-  lambda_kl: 0.1
-  lambda_commit: 0.25
   T: 40
-  H: 8
   grad_clip: 1.0
   eval_every: 0
   eval_episodes: 0

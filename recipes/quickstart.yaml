@@ -13,6 +13,7 @@ model:
   history: 24                        # 6 s: long enough for most seen-then-hidden cars (docs/training.md)
   levels: [[2, 4], [4, 2], [18, 1]]  # 68 memory tokens
   ego_history: 4
+  horizon: 8
 dataset:
   policy: expert
   episodes: 60
@@ -24,7 +25,6 @@ bc:
   lr: 1.0e-3
   warmup: 20
   T: 24
-  H: 8
   eval_every: 0
   eval_episodes: 0
   log_every: 10

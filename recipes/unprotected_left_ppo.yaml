@@ -12,12 +12,11 @@ model:
   n_layers: 1
   history: 40
   levels: [[4, 4], [6, 2], [30, 1]]   # 10 s / 40 frames; 116 memory tokens
+  lambda_kl: 0.1        # the paper's loss: L_traj + lambda_kl KL(q || p) + lambda_commit L_commit
+  lambda_commit: 0.25
+  horizon: 8            # future steps the trajectory head predicts (8 = 2 s)
 bc:
   steps: 0           # PPO only: the init weights are "BC alone" in the evaluation
-  lambda_kl: 0.1
-  lambda_commit: 0.25
-  T: 40
-  H: 8
 dagger:
   rounds: 0
 ppo:

@@ -44,7 +44,7 @@ def tiny_recipe(root: Path, **sections: dict) -> dict:
         "variant": "compact",
         "model": TINY_MODEL,
         "dataset": {"root": str(root), "episodes": 2, "seed": 0, "workers": 1},
-        "bc": {"steps": 4, "batch": 2, "T": 8, "H": 8, "warmup": 1, "log_every": 1, "eval_every": 0,
+        "bc": {"steps": 4, "batch": 2, "T": 8, "warmup": 1, "log_every": 1, "eval_every": 0,
                "eval_episodes": 0},
         "dagger": {"rounds": 0},
         "ppo": {"frames": 32, "frames_per_batch": 16, "epochs": 1, "minibatch": 8, "slice_len": 8,

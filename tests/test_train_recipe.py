@@ -109,21 +109,42 @@ def test_cli_missing_recipe_file(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("model", "named"),
     [({"d_modle": 32}, "model.d_modle"), ({"d_model": "big"}, "model.d_model"), ({"variant": "dense"}, "variant"),
-     ({"lambda_kl": 0.5}, "bc.lambda_kl"), ({"levels": [[4, 16], [5, 4]]}, "levels")],
+     ({"lambda_kl": -0.5}, "lambda_kl"), ({"levels": [[4, 16], [5, 4]]}, "levels")],
 )
 def test_bad_model_overrides(model: dict, named: str) -> None:
     with pytest.raises(ValueError, match=named):
         parse_recipe({"model": model})
 
 
-def test_model_config_takes_bc_values() -> None:
+def test_model_config_takes_the_loss_settings_from_model() -> None:
     from compact_agent.train.recipe import model_config
 
-    r = parse_recipe({"variant": "short", "model": {"d_model": 32}, "bc": {"lambda_kl": 0.3, "H": 6}})
+    r = parse_recipe({"variant": "short", "model": {"d_model": 32, "lambda_kl": 0.3, "horizon": 6}})
     cfg = model_config(r)
     assert (cfg.variant, cfg.d_model, cfg.lambda_kl, cfg.horizon) == ("short", 32, 0.3, 6)
+    # Every recipe records its loss settings, at the model's defaults where the file says nothing.
+    assert parse_recipe({}).model == {"lambda_kl": 0.1, "lambda_commit": 0.25, "horizon": 8}
     with pytest.raises(ValueError, match="bc.T"):
         parse_recipe({"bc": {"T": 4}})
+    # PPO alone trains on whole collected segments: bc.T does not apply.
+    assert parse_recipe({"bc": {"steps": 0, "T": 4}, "dagger": {"rounds": 0}}).bc.T == 4
+
+
+@pytest.mark.parametrize(("old", "new"), [("bc.lambda_kl", "model.lambda_kl"), ("bc.lambda_commit", "model.lambda_commit"),
+                                          ("bc.H", "model.horizon")])
+def test_moved_loss_keys_are_refused_by_name_and_converted_in_stored_recipes(old: str, new: str) -> None:
+    from compact_agent.train.recipe import recipe_from_dict, with_defaults
+
+    section, key = old.split(".")
+    with pytest.raises(ValueError, match=f"{old}: moved to {new}"):
+        parse_recipe({section: {key: 6}})
+    with pytest.raises(ValueError, match=f"--set {old}: moved to {new}"):
+        parse_recipe({}, [f"{old}=6"])
+    stored = parse_recipe({}).to_dict()
+    del stored["model"][new.split(".")[1]]
+    stored[section][key] = 6  # as a run written before the move stored it
+    assert with_defaults(stored)["model"][new.split(".")[1]] == 6
+    assert recipe_from_dict(stored).model[new.split(".")[1]] == 6 and key not in recipe_from_dict(stored).to_dict()["bc"]
 
 
 def test_shipped_ppo_recipes_start_from_a_matching_pretrained_policy() -> None:

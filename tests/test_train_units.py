@@ -119,13 +119,13 @@ def test_dagger_labels_are_the_experts_next_h_actions_and_the_student_drives(mon
         return step(self, action)
 
     monkeypatch.setattr(memdrive.scenario.MemDriveEnv, "step", spy)
-    tok = TrajectoryTokenizer(horizon=recipe.bc.H)
+    tok = TrajectoryTokenizer(horizon=recipe.model["horizon"])
     run = Run(recipe=recipe, out=tmp_path, logger=None, np_rng=np.random.default_rng(0), state=None,  # type: ignore[arg-type]
               actor=actor, cache={"tokenizer": tok})
     rows, stats = bc.dagger_rollouts(run, 0)
     assert stats["episodes"] == 2 and stats["expert_executed_frac"] == 0.0
     assert teachers == ["expert", "expert"]  # the default teacher, one per episode
-    h = recipe.bc.H
+    h = recipe.model["horizon"]
     for ep in range(2):
         fut = rows["future_tokens"][rows["episode"] == ep]
         t = fut.shape[0]

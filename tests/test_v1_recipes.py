@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -90,8 +91,21 @@ def test_ppo_only_recipes_equal_the_pipelines_ppo_phase(name: str) -> None:
     assert alone.bc.steps == 0 and alone.dagger.rounds == 0 and alone.init.startswith("pretrained:")
     assert (alone.model, alone.ppo, alone.eval, alone.env, alone.variant) == (
         full.model, full.ppo, full.eval, full.env, full.variant)
-    assert (alone.bc.lambda_kl, alone.bc.lambda_commit, alone.bc.T, alone.bc.H) == (
-        full.bc.lambda_kl, full.bc.lambda_commit, full.bc.T, full.bc.H)
+    assert alone.model["lambda_kl"] == 0.1 and alone.model["horizon"] == 8  # the loss settings are model fields
+
+
+@pytest.mark.parametrize("cell", sorted(p.parent for p in (ROOT / "docs/results/v1").glob("*/s*/recipe.json")),
+                         ids=lambda p: f"{p.parent.name}-{p.name}")
+def test_the_shipped_recipes_equal_the_ones_their_published_cells_ran(cell: Path) -> None:
+    """Each committed v1 cell stored its recipe as it ran (possibly in an older schema): the shipped recipe with
+    the cell's two overrides is that recipe, key for key, once the stored one is converted."""
+    from compact_agent.train.pipeline import recipe_diff
+    from compact_agent.train.recipe import with_defaults
+
+    stored = with_defaults(json.loads((cell / "recipe.json").read_text()))
+    shipped = load_recipe(shipped_recipe(stored["name"]),
+                          [f"seed={stored['seed']}", f"dataset.root={stored['dataset']['root']}"])
+    assert recipe_diff(stored, shipped.to_dict()) == []
 
 
 def test_eval_cli_defaults_to_the_test_range() -> None:
@@ -111,13 +125,13 @@ def test_every_shipped_recipe_keeps_its_seeds_in_their_ranges() -> None:
 
 
 def test_removed_ppo_options_are_refused_and_stored_recipes_with_them_off_still_resume() -> None:
-    from compact_agent.train.recipe import Recipe, with_defaults
+    from compact_agent.train.recipe import with_defaults
 
     with pytest.raises(ValueError, match="unknown recipe key 'ppo.teacher'"):
         parse_recipe({"ppo": {"teacher": "expert"}})
-    old = Recipe().to_dict()
+    old = parse_recipe({}).to_dict()
     old["ppo"].update(teacher="", teacher_coef=0.0, teacher_target="action", privileged_aux=0.0)
-    assert with_defaults(old) == Recipe().to_dict()  # a 0.1 run that had them off resumes
+    assert with_defaults(old) == parse_recipe({}).to_dict()  # a 0.1 run that had them off resumes
     old["ppo"]["privileged_aux"] = 0.5
     with pytest.raises(ValueError, match="ppo.privileged_aux=0.5: this option was removed"):
         with_defaults(old)

@@ -42,17 +42,14 @@ class DatasetSpec:
 
 @dataclass
 class BCSpec:
-    """Behaviour cloning: the paper's loss over windows of T history frames and H future steps."""
+    """Behaviour cloning: the paper's loss (its weights and horizon are `model:` fields) over windows of T frames."""
 
     steps: int = nonneg(1000)
     batch: int = pos(32)
     lr: float = pos(3e-4)
     weight_decay: float = nonneg(0.01)
     warmup: int = nonneg(50)
-    lambda_kl: float = nonneg(0.1)
-    lambda_commit: float = nonneg(0.25)
-    T: int = pos(20)
-    H: int = pos(8)
+    T: int = pos(20)  # history frames per training window (>= the variant's span)
     grad_clip: float = pos(1.0)
     eval_every: int = nonneg(0)  # 0: closed-loop evaluation only at the end of the phase
     eval_episodes: int = nonneg(10)
@@ -199,19 +196,21 @@ def _check_val_metric(env_ids: list[str], metric: str) -> None:
 
 
 # CompactVAConfig fields that the recipe sets from elsewhere, so that one value has one place.
-_MODEL_FROM_RECIPE = {"variant": "variant", "lambda_kl": "bc.lambda_kl", "lambda_commit": "bc.lambda_commit",
-                      "horizon": "bc.H"}
+_MODEL_FROM_RECIPE = {"variant": "variant"}
+# The model's loss settings: every recipe records them under `model:` (filled in at the config's defaults), so a
+# stored recipe says which loss it trained with. Until 0.2 they were `bc.lambda_kl`, `bc.lambda_commit`, `bc.H`.
+LOSS_KEYS: tuple[str, ...] = ("lambda_kl", "lambda_commit", "horizon")
+MOVED_KEYS: dict[str, str] = {"bc.lambda_kl": "model.lambda_kl", "bc.lambda_commit": "model.lambda_commit",
+                              "bc.H": "model.horizon"}
 
 
 def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
-    """Check `model:` keys against CompactVAConfig and coerce their values to the field types."""
-    if not model:
-        return {}
+    """Check `model:` keys against CompactVAConfig and coerce their values; LOSS_KEYS are always filled in."""
     from compact_agent.config import CompactVAConfig  # the model package owns the config schema
 
     types_ = field_types(CompactVAConfig)
     out = {}
-    for key, value in model.items():
+    for key, value in {**{k: CompactVAConfig.__dataclass_fields__[k].default for k in LOSS_KEYS}, **model}.items():
         if key in _MODEL_FROM_RECIPE:
             raise ValueError(f"model.{key}: set it with the recipe key {_MODEL_FROM_RECIPE[key]!r} instead")
         if key not in types_:
@@ -225,15 +224,14 @@ def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
 
 
 def model_config(recipe: Recipe) -> Any:
-    """The CompactVAConfig a recipe describes: `CompactVAConfig.small(variant)` + `model:` + bc lambdas/H."""
+    """The CompactVAConfig a recipe describes: `CompactVAConfig.small(variant)` + `model:`."""
     from compact_agent.config import CompactVAConfig
 
     try:
-        cfg = CompactVAConfig.small(recipe.variant, **recipe.model, lambda_kl=recipe.bc.lambda_kl,
-                                    lambda_commit=recipe.bc.lambda_commit, horizon=recipe.bc.H)
+        cfg = CompactVAConfig.small(recipe.variant, **recipe.model)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"model: {exc}") from None
-    if recipe.bc.T < cfg.span:
+    if (recipe.bc.steps or recipe.dagger.rounds) and recipe.bc.T < cfg.span:  # PPO alone trains on whole segments
         raise ValueError(f"bc.T: windows of {recipe.bc.T} frames are shorter than the {cfg.span} frames of "
                          f"history variant {recipe.variant!r} reads; expected bc.T >= {cfg.span}")
     return cfg
@@ -352,6 +350,8 @@ def _apply_override(data: dict[str, Any], assignment: str) -> None:
         if cls is None:
             raise ValueError(f"--set {key}: {'.'.join(parts[:i])!r} is not a section")
         types_ = field_types(cls)
+        if full in MOVED_KEYS:
+            raise ValueError(f"--set {full}: moved to {MOVED_KEYS[full]} (the model's loss settings are `model:` fields)")
         if part not in types_:
             raise ValueError(f"--set: unknown recipe key {full!r}; expected one of {sorted(types_)}")
         if cls is Recipe and part == "model":
@@ -375,6 +375,9 @@ def parse_recipe(data: Mapping[str, Any], overrides: Sequence[str] = ()) -> Reci
     """Build and validate a Recipe from parsed YAML plus `key=value` overrides."""
     plain: dict[str, Any] = yaml.safe_load(yaml.safe_dump(dict(data) if data is not None else {}))  # deep copy
     data = plain
+    for old, new in _moved(data):
+        raise ValueError(f"{old}: moved to {new} (the model's loss settings are `model:` fields); a stored recipe "
+                         "(recipe.json, `compact-agent pretrained NAME --recipe`) is converted when it is read")
     for assignment in overrides:
         _apply_override(data, assignment)
     return validate(build(Recipe, data, ""))
@@ -400,8 +403,8 @@ def load_recipe(path: str | os.PathLike[str] | Traversable, overrides: Sequence[
 
 
 def recipe_from_dict(data: Mapping[str, Any]) -> Recipe:
-    """Rebuild a Recipe from `Recipe.to_dict()` output (used by --resume)."""
-    return parse_recipe(data)
+    """Rebuild a Recipe from `Recipe.to_dict()` output, also one stored by an older version."""
+    return parse_recipe(upgrade_recipe(data))
 
 
 # Keys removed since 0.1 because their results were negative (docs/findings.md), with the value that meant
@@ -409,6 +412,26 @@ def recipe_from_dict(data: Mapping[str, Any]) -> Recipe:
 REMOVED_KEYS: dict[str, dict[str, Any]] = {
     "ppo": {"teacher": "", "teacher_coef": 0.0, "teacher_target": "action", "privileged_aux": 0.0},
 }
+
+
+def _moved(data: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """The MOVED_KEYS (old, new) that `data` still has at their old place."""
+    out = []
+    for old, new in MOVED_KEYS.items():
+        section, key = old.split(".")
+        if isinstance(data.get(section), Mapping) and key in data[section]:
+            out.append((old, new))
+    return out
+
+
+def _move_keys(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored recipe dict with the MOVED_KEYS at their new place (a run written before the move resumes)."""
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+    for old, new in _moved(out):
+        (section, key), (new_section, new_key) = old.split("."), new.split(".")
+        value = out[section].pop(key)
+        out.setdefault(new_section, {}).setdefault(new_key, value)
+    return out
 
 
 def _drop_removed(data: Mapping[str, Any]) -> dict[str, Any]:
@@ -428,6 +451,11 @@ def _drop_removed(data: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def upgrade_recipe(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored recipe dict in today's schema: removed keys at their off value dropped, moved keys moved."""
+    return _move_keys(_drop_removed(data))
+
+
 def with_defaults(data: Mapping[str, Any]) -> dict[str, Any]:
     """A stored recipe dict with the keys added since it was written filled in at their defaults.
 
@@ -435,7 +463,7 @@ def with_defaults(data: Mapping[str, Any]) -> dict[str, Any]:
     computes what it computed); a value that differs is still reported by the resume check.
     """
     defaults = Recipe().to_dict()
-    data = _drop_removed(data)
+    data = upgrade_recipe(data)
 
     def fill(d: Any, base: Any) -> Any:
         if not (isinstance(d, Mapping) and isinstance(base, Mapping)):
