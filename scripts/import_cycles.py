@@ -75,9 +75,9 @@ def cycles() -> list[list[str]]:
 
 def _upper(module: str) -> bool:
     """Top floors: the training pipeline, benchmarks, experiment runners and every command-line module."""
-    return (module.startswith(("compact_agent.train", "compact_agent.bench", "compact_agent.experiments"))
-            or module in ("compact_agent.cli", "compact_agent.__main__", "compact_agent.quickstart")
-            or module.endswith("_cli"))
+    return (module.startswith(("compact_agent.train", "compact_agent.bench", "compact_agent.experiments",
+                               "compact_agent.cli"))
+            or module in ("compact_agent.__main__", "compact_agent.quickstart"))
 
 
 def arrows_up() -> list[tuple[str, str]]:

@@ -156,7 +156,7 @@ def _copy(dataset, tmp_path):
 
 
 def test_data_check_ok(dataset, capsys) -> None:
-    from compact_agent.data_cli import check_dataset, main
+    from compact_agent.cli.data import check_dataset, main
 
     summary = check_dataset(str(dataset))
     assert summary["episodes"] == 4 and summary["observation_keys"]["grid"] == [[2, 32, 32], "float32"]
@@ -165,14 +165,14 @@ def test_data_check_ok(dataset, capsys) -> None:
 
 
 def test_data_check_truncated_file(dataset, tmp_path, capsys) -> None:
-    from compact_agent.data_cli import main
+    from compact_agent.cli.data import main
 
     ds = _copy(dataset, tmp_path)
     f = ds / "data" / "main_data.hdf5"
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
     assert main(["check", str(ds)]) == 2
     assert "error" in capsys.readouterr().err
-    from compact_agent.data_cli import check_dataset
+    from compact_agent.cli.data import check_dataset
 
     with pytest.raises(ValueError, match="copy"):
         check_dataset(str(ds))
@@ -181,7 +181,7 @@ def test_data_check_truncated_file(dataset, tmp_path, capsys) -> None:
 def test_data_check_nan_and_missing_episode(dataset, tmp_path) -> None:
     import h5py
 
-    from compact_agent.data_cli import check_dataset
+    from compact_agent.cli.data import check_dataset
 
     ds = _copy(dataset, tmp_path)
     with h5py.File(ds / "data" / "main_data.hdf5", "a") as f:
@@ -198,7 +198,7 @@ def test_data_check_nan_and_missing_episode(dataset, tmp_path) -> None:
 def test_data_check_cut_episode(dataset, tmp_path) -> None:
     import h5py
 
-    from compact_agent.data_cli import check_dataset
+    from compact_agent.cli.data import check_dataset
 
     ds = _copy(dataset, tmp_path)
     with h5py.File(ds / "data" / "main_data.hdf5", "a") as f:

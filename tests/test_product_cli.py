@@ -41,12 +41,14 @@ def test_pretrained_prints_a_short_model_card(capsys: pytest.CaptureFixture[str]
     assert json.loads(capsys.readouterr().out) == rec  # the whole record
     assert cli_main(["pretrained", NAME, "--recipe"]) == 0
     (tmp_path / "r.yaml").write_text(capsys.readouterr().out)
-    from compact_agent.train.recipe import load_recipe
+    from compact_agent.train.recipe import load_recipe, upgrade_recipe
 
     loaded = load_recipe(tmp_path / "r.yaml", []).to_dict()
-    # What the card's command trains: every recorded value (keys added since then take their defaults).
+    # What the card's command trains: every recorded value, in today's schema (keys added since then take
+    # their defaults; the loss settings recorded under bc: are model: fields now).
     assert all(loaded[k] == v if not isinstance(v, dict) else {**loaded[k], **v} == loaded[k]
-               for k, v in rec["recipe"].items())
+               for k, v in upgrade_recipe(rec["recipe"]).items())
+    assert loaded["model"]["lambda_kl"] == rec["recipe"]["bc"]["lambda_kl"]
     assert cli_main(["pretrained", "--json"]) == 2
 
 

@@ -461,7 +461,7 @@ def test_truncated_dataset_cli_check_exit_2_files_untouched(dataset: Path, tmp_p
 
 
 def test_garbage_metadata_dataset_clear_error(dataset: Path, tmp_path: Path) -> None:
-    from compact_agent.data_cli import check_dataset
+    from compact_agent.cli.data import check_dataset
 
     ds = tmp_path / dataset.name
     shutil.copytree(dataset, ds)

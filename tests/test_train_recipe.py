@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from compact_agent.train import cli as train_cli
+from compact_agent.cli import train as train_cli
 from compact_agent.train.recipe import Recipe, load_recipe, parse_recipe, recipe_from_dict
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"

@@ -12,13 +12,13 @@ from collections.abc import Callable, Sequence
 # imported lazily so `compact-agent eval --help` does not pay for importing torch.
 _COMMANDS: list[tuple[str, str, str]] = [
     ("collect", "compact_agent.collect", "roll out a policy and write a Minari dataset"),
-    ("data", "compact_agent.data_cli", "inspect and check datasets (`data check PATH`)"),
-    ("train", "compact_agent.train.cli", "run a YAML training recipe (BC, DAgger, PPO)"),
-    ("recipes", "compact_agent.train.recipes_cli", "list the shipped training recipes, or print one (`recipes NAME`)"),
-    ("checkpoint", "compact_agent.checkpoint_cli", "verify checkpoints by sha256 without loading (`checkpoint check DIR`)"),
-    ("pretrained", "compact_agent.pretrained_cli", "list the shipped pretrained policies (`pretrained NAME` shows one)"),
+    ("data", "compact_agent.cli.data", "inspect and check datasets (`data check PATH`)"),
+    ("train", "compact_agent.cli.train", "run a YAML training recipe (BC, DAgger, PPO)"),
+    ("recipes", "compact_agent.cli.recipes", "list the shipped training recipes, or print one (`recipes NAME`)"),
+    ("checkpoint", "compact_agent.cli.checkpoint", "verify checkpoints by sha256 without loading (`checkpoint check DIR`)"),
+    ("pretrained", "compact_agent.cli.pretrained", "list the shipped pretrained policies (`pretrained NAME` shows one)"),
     ("eval", "compact_agent.evaluate", "closed-loop evaluation of a policy on a memdrive env"),
-    ("bench", "compact_agent.bench.cli", "benchmarks: `bench env | efficiency | suite | ladder | reward | train-speed`"),
+    ("bench", "compact_agent.cli.bench", "benchmarks: `bench env | efficiency | suite | ladder | reward | train-speed`"),
     ("render", "compact_agent.render", "render episodes of one or two policies to an annotated GIF"),
     ("train-sb3", "compact_agent.cli", "train a stable-baselines3 baseline (PPO, RecurrentPPO, DQN) on a memdrive env"),
 ]

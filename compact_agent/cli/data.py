@@ -166,7 +166,7 @@ def check_dataset(path: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m compact_agent.data_cli check PATH`: the same as `compact-agent data check PATH`."""
+    """`python -m compact_agent.cli.data check PATH`: the same as `compact-agent data check PATH`."""
     from compact_agent.cli import main as cli_main
 
     return cli_main(["data", *(sys.argv[1:] if argv is None else argv)])
