@@ -91,7 +91,8 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
     """Train compact and short with the recipe (file or shipped name) on shared data, evaluate; return results."""
     from compact_agent.evaluate import evaluate
     from compact_agent.train.pipeline import train
-    from compact_agent.train.recipe import load_recipe, resolve_recipe
+    from compact_agent.train.recipe import load_recipe
+    from compact_agent.train.shipped import resolve_recipe
 
     recipe_path = resolve_recipe(recipe_name)
     t_start = time.perf_counter()

@@ -15,7 +15,8 @@ import pytest
 from compact_agent.cli import main as cli_main
 from compact_agent.cli.recipes import describe
 from compact_agent.pretrained import WHEEL, index
-from compact_agent.train.recipe import load_recipe, resolve_recipe, shipped_recipe, shipped_recipes
+from compact_agent.train.recipe import load_recipe
+from compact_agent.train.shipped import resolve_recipe, shipped_recipe, shipped_recipes
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"

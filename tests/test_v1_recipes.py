@@ -10,7 +10,8 @@ import pytest
 import yaml
 
 from compact_agent.seeds import SEED_RANGES, _check_disjoint, check_seeds, ppo_seed, range_of
-from compact_agent.train.recipe import load_recipe, parse_recipe, shipped_recipe
+from compact_agent.train.recipe import load_recipe, parse_recipe
+from compact_agent.train.shipped import shipped_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 V1 = {"occluded_crossing": "OccludedCrossing", "all_way_stop": "AllWayStop", "unprotected_left": "UnprotectedLeft"}

@@ -235,7 +235,8 @@ def run(args: argparse.Namespace) -> int:
     from compact_agent.checks import require_int
     from compact_agent.policy import get_model
     from compact_agent.train.pipeline import build_actor
-    from compact_agent.train.recipe import load_recipe, model_config, resolve_recipe
+    from compact_agent.train.recipe import load_recipe, model_config
+    from compact_agent.train.shipped import resolve_recipe
 
     require_int("--steps", args.steps, 1)
     for n in args.ppo_envs:

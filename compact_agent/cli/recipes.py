@@ -25,7 +25,7 @@ def describe(text: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `compact-agent recipes`."""
-    from compact_agent.train.recipe import shipped_recipe, shipped_recipes
+    from compact_agent.train.shipped import shipped_recipe, shipped_recipes
 
     if args.name is not None:
         sys.stdout.write(shipped_recipe(args.name).read_text())

@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `compact-agent train`."""
-    from compact_agent.train.recipe import load_recipe, resolve_recipe
+    from compact_agent.train.recipe import load_recipe
+    from compact_agent.train.shipped import resolve_recipe
 
     recipe = load_recipe(resolve_recipe(args.recipe), args.overrides)  # every key and value checked before any work
     out = Path(args.out) if args.out else Path("runs") / recipe.name

@@ -159,7 +159,8 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         if mode not in INTERVENTIONS or mode == "none":
             raise ValueError(f"--interventions: {mode!r} is not one of {[m for m in INTERVENTIONS if m != 'none']}")
     from compact_agent.config import VARIANTS
-    from compact_agent.train.recipe import load_recipe, resolve_recipe
+    from compact_agent.train.recipe import load_recipe
+    from compact_agent.train.shipped import resolve_recipe
 
     require_int("episodes", episodes, 1)
     require_int("seed", seed, 0)
