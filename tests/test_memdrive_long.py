@@ -14,8 +14,9 @@ import memdrive
 import numpy as np
 import pytest
 from memdrive.experts import RuleHistoryPolicy
+from memdrive.long_tier import DECISION_AFTER_RELEASE_S
 
-OC, AWS = "memdrive/OccludedCrossingLong-v0", "memdrive/AllWayStopLong-v0"
+OC, AWS, UL = "memdrive/OccludedCrossingLong-v0", "memdrive/AllWayStopLong-v0", "memdrive/UnprotectedLeftLong-v0"
 
 
 def _run(env: gym.Env, policy: Any, seed: int) -> dict[str, Any]:
@@ -28,11 +29,14 @@ def _run(env: gym.Env, policy: Any, seed: int) -> dict[str, Any]:
     while not done:
         obs, _, term, trunc, info = env.step(policy.act(obs))
         done = term or trunc
-        # The decision: OccludedCrossingLong at the ego's stop at its line, AllWayStopLong when the box clears.
-        at_decision = u.ego_t_stop is not None if u.SCENARIO == "OccludedCrossingLong" else u.t >= u.hold_until
+        # The decision: OccludedCrossingLong at the ego's stop at its line, AllWayStopLong when the box clears,
+        # UnprotectedLeftLong as the ego nears its hold line after the held car's release.
+        at_decision = {"OccludedCrossingLong": u.ego_t_stop is not None, "AllWayStopLong": u.t >= u.hold_until,
+                       "UnprotectedLeftLong": u.t >= getattr(u, "hold_until", 0.0) + DECISION_AFTER_RELEASE_S
+                       }[u.SCENARIO]
         if decision is None and at_decision:
-            hidden = u.decisive is not None and not bool(u._last_visible[u.decisive]) if u.SCENARIO == \
-                "OccludedCrossingLong" else None
+            hidden = u.decisive is not None and not bool(u._last_visible[u.decisive]) if u.SCENARIO != \
+                "AllWayStopLong" else None
             decision = {"t": info["time"], "event": info["memory_event_time"], "hidden": hidden}
     success = info["arrived"] and not info["crashed"] and not info["violation"]
     return {"info": info, "success": bool(success), "case": u.case, "decision": decision}
@@ -47,13 +51,13 @@ def _rate(env_id: str, policy: str, seeds: range, **kwargs: Any) -> tuple[float,
 
 def test_long_ids_are_registered_and_exported() -> None:
     memdrive.register_envs()
-    assert memdrive.ENV_IDS_LONG == (AWS, OC)
+    assert memdrive.ENV_IDS_LONG == (AWS, OC, UL)
     for env_id in memdrive.ENV_IDS_LONG:
         assert env_id in gym.registry and env_id in memdrive.ALL_ENV_IDS
     assert not set(memdrive.ENV_IDS_LONG) & set(memdrive.ENV_IDS)  # the short tier's lists are unchanged
 
 
-@pytest.mark.parametrize("env_id", [OC, AWS])
+@pytest.mark.parametrize("env_id", [OC, AWS, UL])
 def test_spaces_info_and_gymnasium_checker(env_id: str) -> None:
     from gymnasium.utils.env_checker import check_env
 
@@ -87,14 +91,15 @@ def _digest(env_id: str, seed: int, steps: int = 120) -> str:
 
 
 def test_same_seed_same_episode_within_and_across_processes() -> None:
-    for env_id in (OC, AWS):
+    for env_id in (OC, AWS, UL):
         a = _digest(env_id, 21)
         assert a == _digest(env_id, 21) and a != _digest(env_id, 22)
     # Another scenario built first adds its own route first: the episode (and scenario_params) must not change.
     code = ("import sys; sys.path.insert(0, 'tests'); import gymnasium as gym; from test_memdrive_long import _digest, "
-            "OC, AWS; gym.make('memdrive/UnprotectedLeft-v0'); print(_digest(OC, 21), _digest(AWS, 21))")
+            "OC, AWS, UL; gym.make('memdrive/UnprotectedLeft-v0'); gym.make(OC); "
+            "print(_digest(UL, 21), _digest(OC, 21), _digest(AWS, 21))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == [_digest(OC, 21), _digest(AWS, 21)]
+    assert out == [_digest(UL, 21), _digest(OC, 21), _digest(AWS, 21)]
 
 
 @pytest.mark.parametrize("env_id,kwargs,match", [
@@ -104,6 +109,10 @@ def test_same_seed_same_episode_within_and_across_processes() -> None:
     (OC, {"holdmax": 30.0}, "unexpected keyword argument 'holdmax'.*allowed keys"),
     (AWS, {"hold_min": -1.0}, r"hold_min=-1.0 out of range.*\[0.0, 120.0\]"),
     (AWS, {"hidden_prob": 0.5}, "unexpected keyword argument 'hidden_prob'"),
+    (UL, {"hold_min": 50.0, "hold_max": 45.0}, "hold_min=50.0 must be <= hold_max=45.0"),
+    (UL, {"oncoming_speed_min": 0.0}, r"oncoming_speed_min=0.0 out of range.*\[1.0, 15.0\]"),
+    (UL, {"yield_prob": 1.5}, r"yield_prob=1.5 out of range.*\[0.0, 1.0\]"),
+    (UL, {"turner_prob": 0.5}, "unexpected keyword argument 'turner_prob'"),  # the short tier's key: not here
 ])
 def test_invalid_config_raises(env_id: str, kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
@@ -116,6 +125,10 @@ def test_long_defaults_and_validated_range_warning() -> None:
     cfg = gym.make(OC).unwrapped.config
     assert cfg["time_limit"] == 80.0 and cfg["sensor_range"] == 200.0 and (cfg["hold_min"], cfg["hold_max"]) == (30, 36)
     assert gym.make(AWS).unwrapped.config["time_limit"] == 100.0
+    ul = gym.make(UL).unwrapped.config
+    assert (ul["time_limit"], ul["sensor_range"], ul["hold_min"], ul["hold_max"]) == (90.0, 250.0, 40.0, 46.0)
+    with pytest.warns(ConfigRangeWarning, match="policy_frequency=2"):
+        gym.make(UL, policy_frequency=2, simulation_frequency=12)
     with pytest.warns(ConfigRangeWarning, match="policy_frequency=1"):
         gym.make(OC, policy_frequency=1, simulation_frequency=12)
 
@@ -128,6 +141,7 @@ def test_rule_history_track_memory_is_validated(memory: Any) -> None:
 
 def test_rule_history_memory_defaults() -> None:
     assert RuleHistoryPolicy(gym.make(OC)).track_memory_s == 90.0
+    assert RuleHistoryPolicy(gym.make(UL)).track_memory_s == 90.0
     assert RuleHistoryPolicy(gym.make("memdrive/OccludedCrossing-v0")).track_memory_s == 10.0  # short tier: as before
 
 
@@ -196,3 +210,45 @@ def test_all_way_stop_long_stalled_vehicle_holds_the_box() -> None:
         if term or trunc or not u.in_box(stalled):
             break
     assert not u.in_box(stalled) and u.vehicles[stalled].v > 0.5
+
+
+def test_unprotected_left_long_memory_gap() -> None:
+    """`keep` episodes: the expert and rule-history wait for the slow oncoming car, rule-memoryless turns in
+    front of it; in every one the car is hidden at the decision and was last seen >= 30 s before it."""
+    rates = {}
+    for policy in ("expert", "rule-history", "rule-memoryless"):
+        rates[policy], runs = _rate(UL, policy, range(8), yield_prob=0.0)
+        for r in runs:
+            assert r["case"] == "keep"
+            d = r["decision"]
+            assert d is not None and d["hidden"], r
+            assert d["event"] >= 0.0 and d["t"] - d["event"] >= 30.0, r
+    assert rates["expert"] == 1.0 and rates["rule-history"] == 1.0
+    assert rates["rule-history"] - rates["rule-memoryless"] >= 0.3, rates
+    short = RuleHistoryPolicy(gym.make(UL, yield_prob=0.0), track_memory_s=10.0)
+    assert np.mean([_run(short.env, short, s)["success"] for s in range(8)]) <= 0.5
+
+
+def test_unprotected_left_long_nominal_stays_easy() -> None:
+    """`yield` episodes (the car was seen braking to a stop up the road): even rule-memoryless succeeds, and
+    the yielder stands where it stopped until the ego has turned."""
+    rate, runs = _rate(UL, "rule-memoryless", range(8), yield_prob=1.0)
+    assert rate == 1.0 and {r["case"] for r in runs} == {"yield"}
+    for r in runs:
+        assert r["info"]["time"] >= 40.0  # still a long episode: the held car keeps the ego for 40-46 s
+
+
+def test_unprotected_left_long_turner_hides_the_oncoming_lane_until_the_turn() -> None:
+    env = gym.make(UL, yield_prob=0.0)
+    u = env.unwrapped
+    pol = memdrive.make_policy("expert", env)
+    obs, info = env.reset(seed=2)
+    pol.reset()
+    turner = next(k for k, v in enumerate(u.vehicles) if v.kind == "turner")
+    assert u.scenario_params()["vehicles"][turner]["route"] == "N-left-turner-long"
+    assert u._last_visible[u.decisive] and u.xy[turner][1] > u.xy[u.decisive][1] > 100.0  # both far up the road
+    while not u.ego_entered:
+        obs, *_, info = env.step(pol.act(obs))
+    # The ego turns after the slow car has passed; the turner still waits in the box, beside the through lane.
+    assert not info["violation"] and u.vehicles[u.decisive].rear > u.map.conflict(u.oncoming_route, u.ego_route_index)[1]
+    assert u.vehicles[turner].v < 0.5 and u.in_box(turner)

@@ -21,6 +21,7 @@ ENV_IDS_V2: tuple[str, ...] = tuple(e.replace("-v0", "-v2") for e in ENV_IDS)
 ENV_IDS_LONG: tuple[str, ...] = (
     "memdrive/AllWayStopLong-v0",
     "memdrive/OccludedCrossingLong-v0",
+    "memdrive/UnprotectedLeftLong-v0",
 )
 ALL_ENV_IDS: tuple[str, ...] = ENV_IDS + ENV_IDS_V1 + ENV_IDS_V2 + ENV_IDS_LONG
 _ENTRY_POINTS = {
@@ -31,6 +32,7 @@ _ENTRY_POINTS = {
 _LONG_ENTRY_POINTS = {
     "memdrive/AllWayStopLong-v0": "memdrive.long_tier:AllWayStopLongEnv",
     "memdrive/OccludedCrossingLong-v0": "memdrive.long_tier:OccludedCrossingLongEnv",
+    "memdrive/UnprotectedLeftLong-v0": "memdrive.long_tier:UnprotectedLeftLongEnv",
 }
 
 

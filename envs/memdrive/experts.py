@@ -274,7 +274,9 @@ class _RuleLogic(_Base):
 
     def _left_turn(self, obs: dict[str, np.ndarray], tracks: list[Track]) -> bool:
         ego_xy, ego_h = self._ego_pose(obs)
-        if not self._oncoming_visible(obs, ego_xy, ego_h):
+        # Wait for a clear view of the oncoming lane, unless the env vouches that every vehicle in its
+        # shadows was seen going in (REFERENCE_TURNS_UNSEEN, UnprotectedLeftLong): then tracks decide.
+        if not getattr(self.u, "REFERENCE_TURNS_UNSEEN", False) and not self._oncoming_visible(obs, ego_xy, ego_h):
             return False
         oncoming = []
         for tr in tracks:
