@@ -1,6 +1,7 @@
 """Memory gap of the long-horizon tier: the reference policies on the memdrive/*Long-v0 ids.
 
     python scripts/long_tier_gap.py --episodes 100 --seed 100000 --json docs/results/long-tier/gap.json
+    python scripts/long_tier_gap.py --envs memdrive/UnprotectedLeftLong-v0 --merge   # one env, the others kept
 
 rule-history-10s is rule-history with the short tier's 10 s of track memory. For each env and policy: the docs/metrics.md rates (Wilson 95% intervals, memdrive.metrics) over all episodes
 and over the episodes that need memory, rule-history minus rule-memoryless on the same seeds (bootstrap 95%),
@@ -20,16 +21,17 @@ import gymnasium as gym
 import memdrive
 import numpy as np
 from memdrive.experts import RuleHistoryPolicy
+from memdrive.long_tier import DECISION_AFTER_RELEASE_S
 from memdrive.metrics import aggregate, episode_record, paired_difference, wilson_interval
 
 # The episodes whose decision needs the old evidence (scenario_params()["case"]).
-MEMORY_CASES = {"OccludedCrossingLong": "hidden", "AllWayStopLong": "ego_later"}
+MEMORY_CASES = {"OccludedCrossingLong": "hidden", "AllWayStopLong": "ego_later", "UnprotectedLeftLong": "keep"}
 RATES = ("success_rate", "go_sr", "violation_rate", "collision_rate", "timeout_rate")
 
 
 def run_episode(env: gym.Env, policy: Any, seed: int) -> dict[str, Any]:
     """One episode: its metrics record, case, and the age of the decisive evidence at the decision."""
-    u = env.unwrapped
+    u: Any = env.unwrapped  # a memdrive env: its state says when the decision is
     obs, info = env.reset(seed=seed)
     policy.reset()
     infos, age, window, hidden = [], None, None, None
@@ -40,15 +42,18 @@ def run_episode(env: gym.Env, policy: Any, seed: int) -> dict[str, Any]:
         done = term or trunc
         if age is not None:
             continue
-        # The decision: the ego's stop at its line (crossing), the moment the box clears (all-way stop).
+        # The decision: the ego's stop at its line (crossing), the moment the box clears (all-way stop),
+        # DECISION_AFTER_RELEASE_S after the held car's release (left turn: the ego nears its hold line).
         if u.SCENARIO == "OccludedCrossingLong" and u.ego_t_stop is not None:
             hidden = u.decisive is not None and not bool(u._last_visible[u.decisive])
+        elif u.SCENARIO == "UnprotectedLeftLong" and u.t >= u.hold_until + DECISION_AFTER_RELEASE_S:
+            hidden = not bool(u._last_visible[u.decisive])
         elif not (u.SCENARIO == "AllWayStopLong" and u.t >= u.hold_until):
             continue
         event = info["memory_event_time"]
         age = info["time"] - event if event >= 0 else float("nan")
         # How far back a window must reach: to the evidence, and for the stop order to the ego's own stop.
-        since = event if u.SCENARIO == "OccludedCrossingLong" else min(u.ego_t_stop or info["time"], event)
+        since = event if u.SCENARIO != "AllWayStopLong" else min(u.ego_t_stop or info["time"], event)
         window = info["time"] - since if event >= 0 else float("nan")
     return {"record": episode_record(infos), "case": u.case, "age": age, "window": window, "hidden": hidden,
             "steps": len(infos)}
@@ -80,7 +85,8 @@ def measure(env_id: str, policy_name: str, seeds: range) -> dict[str, Any]:
     t0 = time.perf_counter()
     runs = [run_episode(env, policy, s) for s in seeds]
     wall = time.perf_counter() - t0
-    case = MEMORY_CASES[env.unwrapped.SCENARIO]
+    scenario = str(env.unwrapped.get_wrapper_attr("SCENARIO"))
+    case = MEMORY_CASES[scenario]
     mem = [r for r in runs if r["case"] == case]
     agg = aggregate([r["record"] for r in runs])
     out: dict[str, Any] = {
@@ -97,7 +103,7 @@ def measure(env_id: str, policy_name: str, seeds: range) -> dict[str, Any]:
         "wall_s_per_episode": round(wall / len(runs), 4),
         "ms_per_step": round(1000 * wall / sum(r["steps"] for r in runs), 3),
     }
-    if env.unwrapped.SCENARIO == "OccludedCrossingLong":
+    if scenario in ("OccludedCrossingLong", "UnprotectedLeftLong"):
         out["hidden_at_decision"] = [sum(bool(r["hidden"]) for r in mem), len(mem)]
     out["_records"] = [r["record"] for r in runs]
     out["_memory_seeds"] = [int(r["record"]["seed"]) for r in mem]
@@ -113,6 +119,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=100000)
     p.add_argument("--json", type=Path, default=Path("docs/results/long-tier/gap.json"))
+    p.add_argument("--merge", action="store_true",
+                   help="replace only the --envs cells of an existing --json (same --episodes and --seed)")
     args = p.parse_args()
     if args.episodes < 1:
         raise SystemExit(f"--episodes {args.episodes}: expected >= 1")
@@ -122,6 +130,12 @@ def main() -> None:
     seeds = range(args.seed, args.seed + args.episodes)
     result: dict[str, Any] = {"episodes": args.episodes, "seed": args.seed, "machine": platform.processor() or
                               platform.machine(), "envs": {}}
+    if args.merge and args.json.exists():
+        old = json.loads(args.json.read_text())
+        if (old.get("episodes"), old.get("seed")) != (args.episodes, args.seed):
+            raise SystemExit(f"--merge: {args.json} has episodes={old.get('episodes')} seed={old.get('seed')}; "
+                             f"expected --episodes {args.episodes} --seed {args.seed} to match it")
+        result["envs"] = dict(old["envs"])
     for env_id in args.envs:
         cells = {pol: measure(env_id, pol, seeds) for pol in args.policies}
         gap: dict[str, Any] = {}

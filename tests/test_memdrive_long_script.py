@@ -35,3 +35,18 @@ def test_gap_script_refuses_a_short_tier_id(tmp_path: Path) -> None:
                            "memdrive/OccludedCrossing-v0", "--json", str(tmp_path / "x.json")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "expected ids among" in proc.stderr
+
+
+def test_gap_script_merges_one_env_into_an_existing_file(tmp_path: Path) -> None:
+    out = tmp_path / "gap.json"
+    out.write_text(json.dumps({"episodes": 2, "seed": 7, "envs": {"memdrive/AllWayStopLong-v0": {"kept": True}}}))
+    ul = "memdrive/UnprotectedLeftLong-v0"
+    cmd = [sys.executable, str(ROOT / "scripts" / "long_tier_gap.py"), "--episodes", "2", "--seed", "7", "--envs", ul,
+           "--policies", "rule-history", "rule-memoryless", "--json", str(out), "--merge"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
+    res = json.loads(out.read_text())
+    assert res["envs"]["memdrive/AllWayStopLong-v0"] == {"kept": True}
+    cell = res["envs"][ul]["policies"]["rule-history"]
+    assert cell["memory_case"] == "keep" and cell["hidden_at_decision"][1] == cell["memory_success"]["counts"][1]
+    proc = subprocess.run([*cmd[:5], "8", *cmd[6:]], capture_output=True, text=True, timeout=120)  # another seed
+    assert proc.returncode != 0 and "--merge" in proc.stderr and "seed=7" in proc.stderr
