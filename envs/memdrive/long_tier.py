@@ -8,7 +8,7 @@ what changes is what the seed draws, so that a short observation window no longe
   line, hidden and too close to go (last seen >= 30 s earlier).
 - AllWayStopLong: a vehicle stalled in the box holds every approach for 20-40 s after the last of them
   has stopped; when it leaves, the stop order set before it decides who goes.
-- UnprotectedLeftLong: the ego queues behind a car held at its hold point for 30-36 s; a slow oncoming car,
+- UnprotectedLeftLong: the ego queues behind a car held at its hold point for 40-46 s; a slow oncoming car,
   seen far away at the start either braking to a stop up the road (`yield`) or keeping its speed (`keep`),
   is then hidden by an opposing left-turner that comes down the road and waits in the box. When the ego
   reaches its hold point, a `keep` car is hidden and too close to turn in front of (last seen >= 30 s earlier).
