@@ -1,4 +1,4 @@
-"""Minari datasets -> torchrl replay buffers of steps, with history/future windows and cached trajectory tokens.
+"""Minari datasets -> TensorDicts of steps with cached trajectory tokens, and the slices BC trains on.
 
 We read Minari ourselves: torchrl 0.14.1's `MinariExperienceReplay` returns all-zero data (checked against `minari.load_dataset` in tests/test_data.py).
 
@@ -16,11 +16,9 @@ action, contributes only its pose to the future of earlier rows). Row keys:
     future_controls [H, 2], future_tokens [2H]  unicycle (accel, curvature) and their interleaved tokens
     future_mask [H]                             True where step t+h+1 exists in the episode
 
-Windows (`sample_windows`) are TensorDicts of batch [B]: `ego`, `objects`, `grid` [B, T, ...] (frames
-t-T+1..t, oldest first, current last; zero where invalid), `history_mask` [B, T], `history_action` [B, T],
-`history_pose` [B, T, 4], and of the current step `action`, `pose`, `future_*`, `episode`, `step`,
-`index`, `is_init`. Slices (`sample_slices`) are [B, L] runs of consecutive rows with `mask` and `is_init`
-True at the first row of every slice (a recurrent module re-loads its stored state there).
+Training rows (`BCData`, what BC and DAgger train on): the ROW_KEYS of every step, sampled as [B, L] slices
+of consecutive steps within an episode, with `is_init` True at each slice start (a recurrent module re-loads
+its stored state there) and `loss_mask` where a step's memory is exact (docs/training.md).
 """
 
 from __future__ import annotations
@@ -314,89 +312,100 @@ def _dataset_to_tensordict(dataset_dir: str | os.PathLike, tokens: TokenCache | 
     return td
 
 
-class SequenceData:
-    """A Minari dataset in a torchrl ReplayBuffer, with window and slice sampling that respect episodes."""
+# ----------------------------------------------------------------------------------------------- training rows
 
-    def __init__(
-        self,
-        dataset: str | os.PathLike,
-        history: int = 20,
-        tokenizer: TrajectoryTokenizer | None = None,
-        storage: str = "tensor",
-        scratch_dir: str | os.PathLike | None = None,
-        tokens: bool = True,
-    ) -> None:
-        """Load `dataset` (path or Minari id); `storage` is "tensor" (RAM) or "memmap" (disk, `scratch_dir`)."""
-        from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
+# The keys of a training row (what BC and DAgger read; DAgger rounds are stored with the same keys).
+ROW_KEYS = ("ego", "objects", "grid", "episode", "step", "is_init", "future_tokens")
 
-        if not (isinstance(history, int) and history >= 1):
-            raise ValueError(f"history must be an int >= 1, got {history!r}")
-        if storage not in ("tensor", "memmap"):
-            raise ValueError(f"storage must be 'tensor' or 'memmap', got {storage!r}")
-        self.dataset_dir = resolve_dataset_dir(dataset)
-        self.history = history
-        self.token_cache = compute_tokens(self.dataset_dir, tokenizer) if tokens else None
-        self.tokenizer = self.token_cache.tokenizer if self.token_cache else None
-        td = dataset_to_tensordict(self.dataset_dir, self.token_cache)
-        n = td.shape[0]
-        store = LazyTensorStorage(n) if storage == "tensor" else LazyMemmapStorage(n, scratch_dir=scratch_dir)
-        self.buffer = ReplayBuffer(storage=store)
-        self.buffer.extend(td)
-        self._td = self.buffer.storage[:]  # a view of the storage, indexed by row
-        self.obs_keys = tuple(k for k in OBS_KEYS if k in td.keys())
-        self.num_rows = n
 
-    def __len__(self) -> int:
-        """Number of rows (steps)."""
-        return self.num_rows
+class BCData:
+    """Rows of expert (and DAgger) steps, sampled as fixed-length slices within episodes."""
 
-    def windows(self, index: torch.Tensor) -> TensorDict:
-        """History windows ending at the rows `index` [B] (layout in the module docstring)."""
-        index = torch.as_tensor(index, dtype=torch.int64)
-        if index.ndim != 1 or (index < 0).any() or (index >= self.num_rows).any():
-            raise ValueError(f"index must be a 1-d tensor of rows in [0, {self.num_rows}), got {index}")
-        td = self._td
-        hist = index[:, None] - (self.history - 1) + torch.arange(self.history)[None, :]  # [B, T]
-        safe = hist.clamp_min(0)
-        mask = (hist >= 0) & (td["episode"][safe] == td["episode"][index][:, None])
-        out = td.exclude(*self.obs_keys, "info")[index]  # exclude first: do not gather frames twice
-        for k in (*self.obs_keys, "pose", "action"):
-            v = td[k][safe]  # a fresh gathered copy: zero the invalid frames in place
-            v[~mask] = 0
-            out[k if k in self.obs_keys else f"history_{k}"] = v
-        out["history_mask"] = mask
-        out["info"] = td["info"][index]
-        return out
+    def __init__(self, rows: TensorDict) -> None:
+        self.rows = rows
+        self.tokenizer: TrajectoryTokenizer | None = None
+        self.sources: set[str] = {"expert"}
+        self._index()
 
-    def sample_windows(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDict:
-        """`batch_size` windows at uniformly random rows."""
-        index = torch.randint(0, self.num_rows, (batch_size,), generator=generator)
-        return self.windows(index)
+    def _index(self) -> None:
+        self.n = self.rows.shape[0]
+        self.n_episodes = int(self.rows["episode"].max()) + 1 if self.n else 0
+        first = self.rows["step"] == 0
+        self.episode_starts = torch.nonzero(first).squeeze(1)
+        a = self.rows["future_tokens"][:, 0]
+        # Key frames: the expert changes its action here (the copycat shortcut "repeat the last action",
+        # which the ego's measured acceleration makes available, is wrong exactly on these steps).
+        self.changed = (a != torch.cat([a[:1], a[:-1]])) & ~first
 
-    def slices(self, start: torch.Tensor, length: int) -> TensorDict:
-        """Runs of `length` consecutive rows from `start` [B] -> [B, L] with `mask` (same episode) and `is_init`."""
-        start = torch.as_tensor(start, dtype=torch.int64)
+    def add(self, rows: TensorDict, source: str) -> None:
+        """Append the rows of `source` once (their episode ids are renumbered after the existing ones)."""
+        if source in self.sources:
+            raise ValueError(f"rows of {source!r} are already in the training data")
+        self.sources.add(source)
+        rows = rows.clone()
+        rows["episode"] = rows["episode"] + self.n_episodes
+        self.rows = torch.cat([self.rows, rows.to(self.rows.device)], 0)
+        self._index()
+
+    @classmethod
+    def from_datasets(cls, paths: list[str | os.PathLike], tokenizer: TrajectoryTokenizer | None = None) -> BCData:
+        """The training rows of Minari datasets (paths or ids), tokenised by `tokenizer` (default: one fitted
+        on the first dataset, as a training run does); the tokenizer is `self.tokenizer`."""
+        rows, tok = load_rows([str(resolve_dataset_dir(p)) for p in paths], tokenizer, fit_first=tokenizer is None)
+        data = cls(rows)
+        data.tokenizer = tok
+        return data
+
+    def replay_buffer(self, slice_len: int, batch_size: int) -> Any:
+        """The rows in a torchrl ReplayBuffer sampled by `SliceSampler(traj_key="episode")` (flat output)."""
+        from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+
+        rb = ReplayBuffer(storage=LazyTensorStorage(self.n), batch_size=batch_size,
+                          sampler=SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=False))
+        rb.extend(self.rows)
+        return rb
+
+    def sample(self, batch: int, length: int, span: int, generator: torch.Generator | None = None,
+               start_frac: float = 0.0, change_weight: float = 0.0) -> TensorDict:
+        """`batch` slices [batch, length] with `traj_tokens`, `is_init` (slice starts) and `loss_mask`.
+
+        `start_frac`: that fraction of slices (in expectation) starts at an episode start, where every step's
+        memory is exact; `change_weight` > 0 adds `loss_weight` = 1 + change_weight on key frames.
+        """
+        start = torch.randint(0, self.n, (batch,), generator=generator)
+        if start_frac > 0 and len(self.episode_starts):
+            use = torch.rand(batch, generator=generator) < start_frac
+            pick = torch.randint(0, len(self.episode_starts), (batch,), generator=generator)
+            start = torch.where(use, self.episode_starts[pick], start)
         idx = start[:, None] + torch.arange(length)[None, :]
-        safe = idx.clamp_max(self.num_rows - 1)
-        mask = (idx < self.num_rows) & (self._td["episode"][safe] == self._td["episode"][start][:, None])
-        out = self._td[safe]  # advanced indexing: already a copy
-        out["mask"] = mask
-        is_init = out["is_init"].clone()
+        safe = idx.clamp_max(self.n - 1)
+        r = self.rows
+        same = (idx < self.n) & (r["episode"][safe] == r["episode"][start][:, None])
+        out = r[safe].select("ego", "objects", "grid")
+        is_init = torch.zeros(batch, length, dtype=torch.bool)
         is_init[:, 0] = True
-        out["is_init"] = is_init & mask
+        # A step's memory is exact if the slice holds every frame it reads (or everything since reset).
+        pos = torch.arange(length)[None, :]
+        from_reset = (r["step"][start] == 0)[:, None]
+        out["is_init"] = is_init
+        out["loss_mask"] = same & (from_reset | (pos >= span - 1))
+        out["traj_tokens"] = r["future_tokens"][safe]
+        if change_weight > 0:
+            out["loss_weight"] = 1.0 + change_weight * self.changed[safe].float()
         return out
 
-    def sample_slices(
-        self, batch_size: int, length: int, generator: torch.Generator | None = None
-    ) -> TensorDict:
-        """`batch_size` slices of `length` rows starting at uniformly random rows (padded past episode ends)."""
-        if not (isinstance(length, int) and length >= 1):
-            raise ValueError(f"slice length must be an int >= 1, got {length!r}")
-        return self.slices(torch.randint(0, self.num_rows, (batch_size,), generator=generator), length)
 
-    def slice_buffer(self, slice_len: int, batch_size: int) -> Any:
-        """A torchrl ReplayBuffer over the same rows with `SliceSampler(traj_key="episode")` (flat output)."""
-        from torchrl.data import ReplayBuffer, SliceSampler
-
-        sampler = SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=False)
-        return ReplayBuffer(storage=self.buffer.storage, sampler=sampler, batch_size=batch_size)
+def load_rows(paths: list[str], tok: TrajectoryTokenizer | None, fit_first: bool) -> tuple[TensorDict, TrajectoryTokenizer]:
+    """The ROW_KEYS of every dataset in `paths`, concatenated with episode ids renumbered, and the tokenizer
+    (`fit_first`: fitted on the first dataset, else `tok` as given; None: a default one fitted)."""
+    if not paths:
+        raise ValueError("load_rows: expected at least one dataset path, got none")
+    parts, offset = [], 0
+    for i, path in enumerate(paths):
+        cache = compute_tokens(path, tok, fit=fit_first and i == 0)
+        tok = cache.tokenizer
+        td = dataset_to_tensordict(path, cache).select(*ROW_KEYS)
+        td["episode"] = td["episode"] + offset
+        offset = int(td["episode"].max()) + 1
+        parts.append(td)
+    return torch.cat(parts, 0), cache.tokenizer

@@ -1,4 +1,4 @@
-"""Loading Minari datasets into torchrl: equality with the raw episodes, windows, slices, token cache."""
+"""Loading Minari datasets into TensorDicts: equality with the raw episodes, training slices, token cache."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from compact_agent.collect import collect
-from compact_agent.data import SequenceData, compute_tokens, future_pose_windows
+from compact_agent.data import BCData, compute_tokens, dataset_to_tensordict, future_pose_windows
 from compact_agent.model.trajectory import TrajectoryTokenizer, ade_fde
 
 FAKE_ID = "test_collect:FakeDrive-v0"
@@ -37,9 +37,8 @@ def episodes(dataset):
 
 
 def test_rows_equal_raw_episodes(dataset, episodes) -> None:
-    data = SequenceData(dataset, history=5)
-    assert len(data) == sum(len(e.rewards) for e in episodes)
-    rows = data.buffer.storage[:]
+    rows = dataset_to_tensordict(dataset, compute_tokens(dataset))
+    assert rows.shape[0] == sum(len(e.rewards) for e in episodes)
     offset = 0
     for i, ep in enumerate(episodes):
         t = len(ep.rewards)
@@ -53,46 +52,24 @@ def test_rows_equal_raw_episodes(dataset, episodes) -> None:
         assert (
             (rows["episode"][sl] == i).all() and rows["is_init"][offset] and not rows["is_init"][sl][1:].any()
         )
+        # Future: poses t..t+H from the infos, masked where the episode has ended.
+        h = rows["future_mask"].shape[1]
+        for step in (0, 3, t - 1):
+            n_valid = min(h, t - step)
+            assert rows["future_mask"][offset + step].tolist() == [True] * n_valid + [False] * (h - n_valid)
+            np.testing.assert_allclose(rows["future_pose"][offset + step, : n_valid + 1, 0].numpy(),
+                                       ep.infos["ego_x"][step : step + n_valid + 1], rtol=1e-5)
         offset += t
 
 
-def test_windows_match_raw_episodes_with_masks(dataset, episodes) -> None:
-    hist = 6
-    data = SequenceData(dataset, history=hist)
-    starts = np.cumsum([0] + [len(e.rewards) for e in episodes])
-    # Rows at an episode start, inside, at the end, and the very first row of the dataset.
-    picks = [(1, 0), (1, 3), (2, len(episodes[2].rewards) - 1), (0, 0), (3, 10)]
-    index = torch.tensor([starts[e] + t for e, t in picks])
-    w = data.windows(index)
-    assert w["grid"].shape == (len(picks), hist, 2, 32, 32) and w["history_mask"].shape == (len(picks), hist)
-    for b, (e, t) in enumerate(picks):
-        ep = episodes[e]
-        assert w["action"][b] == ep.actions[t] and w["step"][b] == t and w["episode"][b] == e
-        for j in range(hist):
-            src = t - (hist - 1) + j
-            valid = src >= 0
-            assert bool(w["history_mask"][b, j]) == valid
-            for k in ("ego", "objects", "grid"):
-                expected = ep.observations[k][src] if valid else np.zeros_like(ep.observations[k][0])
-                np.testing.assert_array_equal(w[k][b, j].numpy(), expected)
-        # Future: poses t..t+H from the infos, mask where the episode still runs.
-        h = data.tokenizer.horizon
-        n_valid = min(h, len(ep.rewards) - t)
-        assert w["future_mask"][b].tolist() == [True] * n_valid + [False] * (h - n_valid)
-        np.testing.assert_allclose(
-            w["future_pose"][b, : n_valid + 1, 0].numpy(), ep.infos["ego_x"][t : t + n_valid + 1], rtol=1e-5
-        )
-        assert w["future_tokens"][b].shape == (2 * h,)
-
-
 def test_first_accel_token_is_the_action_and_round_trip(dataset) -> None:
-    data = SequenceData(dataset, history=2)
-    rows = data.buffer.storage[:]
+    cache = compute_tokens(dataset)
+    rows = dataset_to_tensordict(dataset, cache)
     full = rows["future_mask"].all(dim=1)
     moving = rows["pose"][:, 3] > 0.5  # the fake env clips speed at 0: braking at standstill is not seen
     agree = (rows["future_tokens"][:, 0] == rows["action"])[full & moving].float().mean()
     assert agree > 0.9
-    tok = data.tokenizer
+    tok = cache.tokenizer
     poses = rows["future_pose"][full].double()
     decoded = tok.decode(rows["future_tokens"][full], poses[:, 0], rows["pose"][full, 3].double())
     ade, fde = ade_fde(decoded.double(), poses)
@@ -111,21 +88,21 @@ def test_token_cache_reused_and_invalidated(dataset) -> None:
     assert other.future_tokens[:, 1::2].max() < 8
 
 
-def test_slices_stay_in_episode(dataset) -> None:
-    data = SequenceData(dataset, history=1, tokens=False)
+def test_training_slices_stay_in_episode_and_load_into_torchrl(dataset) -> None:
+    data = BCData.from_datasets([dataset])
+    assert data.tokenizer is not None and data.n == dataset_to_tensordict(dataset).shape[0]
     g = torch.Generator().manual_seed(0)
-    s = data.sample_slices(16, 12, generator=g)
-    assert s.shape == (16, 12)
-    for b in range(16):
-        m = s["mask"][b]
-        ep = s["episode"][b]
-        assert (ep[m] == ep[0]).all() and m[0]
-        steps = s["step"][b][m]
-        assert (steps.diff() == 1).all()
-        assert s["is_init"][b, 0] and not s["is_init"][b, 1:].any()
-    rb = data.slice_buffer(slice_len=8, batch_size=32)
+    s = data.sample(16, 12, span=4, generator=g)
+    assert s.shape == (16, 12) and s["traj_tokens"].shape == (16, 12, 2 * data.tokenizer.horizon)
+    assert s["is_init"][:, 0].all() and not s["is_init"][:, 1:].any()  # the loss mask: tests/test_train_units.py
+    assert data.n_episodes == 4
+    rb = data.replay_buffer(slice_len=8, batch_size=32)
+    torch.manual_seed(0)
     flat = rb.sample()
     assert flat["episode"].shape[0] <= 32 and "ego" in flat.keys()
+    # torchrl's SliceSampler keeps each slice inside one episode: consecutive steps of one episode id.
+    ep, step = flat["episode"].view(-1, 8), flat["step"].view(-1, 8)
+    assert (ep == ep[:, :1]).all() and (step.diff(dim=1) == 1).all()
 
 
 def test_future_pose_windows_padding() -> None:
@@ -136,15 +113,12 @@ def test_future_pose_windows_padding() -> None:
 
 
 def test_bad_input(dataset, tmp_path) -> None:
-    with pytest.raises(ValueError, match="history"):
-        SequenceData(dataset, history=0)
     with pytest.raises(ValueError, match="not a Minari dataset"):
-        SequenceData(tmp_path)
+        BCData.from_datasets([tmp_path])
     with pytest.raises(FileNotFoundError):
-        SequenceData(tmp_path / "nope")
-    data = SequenceData(dataset, history=2, tokens=False)
-    with pytest.raises(ValueError, match="index"):
-        data.windows(torch.tensor([len(data)]))
+        BCData.from_datasets([tmp_path / "nope"])
+    with pytest.raises(ValueError, match="at least one dataset"):
+        BCData.from_datasets([])
 
 
 def _copy(dataset, tmp_path):
@@ -219,15 +193,16 @@ def expert_left(tmp_path_factory):
 
 
 def test_tokenizer_on_expert_trajectories(expert_left) -> None:
-    data = SequenceData(expert_left, history=20)
-    rows = data.buffer.storage[:]
+    cache = compute_tokens(expert_left)
+    rows = dataset_to_tensordict(expert_left, cache)
     full = rows["future_mask"].all(dim=1)
     poses = rows["future_pose"][full].double()
     v0 = rows["pose"][full, 3].double()
-    tok = data.tokenizer
+    tok = cache.tokenizer
     assert tok.n_curv_bins == 32 and tok.curv_range[1] > 0.05  # a left turn: positive curvature in range
     ade, fde = ade_fde(tok.decode(rows["future_tokens"][full], poses[:, 0], v0).double(), poses)
     assert ade < 0.10 and fde < 0.25
     assert (rows["future_tokens"][:, 0] == rows["action"]).float().mean() > 0.9
-    w = data.sample_windows(8, generator=torch.Generator().manual_seed(0))
-    assert w["grid"].shape == (8, 20, 2, 32, 32) and w["future_tokens"].shape == (8, 16)
+    s = BCData(rows.select("ego", "objects", "grid", "episode", "step", "is_init", "future_tokens")).sample(
+        8, 20, span=20, generator=torch.Generator().manual_seed(0))
+    assert s["grid"].shape == (8, 20, 2, 32, 32) and s["traj_tokens"].shape == (8, 20, 16)

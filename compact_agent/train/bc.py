@@ -22,74 +22,16 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from compact_agent.data import ROW_KEYS, BCData, load_rows
 from compact_agent.policy import get_model
 
 if TYPE_CHECKING:
     from compact_agent.train.run import Run
 
-ROW_KEYS = ("ego", "objects", "grid", "episode", "step", "is_init", "future_tokens")
 TOKENIZER_FILE = "tokenizer.json"
 
 
 # ----------------------------------------------------------------------------------------------- data
-
-
-class BCData:
-    """Rows of expert (and DAgger) steps, sampled as fixed-length slices within episodes."""
-
-    def __init__(self, rows: TensorDict) -> None:
-        self.rows = rows
-        self.sources: set[str] = {"expert"}
-        self._index()
-
-    def _index(self) -> None:
-        self.n = self.rows.shape[0]
-        self.n_episodes = int(self.rows["episode"].max()) + 1 if self.n else 0
-        first = self.rows["step"] == 0
-        self.episode_starts = torch.nonzero(first).squeeze(1)
-        a = self.rows["future_tokens"][:, 0]
-        # Key frames: the expert changes its action here (the copycat shortcut "repeat the last action",
-        # which the ego's measured acceleration makes available, is wrong exactly on these steps).
-        self.changed = (a != torch.cat([a[:1], a[:-1]])) & ~first
-
-    def add(self, rows: TensorDict, source: str) -> None:
-        """Append the rows of `source` once (their episode ids are renumbered after the existing ones)."""
-        if source in self.sources:
-            raise ValueError(f"rows of {source!r} are already in the training data")
-        self.sources.add(source)
-        rows = rows.clone()
-        rows["episode"] = rows["episode"] + self.n_episodes
-        self.rows = torch.cat([self.rows, rows.to(self.rows.device)], 0)
-        self._index()
-
-    def sample(self, batch: int, length: int, span: int, generator: torch.Generator | None = None,
-               start_frac: float = 0.0, change_weight: float = 0.0) -> TensorDict:
-        """`batch` slices [batch, length] with `traj_tokens`, `is_init` (slice starts) and `loss_mask`.
-
-        `start_frac`: that fraction of slices (in expectation) starts at an episode start, where every step's
-        memory is exact; `change_weight` > 0 adds `loss_weight` = 1 + change_weight on key frames.
-        """
-        start = torch.randint(0, self.n, (batch,), generator=generator)
-        if start_frac > 0 and len(self.episode_starts):
-            use = torch.rand(batch, generator=generator) < start_frac
-            pick = torch.randint(0, len(self.episode_starts), (batch,), generator=generator)
-            start = torch.where(use, self.episode_starts[pick], start)
-        idx = start[:, None] + torch.arange(length)[None, :]
-        safe = idx.clamp_max(self.n - 1)
-        r = self.rows
-        same = (idx < self.n) & (r["episode"][safe] == r["episode"][start][:, None])
-        out = r[safe].select("ego", "objects", "grid")
-        is_init = torch.zeros(batch, length, dtype=torch.bool)
-        is_init[:, 0] = True
-        # A step's memory is exact if the slice holds every frame it reads (or everything since reset).
-        pos = torch.arange(length)[None, :]
-        from_reset = (r["step"][start] == 0)[:, None]
-        out["is_init"] = is_init
-        out["loss_mask"] = same & (from_reset | (pos >= span - 1))
-        out["traj_tokens"] = r["future_tokens"][safe]
-        if change_weight > 0:
-            out["loss_weight"] = 1.0 + change_weight * self.changed[safe].float()
-        return out
 
 
 def bc_data(run: Run) -> BCData:
@@ -102,10 +44,10 @@ def bc_data(run: Run) -> BCData:
     tok_file = run.out / TOKENIZER_FILE
     if tok_file.is_file():  # a resumed run keeps the bins it started with
         tok = TrajectoryTokenizer.load(tok_file)
-        rows, tok = _load_with(list(run.data.values()), tok, fit_first=False)
+        rows, tok = load_rows(list(run.data.values()), tok, fit_first=False)
     else:
         tok = TrajectoryTokenizer(horizon=cfg.horizon, n_curv_bins=cfg.n_curv_bins, dt=cfg.dt)
-        rows, tok = _load_with(list(run.data.values()), tok, fit_first=True)
+        rows, tok = load_rows(list(run.data.values()), tok, fit_first=True)
         tok.save(tok_file)
     if tuple(tok.accel_bins) != _env_accel_bins() or tok.horizon != cfg.horizon:
         raise ValueError(f"tokenizer {tok_file}: accel bins {tok.accel_bins} / horizon {tok.horizon} do not match "
@@ -115,20 +57,6 @@ def bc_data(run: Run) -> BCData:
         data.add(read_rows(run.out / "dagger" / f"round_{r}.npz"), f"dagger{r}")
     run.cache["bc_data"], run.cache["tokenizer"] = data, tok
     return data
-
-
-def _load_with(paths: list[str], tok: Any, fit_first: bool) -> tuple[TensorDict, Any]:
-    from compact_agent.data import compute_tokens, dataset_to_tensordict
-
-    parts, offset = [], 0
-    for i, path in enumerate(paths):
-        cache = compute_tokens(path, tok, fit=fit_first and i == 0)
-        tok = cache.tokenizer
-        td = dataset_to_tensordict(path, cache).select(*ROW_KEYS)
-        td["episode"] = td["episode"] + offset
-        offset = int(td["episode"].max()) + 1
-        parts.append(td)
-    return torch.cat(parts, 0), tok
 
 
 def _env_accel_bins() -> tuple[float, ...]:
