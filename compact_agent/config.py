@@ -8,8 +8,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont")
+VARIANTS: tuple[str, ...] = ("short", "sparse", "dense", "naive", "noplan", "compact", "compact-cont", "lstm", "gru")
 RAW_VARIANTS: tuple[str, ...] = ("short", "sparse", "dense")
+# The recurrent baselines: one pooled vector per frame through torchrl's LSTMModule / GRUModule.
+RECURRENT_VARIANTS: tuple[str, ...] = ("lstm", "gru")
 # What each variant's Q-former is conditioned on and which intent latent it uses (docs/contracts.md, "Variants").
 _QFORMER_EGO = {"naive": False, "noplan": True, "compact": True, "compact-cont": True}
 _INTENT = {"compact": "vq", "compact-cont": "continuous"}
@@ -58,6 +60,10 @@ class CompactVAConfig:
     # Dead-code restart: during training a code whose EWMA usage (prior and posterior) falls below
     # codebook_restart / codebook_size is moved onto a posterior sample; 0 disables (the paper is silent).
     codebook_restart: float = 0.1
+    # --- recurrent baselines (`lstm`, `gru`): hidden width (0: 3*d_model for lstm, 29*d_model//8 for gru,
+    # the widths that give both the same parameter count) and stacked layers
+    rnn_hidden: int = 0
+    rnn_layers: int = 1
     # --- loss weights
     lambda_kl: float = 0.1
     lambda_commit: float = 0.25
@@ -83,6 +89,10 @@ class CompactVAConfig:
             v = getattr(self, name)
             if not _is_int(v) or v <= 0:
                 raise ValueError(f"{name}={v!r}: expected a positive integer")
+        if not _is_int(self.rnn_hidden) or self.rnn_hidden < 0:
+            raise ValueError(f"rnn_hidden={self.rnn_hidden!r}: expected an integer >= 0 (0: the default width)")
+        if not _is_int(self.rnn_layers) or self.rnn_layers <= 0:
+            raise ValueError(f"rnn_layers={self.rnn_layers!r}: expected a positive integer")
         if len(self.grid_shape) != 3 or not all(_is_int(g) and g > 0 for g in self.grid_shape):
             raise ValueError(f"grid_shape={self.grid_shape!r}: expected (channels, height, width) positive ints")
         if self.object_dim < 2:
@@ -138,6 +148,18 @@ class CompactVAConfig:
         return self.variant in RAW_VARIANTS
 
     @property
+    def recurrent(self) -> bool:
+        """True for the recurrent baselines (`lstm`, `gru`): an RNN hidden state instead of a frame memory."""
+        return self.variant in RECURRENT_VARIANTS
+
+    @property
+    def rnn_hidden_size(self) -> int:
+        """Hidden width of the `lstm` / `gru` cell (`rnn_hidden`, or the default width when it is 0)."""
+        if self.rnn_hidden:
+            return self.rnn_hidden
+        return 3 * self.d_model if self.variant == "lstm" else 29 * self.d_model // 8
+
+    @property
     def qformer_ego(self) -> bool:
         """Whether the Q-former sees the ego-history token (`noplan` and up)."""
         return _QFORMER_EGO.get(self.variant, False)
@@ -158,7 +180,12 @@ class CompactVAConfig:
         return math.isqrt(self.grid_shape[1] * self.grid_shape[2] // self.n_img)
 
     def memory_layout(self) -> list[tuple[tuple[int, ...], int, int]]:
-        """Per memory level: (frame ages it holds, tokens per camera, ratio r); ages 0 = newest frame."""
+        """Per memory level: (frame ages it holds, tokens per camera, ratio r); ages 0 = newest frame.
+
+        Empty for the recurrent variants: they keep no frames, only the RNN's hidden state.
+        """
+        if self.recurrent:
+            return []
         if self.variant == "short":
             return [(tuple(range(self.short_frames)), self.n_img, 1)]
         if self.variant == "sparse":
@@ -173,11 +200,16 @@ class CompactVAConfig:
 
     @property
     def span(self) -> int:
-        """Frames of history covered (oldest age + 1)."""
+        """Frames of history covered (oldest age + 1); for `lstm` / `gru` the burn-in of a slice that starts
+        mid-episode (`history`: the RNN's memory is unbounded, its training slices warm it up as long)."""
+        if self.recurrent:
+            return self.history
         return max(max(ages) for ages, _, _ in self.memory_layout()) + 1
 
     def memory_tokens(self) -> int:
-        """Number of memory tokens the backbone sees (paper config: 1424 compact, 6400 dense)."""
+        """Number of memory tokens the backbone sees (paper config: 1424 compact, 6400 dense; 1 for lstm/gru)."""
+        if self.recurrent:
+            return 1
         return sum(len(ages) * self.n_cam * m for ages, m, _ in self.memory_layout())
 
     # ------------------------------------------------------------------ constructors, IO

@@ -19,6 +19,8 @@ episodes), but:
 
 The dense (raw-frame) variants take the same path without the Q-formers: every optimisation here that is
 not about compression applies to them alike, so dense vs compact latencies compare the methods.
+The recurrent baselines (`lstm`, `gru`) run the reference step itself: one frame through the pooling, the
+RNN cell and a backbone over three tokens leaves nothing worth precomputing.
 The weights are read at construction: a model trained further afterwards needs a new decider.
 """
 
@@ -124,9 +126,15 @@ class StreamingDecider:
         # torch.compile runs under no_grad with ordinary tensors: fed inference-mode tensors, its graphs gave
         # wrong decisions in our runs (torch 2.13, CPU).
         self._mode: Any = torch.no_grad if compile else torch.inference_mode
+        self._recurrent = model.cfg.recurrent
         with self._mode():
-            self._build()
-            self._bufs, self._ego_feat = self._empty(n)
+            if self._recurrent:
+                # lstm / gru: the reference step itself (one frame through the pooling, the RNN cell and a
+                # 3-token backbone, nothing to precompute); `trace` and `compile` leave it eager.
+                self._rstate = model.initial_state(n)
+            else:
+                self._build()
+                self._bufs, self._ego_feat = self._empty(n)
         self._seen = [0] * n  # frames seen per episode (mem_step), mirrored in Python for the validity masks
         self.trace = trace
         self._traces: dict[tuple[int, bool], Any] = {}  # (rows, memory full) -> traced decision
@@ -220,7 +228,10 @@ class StreamingDecider:
     # ------------------------------------------------------------------ state
     @property
     def state(self) -> dict[str, torch.Tensor]:
-        """The recurrent state in the reference layout (`mem_l{k}`, `mem_ego`, `mem_step`), batch dim first."""
+        """The recurrent state in the reference layout (`mem_l{k}`, `mem_ego`, `mem_step`; `rnn_h` and, for the
+        LSTM, `rnn_c` instead of `mem_l{k}`), batch dim first."""
+        if self._recurrent:
+            return {k: v.clone() for k, v in self._rstate.items()}
         e = self.model.cfg.ego_dim
         w = self.ego_width
         out = {f"mem_l{k}": b.clone() for k, b in enumerate(self._bufs)}
@@ -231,12 +242,19 @@ class StreamingDecider:
     def reset(self, slot: int | None = None) -> None:
         """Forget episode `slot`'s memory (all episodes with None)."""
         with self._mode():
+            if slot is not None and not 0 <= slot < self.n:
+                raise ValueError(f"slot={slot!r}: expected 0..{self.n - 1}")
+            if self._recurrent:
+                if slot is None:
+                    self._rstate = self.model.initial_state(self.n)
+                else:
+                    for v in self._rstate.values():
+                        v[slot] = 0
+                return
             if slot is None:
                 self._bufs, self._ego_feat = self._empty(self.n)
                 self._seen = [0] * self.n
                 return
-            if not 0 <= slot < self.n:
-                raise ValueError(f"slot={slot!r}: expected 0..{self.n - 1}")
             for b in self._bufs:
                 b[slot] = 0.0
             self._ego_feat[slot] = 0.0
@@ -247,6 +265,8 @@ class StreamingDecider:
         """One decision for the episodes `slots` (all with None) from obs tensors [n, ...]: logits [n, n_accel]."""
         rows = list(range(self.n)) if slots is None else list(slots)
         everyone = rows == list(range(self.n))
+        if self._recurrent:
+            return self._decide_recurrent(obs, rows)
         with self._mode():
             if everyone:
                 bufs, ego_feat = self._bufs, self._ego_feat
@@ -270,6 +290,18 @@ class StreamingDecider:
             for r in rows:
                 self._seen[r] += 1
             return logits
+
+    def _decide_recurrent(self, obs: dict[str, torch.Tensor], rows: list[int]) -> torch.Tensor:
+        """`lstm` / `gru`: one `CompactVA.steps` step for the rows, their state carried in the reference layout."""
+        dev = self.model.bos.device
+        with self._mode():
+            idx = torch.as_tensor(rows, device=dev)
+            state = {k: v[idx][:, None] for k, v in self._rstate.items()}
+            out = self.model.steps({k: v[:, None] for k, v in obs.items()}, state,
+                                   torch.zeros(len(rows), 1, dtype=torch.bool, device=dev))
+            for k, v in self._rstate.items():
+                v[idx] = out[f"next_{k}"][:, 0]
+            return out["accel_logits"][:, 0]
 
     def _run(self, ego: torch.Tensor, objects: torch.Tensor, grid: torch.Tensor, bufs: list[torch.Tensor],
              ego_feat: torch.Tensor, valid: list[torch.Tensor] | None
@@ -347,8 +379,8 @@ class StreamingDecider:
                 x = lv(x, e)
                 comps.append(x)
         else:
-            comps = self.model.memory.compress(frame.view(n, self.model.cfg.n_cam, -1, d),
-                                               ego_tok if self.qformer_ego else None)
+            memory: Any = self.model.memory
+            comps = memory.compress(frame.view(n, self.model.cfg.n_cam, -1, d), ego_tok if self.qformer_ego else None)
         bufs = [torch.cat([b[:, 1:], c_[:, None]], dim=1) for b, c_ in zip(bufs, comps, strict=True)]
         mem_parts = []
         for k in reversed(range(len(bufs))):

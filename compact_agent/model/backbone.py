@@ -25,6 +25,7 @@ from compact_agent.model.memory import (
     rope_rotation,
     segment_starts,
 )
+from compact_agent.model.recurrent import RecurrentMemory
 
 OBS_KEYS: tuple[str, ...] = ("ego", "objects", "grid")
 
@@ -119,19 +120,30 @@ class CompactVA(nn.Module):
         self.cfg = cfg
         self.tokenizer = FrameTokenizer(cfg)
         self.ego_enc = EgoHistoryEncoder(cfg)
-        self.memory = HierarchicalMemory(cfg)
+        self.memory: HierarchicalMemory | RecurrentMemory
         self.latent = IntentLatent(cfg) if cfg.intent != "none" else None
         self.bos = nn.Parameter(torch.randn(cfg.d_model) * 0.02)
-        base = float(cfg.span * cfg.n_cam * cfg.n_img)  # first position after the uncompressed frames
-        tail = base + torch.arange(2 + 2 * cfg.horizon, dtype=torch.float32)
-        self.backbone = Backbone(cfg, torch.cat([self.memory.positions, tail]))
+        if cfg.recurrent:
+            # lstm / gru: one memory token (the RNN's output), then the same tail as every variant.
+            self.memory = RecurrentMemory(cfg)
+            positions = torch.arange(3 + 2 * cfg.horizon, dtype=torch.float32)
+        else:
+            self.memory = HierarchicalMemory(cfg)
+            base = float(cfg.span * cfg.n_cam * cfg.n_img)  # first position after the uncompressed frames
+            tail = base + torch.arange(2 + 2 * cfg.horizon, dtype=torch.float32)
+            positions = torch.cat([self.memory.positions, tail])
+        self.backbone = Backbone(cfg, positions)
 
     # ------------------------------------------------------------------ state
     def state_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         """Recurrent state entries: name -> (shape without batch dims, dtype)."""
         spec: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
-        for k, shape in enumerate(self.memory.buffer_shapes()):
-            spec[f"mem_l{k}"] = (shape, torch.float32)
+        if isinstance(self.memory, RecurrentMemory):
+            for name, hshape in self.memory.state_shapes().items():
+                spec[name] = (hshape, torch.float32)
+        else:
+            for k, shape in enumerate(self.memory.buffer_shapes()):
+                spec[f"mem_l{k}"] = (shape, torch.float32)
         spec["mem_ego"] = ((self.cfg.ego_history, self.cfg.ego_dim), torch.float32)
         spec["mem_step"] = ((1,), torch.int64)
         return spec
@@ -172,11 +184,29 @@ class CompactVA(nn.Module):
         ego_tok = self.ego_enc(ego_buf.reshape(n, *ego_buf.shape[2:]), ego_valid.reshape(n, -1))
         frame = self.tokenizer(obs["objects"].reshape(n, *obs["objects"].shape[2:]),
                                obs["grid"].reshape(n, *obs["grid"].shape[2:]))
-        comps = self.memory.compress(frame, ego_tok if cfg.qformer_ego else None)
         if last_only and decode is not None:
             raise ValueError("last_only and decode are exclusive")
         if not next_state and decode is None:
             raise ValueError("next_state=False needs decode (the steps whose memory is gathered)")
+        next_mem: dict[str, torch.Tensor] = {}
+        if isinstance(self.memory, RecurrentMemory):
+            x_in = self.memory.inputs(frame, ego_tok).view(b, length, -1)
+            tok, next_mem = self.memory.run(x_in, state, is_init, next_state=next_state)
+            if last_only:
+                tok, ego_tok = tok[:, -1:], ego_tok.view(b, length, -1)[:, -1]
+                next_mem = {k: v[:, -1:] for k, v in next_mem.items()}
+                ego_buf, n_seen, length = ego_buf[:, -1:], n_seen[:, -1:], 1
+                n = b
+            mem = tok.reshape(n, 1, -1)
+            if decode is not None:
+                sel = decode.reshape(n)
+                mem, ego_tok = mem[sel], ego_tok[sel]
+                if traj is not None:
+                    traj = traj.reshape(n, -1)[sel]
+                n = int(sel.sum())
+            return self._decide(mem, ego_tok, traj, n, (n,) if decode is not None else (b, length),
+                                next_mem if next_state else None, ego_buf, n_seen)
+        comps = self.memory.compress(frame, ego_tok if cfg.qformer_ego else None)
         if decode is not None and not next_state:
             sel = decode.reshape(n)
             idx = torch.nonzero(sel).squeeze(1)
@@ -206,6 +236,15 @@ class CompactVA(nn.Module):
                     traj = traj.reshape(n, -1)[sel]
                 n = int(sel.sum())
             mem = self.memory.assemble(flat_bufs, seen)
+        next_mem = {f"mem_l{k}": x for k, x in enumerate(bufs)}
+        return self._decide(mem, ego_tok, traj, n, (n,) if decode is not None else (b, length),
+                            next_mem if next_state else None, ego_buf, n_seen)
+
+    def _decide(self, mem: torch.Tensor, ego_tok: torch.Tensor, traj: torch.Tensor | None, n: int,
+                shape: tuple[int, ...], next_mem: dict[str, torch.Tensor] | None, ego_buf: torch.Tensor,
+                n_seen: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The intent, backbone and heads over `n` decisions from their memory tokens [n, M, d] (see `steps`);
+        `next_mem`: the memory entries after each step (None: no `next_<name>` entries)."""
         out: dict[str, torch.Tensor] = {"memory_tokens": mem}
         if self.latent is not None:
             lat = self.latent.prior_token(mem)
@@ -219,7 +258,6 @@ class CompactVA(nn.Module):
         x = torch.cat(seq, dim=1)
         p = mem.shape[1] + 1  # intent position
         ht = self.backbone(x, tail=x.shape[1] - p)  # positions p.. predict tokens 0..2H-1 (p: the action)
-        shape = (n,) if decode is not None else (b, length)
         h0 = ht[:, 0]
         out["value"] = self.backbone.value_head(h0).view(shape)
         out["features"] = h0.view(*shape, -1)
@@ -229,9 +267,9 @@ class CompactVA(nn.Module):
             out["accel_logits"] = out["traj_accel_logits"][:, 0].view(*shape, -1)  # a1 is token 0
         else:
             out["accel_logits"] = self.backbone.accel_head(h0).view(*shape, -1)
-        if next_state:
-            for k, x in enumerate(bufs):
-                out[f"next_mem_l{k}"] = x
+        if next_mem is not None:
+            for k, x in next_mem.items():
+                out[f"next_{k}"] = x
             out["next_mem_ego"] = ego_buf
             out["next_mem_step"] = n_seen[..., None]
         return out
