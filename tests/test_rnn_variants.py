@@ -271,6 +271,7 @@ def test_checkpoint_round_trip_gives_identical_actions(variant: str, tiny_config
         path = ca.save(actor_from_model(model), tmp_path / variant)
         assert json.loads((path / "config.json").read_text())["variant"] == variant
         loaded = ca.load_stepper(path, env)
+        policy = ca.load_policy(f"checkpoint:{path}", env, threads=None)
         obs = _episode_obs(env, 12, seed=6)
     finally:
         env.close()
@@ -279,8 +280,10 @@ def test_checkpoint_round_trip_gives_identical_actions(variant: str, tiny_config
     assert sd_a.keys() == sd_b.keys() and all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
     orig = Stepper(model)
     for _ in range(2):  # the second pass after a reset: the memory starts empty again
+        policy.reset()
         for o in obs:
-            assert loaded.act(o) == orig.act(o)
+            a = orig.act(o)
+            assert loaded.act(o) == a and int(policy.act(o)) == a
         loaded.reset()
         orig.reset()
 
@@ -311,3 +314,21 @@ def test_bench_efficiency_policies_time_an_lstm_checkpoint(tmp_path: Any, tiny_c
                                     thread_counts=[1], timeout=60.0, rss=False)
     assert {(r["path"], r["batch"]) for r in res["rows"]} == {(p, b) for p in efficiency.PATHS for b in (1, 32)}
     assert all(r["variant"] == "lstm" and r["memory_tokens"] == 1 and r["decision_ms"] > 0 for r in res["rows"])
+
+
+def test_docs_size_table_matches_the_models() -> None:
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
+    kw = dict(d_model=32, n_heads=2, n_layers=1, history=40, levels=((8, 2), (8, 2), (24, 1)))
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip().strip("`") for c in line.strip().strip("|").split("|")]
+        if len(cells) == 4 and cells[0] in VARIANTS and cells[1].replace(",", "").isdigit():
+            rows[cells[0]] = tuple(int(c.replace(",", "")) for c in cells[1:])
+    assert set(rows) == set(VARIANTS)
+    for v, (total, train_only, tokens) in rows.items():
+        cfg = CompactVAConfig.small(v, **kw)
+        model = CompactVA(cfg)
+        post = sum(p.numel() for n, p in model.named_parameters() if n.startswith(("latent.posterior", "latent.rec_head")))
+        assert (sum(p.numel() for p in model.parameters()), post, cfg.memory_tokens()) == (total, train_only, tokens), v
