@@ -3,7 +3,9 @@
 Checkpoints (save/load) live in `compact_agent.saving`, the numpy steppers in `compact_agent.stepper`.
 
 Recurrent state (per env, bounded): `mem_l{k}` the compressed FIFO of level k [C_k, tokens, d], `mem_ego` the
-raw past ego states [ego_history, ego_dim], `mem_step` frames seen this episode [1] (int64). Sequential mode
+raw past ego states [ego_history, ego_dim], `mem_step` frames seen this episode [1] (int64); the recurrent
+baselines `lstm` / `gru` carry torchrl's LSTM / GRU hidden state `rnn_h` (and `rnn_c`) [layers, hidden] in
+place of the `mem_l{k}`. Sequential mode
 (collection) pushes one frame; recurrent mode (`torchrl.modules.set_recurrent_mode(True)`, used by the loss
 modules) recomputes every step from the stored frames and re-loads the state *stored* at each `is_init`
 step (and at step 0), so SliceSampler slices starting mid-episode get their real memory, not zeros.

@@ -91,7 +91,7 @@ def test_variants_are_listed_and_forward_shapes(variant: str, tiny_config: Any) 
     assert out["memory_tokens"].shape == (b * length, 1, cfg.d_model)  # one memory token: the RNN output
     for k in expected:
         assert out[f"next_{k}"].shape == (b, length, cfg.rnn_layers, hid)
-    assert cfg.memory_tokens() == 1 and cfg.span == cfg.history and cfg.intent == "none"
+    assert cfg.memory_tokens() == model.memory.n_tokens == 1 and cfg.span == cfg.history and cfg.intent == "none"
     assert model.latent is None
 
 
@@ -332,3 +332,30 @@ def test_docs_size_table_matches_the_models() -> None:
         model = CompactVA(cfg)
         post = sum(p.numel() for n, p in model.named_parameters() if n.startswith(("latent.posterior", "latent.rec_head")))
         assert (sum(p.numel() for p in model.parameters()), post, cfg.memory_tokens()) == (total, train_only, tokens), v
+
+
+@pytest.mark.parametrize("variant", RNNS)
+def test_tiny_ppo_run_moves_the_recurrent_weights(variant: str, tmp_path: Any) -> None:
+    # PPO's loss runs the actor in torchrl's recurrent mode over slices: the run finishes with finite losses
+    # and the LSTM / GRU weights moved.
+    from test_train_e2e import tiny_recipe
+
+    from compact_agent.saving import save
+    from compact_agent.train.logging import read_metrics
+    from compact_agent.train.pipeline import build_actor, train
+    from compact_agent.train.recipe import parse_recipe
+
+    base = parse_recipe(tiny_recipe(tmp_path / "no-data", variant=variant, eval={"episodes": 0}))
+    torch.manual_seed(5)
+    src = save(build_actor(base), tmp_path / "init")
+    rec = tiny_recipe(tmp_path / "no-data", variant=variant, init=f"checkpoint:{src}", bc={"steps": 0},
+                      eval={"episodes": 0})
+    summary = train(parse_recipe(rec), tmp_path / "run", progress=False)
+    assert summary["counters"]["ppo_frames"] == 32
+    rows = [r for r in read_metrics(tmp_path / "run", "ppo") if "frames" in r]
+    assert rows and all(np.isfinite(r["loss_objective"]) for r in rows)
+    from safetensors.torch import load_file
+
+    start, final = (load_file(str(p / "model.safetensors")) for p in (src, tmp_path / "run" / "checkpoints" / "final"))
+    moved = [k for k in start if k.startswith("memory.rnn.") and not torch.equal(start[k], final[k])]
+    assert moved, "PPO did not update the recurrent cell"

@@ -47,6 +47,11 @@ class RecurrentMemory(nn.Module):
                                  in_keys=["rnn_in", "rnn_h", "is_init"], out_keys=["rnn_out", ("next", "rnn_h")])
         self.out = nn.Linear(hid, d)
 
+    @property
+    def n_tokens(self) -> int:
+        """Memory tokens the backbone sees: the RNN's one output token."""
+        return 1
+
     def state_shapes(self) -> dict[str, tuple[int, int]]:
         """Hidden-state entries: name -> (layers, hidden) without batch dims (torchrl's primer layout)."""
         return {k: (self.cfg.rnn_layers, self.cfg.rnn_hidden_size) for k in self.state_keys}
