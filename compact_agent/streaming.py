@@ -19,8 +19,10 @@ episodes), but:
 
 The dense (raw-frame) variants take the same path without the Q-formers: every optimisation here that is
 not about compression applies to them alike, so dense vs compact latencies compare the methods.
-The recurrent baselines (`lstm`, `gru`) run the reference step itself: one frame through the pooling, the
-RNN cell and a backbone over three tokens leaves nothing worth precomputing.
+The recurrent baselines (`lstm`, `gru`) take the same path with their RNN step in place of the memory: the
+new frame's pooling, one step of the LSTMModule's (GRUModule's) own `nn.LSTM` (`nn.GRU`) called directly
+(the TensorDict wrapping cost more than the cell), the hidden state carried as the FIFOs are; `compile=True`
+leaves their decision eager.
 The weights are read at construction: a model trained further afterwards needs a new decider.
 """
 
@@ -122,19 +124,15 @@ class StreamingDecider:
             raise ValueError("trace=True and compile=True: expected at most one of them")
         self.model = model.eval()
         self.n = n
-        self.compile = compile
+        self.recurrent = model.cfg.recurrent
+        # torch.compile's full graph does not take the RNN cell: the recurrent variants stay eager.
+        self.compile = compile and not self.recurrent
         # torch.compile runs under no_grad with ordinary tensors: fed inference-mode tensors, its graphs gave
         # wrong decisions in our runs (torch 2.13, CPU).
-        self._mode: Any = torch.no_grad if compile else torch.inference_mode
-        self._recurrent = model.cfg.recurrent
+        self._mode: Any = torch.no_grad if self.compile else torch.inference_mode
         with self._mode():
-            if self._recurrent:
-                # lstm / gru: the reference step itself (one frame through the pooling, the RNN cell and a
-                # 3-token backbone, nothing to precompute); `trace` and `compile` leave it eager.
-                self._rstate = model.initial_state(n)
-            else:
-                self._build()
-                self._bufs, self._ego_feat = self._empty(n)
+            self._build()
+            self._bufs, self._ego_feat = self._empty(n)
         self._seen = [0] * n  # frames seen per episode (mem_step), mirrored in Python for the validity masks
         self.trace = trace
         self._traces: dict[tuple[int, bool], Any] = {}  # (rows, memory full) -> traced decision
@@ -166,7 +164,10 @@ class StreamingDecider:
         self.raw = cfg.raw
         self.qformer_ego = cfg.qformer_ego
         self.levels: list[_Level] | None = None
-        if not cfg.raw:
+        # The carried state tensors, in this order: each level's FIFO, or the RNN's hidden (and cell) state.
+        self.buf_keys = list(mem.state_keys) if cfg.recurrent else [f"mem_l{k}" for k in range(len(mem.layout))]
+        self.rnn_cell: Any = (getattr(mem.rnn, "lstm", None) or getattr(mem.rnn, "gru", None)) if cfg.recurrent else None
+        if not cfg.raw and not cfg.recurrent:
             if cfg.qformer_layers == 1:
                 times = mem.frame_time(mem.entry_age.to(torch.float32) * cfg.dt)
                 self.levels = [_Level(cast(QFormer, c), times[k], h, cfg.qformer_ego)
@@ -176,7 +177,7 @@ class StreamingDecider:
         self.slot_slices: list[slice] = []
         self.slot_tables: list[torch.Tensor] = []
         self.slot_ages: list[torch.Tensor] = []
-        for k, (_, mk, _) in enumerate(mem.layout):
+        for k, (_, mk, _) in enumerate(mem.layout if not cfg.recurrent else []):
             ages = mem.slot_ages(k)
             idx = (mem.buffer_lengths[k] - 1 - ages).tolist()
             step = idx[1] - idx[0] if len(idx) > 1 else 1
@@ -186,7 +187,7 @@ class StreamingDecider:
             table = mem.sensor[None, :, None, :] + mem.age(ages)[:, None, None, :]  # [A, n_cam, 1, d]
             self.slot_tables.append(table.expand(-1, -1, mk, -1).reshape(len(idx), cfg.n_cam * mk, d).contiguous())
             self.slot_ages.append(ages)
-        self.empty = mem.empty
+        self.empty: Any = None if cfg.recurrent else mem.empty
         self.span = cfg.span
         self.n_mem = mem.n_tokens
         # Latent: the prior's pooled query and its key-bias shift are constants of the weights.
@@ -221,20 +222,18 @@ class StreamingDecider:
 
     def _empty(self, n: int) -> tuple[list[torch.Tensor], torch.Tensor]:
         st = self.model.initial_state(n)
-        bufs = [st[f"mem_l{k}"] for k in range(len(self.slot_slices))]
+        bufs = [st[k] for k in self.buf_keys]
         ego = torch.zeros(n, self.model.cfg.ego_history, self.ego_width, device=self.model.bos.device)
         return bufs, ego
 
     # ------------------------------------------------------------------ state
     @property
     def state(self) -> dict[str, torch.Tensor]:
-        """The recurrent state in the reference layout (`mem_l{k}`, `mem_ego`, `mem_step`; `rnn_h` and, for the
-        LSTM, `rnn_c` instead of `mem_l{k}`), batch dim first."""
-        if self._recurrent:
-            return {k: v.clone() for k, v in self._rstate.items()}
+        """The recurrent state in the reference layout (`mem_l{k}` or the RNN's `rnn_h` / `rnn_c`, `mem_ego`,
+        `mem_step`), batch dim first."""
         e = self.model.cfg.ego_dim
         w = self.ego_width
-        out = {f"mem_l{k}": b.clone() for k, b in enumerate(self._bufs)}
+        out = {k: b.clone() for k, b in zip(self.buf_keys, self._bufs, strict=True)}
         out["mem_ego"] = self._ego_feat[..., w - 1 - e: w - 1].clone()
         out["mem_step"] = torch.tensor(self._seen, dtype=torch.int64, device=self.model.bos.device)[:, None]
         return out
@@ -242,19 +241,12 @@ class StreamingDecider:
     def reset(self, slot: int | None = None) -> None:
         """Forget episode `slot`'s memory (all episodes with None)."""
         with self._mode():
-            if slot is not None and not 0 <= slot < self.n:
-                raise ValueError(f"slot={slot!r}: expected 0..{self.n - 1}")
-            if self._recurrent:
-                if slot is None:
-                    self._rstate = self.model.initial_state(self.n)
-                else:
-                    for v in self._rstate.values():
-                        v[slot] = 0
-                return
             if slot is None:
                 self._bufs, self._ego_feat = self._empty(self.n)
                 self._seen = [0] * self.n
                 return
+            if not 0 <= slot < self.n:
+                raise ValueError(f"slot={slot!r}: expected 0..{self.n - 1}")
             for b in self._bufs:
                 b[slot] = 0.0
             self._ego_feat[slot] = 0.0
@@ -265,8 +257,6 @@ class StreamingDecider:
         """One decision for the episodes `slots` (all with None) from obs tensors [n, ...]: logits [n, n_accel]."""
         rows = list(range(self.n)) if slots is None else list(slots)
         everyone = rows == list(range(self.n))
-        if self._recurrent:
-            return self._decide_recurrent(obs, rows)
         with self._mode():
             if everyone:
                 bufs, ego_feat = self._bufs, self._ego_feat
@@ -275,7 +265,7 @@ class StreamingDecider:
                 bufs, ego_feat = [b[idx] for b in self._bufs], self._ego_feat[idx]
             seen = [self._seen[r] + 1 for r in rows]
             # Masks for memory slots before the episode began: only while some memory is still filling.
-            if min(seen) >= self.span:
+            if min(seen) >= self.span or self.recurrent:  # an RNN has no memory slots to mask
                 valid: list[torch.Tensor] | None = None
             else:
                 n_seen = torch.as_tensor(seen, device=self.model.bos.device)
@@ -290,18 +280,6 @@ class StreamingDecider:
             for r in rows:
                 self._seen[r] += 1
             return logits
-
-    def _decide_recurrent(self, obs: dict[str, torch.Tensor], rows: list[int]) -> torch.Tensor:
-        """`lstm` / `gru`: one `CompactVA.steps` step for the rows, their state carried in the reference layout."""
-        dev = self.model.bos.device
-        with self._mode():
-            idx = torch.as_tensor(rows, device=dev)
-            state = {k: v[idx][:, None] for k, v in self._rstate.items()}
-            out = self.model.steps({k: v[:, None] for k, v in obs.items()}, state,
-                                   torch.zeros(len(rows), 1, dtype=torch.bool, device=dev))
-            for k, v in self._rstate.items():
-                v[idx] = out[f"next_{k}"][:, 0]
-            return out["accel_logits"][:, 0]
 
     def _run(self, ego: torch.Tensor, objects: torch.Tensor, grid: torch.Tensor, bufs: list[torch.Tensor],
              ego_feat: torch.Tensor, valid: list[torch.Tensor] | None
@@ -352,23 +330,10 @@ class StreamingDecider:
                 ego_feat: torch.Tensor, valid: list[torch.Tensor] | None
                 ) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
         n, d = ego.shape[0], self.d
+        if self.rnn_cell is not None:
+            return self._decide_rnn(ego, objects, grid, bufs, ego_feat)
         # Ego-history token: this state's features once, then the FIFO of features (zeros = not seen yet).
-        ang = 2 * math.pi * ego.unsqueeze(-1) / self.ego_periods
-        sincos = torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1).flatten(1)  # the reference's layout
-        entry = torch.cat([sincos, ego, ego.new_ones(n, 1)], dim=1)
-        ego_feat = torch.cat([ego_feat[:, 1:], entry[:, None]], dim=1)
-        ego_tok = F.linear(F.gelu(F.linear(ego_feat.flatten(1), self.e_w1, self.e_b1)), self.e_w2, self.e_b2)
-        # Frame tokens: object rows (absent rows: one learned token), padding, grid patches; sensor added.
-        present = objects[..., :1] > 0.5
-        obj = F.linear(F.gelu(F.linear(objects[..., 1:], self.t_w1, self.t_b1)), self.t_w2, self.t_b2)
-        obj = torch.where(present, obj, self.absent) + self.obj_add
-        b_, c, hh, ww = grid.shape
-        p = self.model.cfg.grid_patch
-        hp, wp = hh // p, ww // p
-        patches = grid[..., : hp * p, : wp * p].reshape(b_, c, hp, p, wp, p).permute(0, 2, 4, 1, 3, 5)
-        g = F.linear(patches.reshape(n, hp * wp, c * p * p), self.patch_w, self.patch_b)
-        parts = [obj] if self.obj_pad is None else [obj, self.obj_pad.expand(n, -1, -1)]
-        frame = torch.cat([*parts, g], dim=1)  # [N, n_cam * n_img, d]
+        ego_tok, frame, ego_feat = self._ego_and_frame(ego, objects, grid, ego_feat)
         # Memory: the new frame through the cascade, pushed into every level's FIFO.
         if self.raw:
             comps = [frame]
@@ -413,6 +378,45 @@ class StreamingDecider:
         for blk in self.b_early:
             x = blk(x, self.b_rot)
         return self._last_block(x), bufs, ego_feat
+
+    def _ego_and_frame(self, ego: torch.Tensor, objects: torch.Tensor, grid: torch.Tensor, ego_feat: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The ego-history token [N, d], the new frame's tokens [N, n_cam * n_img, d] and the ego FIFO after it."""
+        n = ego.shape[0]
+        # Ego-history token: this state's features once, then the FIFO of features (zeros = not seen yet).
+        ang = 2 * math.pi * ego.unsqueeze(-1) / self.ego_periods
+        sincos = torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1).flatten(1)  # the reference's layout
+        entry = torch.cat([sincos, ego, ego.new_ones(n, 1)], dim=1)
+        ego_feat = torch.cat([ego_feat[:, 1:], entry[:, None]], dim=1)
+        ego_tok = F.linear(F.gelu(F.linear(ego_feat.flatten(1), self.e_w1, self.e_b1)), self.e_w2, self.e_b2)
+        # Frame tokens: object rows (absent rows: one learned token), padding, grid patches; sensor added.
+        present = objects[..., :1] > 0.5
+        obj = F.linear(F.gelu(F.linear(objects[..., 1:], self.t_w1, self.t_b1)), self.t_w2, self.t_b2)
+        obj = torch.where(present, obj, self.absent) + self.obj_add
+        b_, c, hh, ww = grid.shape
+        p = self.model.cfg.grid_patch
+        hp, wp = hh // p, ww // p
+        patches = grid[..., : hp * p, : wp * p].reshape(b_, c, hp, p, wp, p).permute(0, 2, 4, 1, 3, 5)
+        g = F.linear(patches.reshape(n, hp * wp, c * p * p), self.patch_w, self.patch_b)
+        parts = [obj] if self.obj_pad is None else [obj, self.obj_pad.expand(n, -1, -1)]
+        frame = torch.cat([*parts, g], dim=1)  # [N, n_cam * n_img, d]
+        return ego_tok, frame, ego_feat
+
+    def _decide_rnn(self, ego: torch.Tensor, objects: torch.Tensor, grid: torch.Tensor, bufs: list[torch.Tensor],
+                    ego_feat: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
+        """`lstm` / `gru`: the frame pooled, one RNN step from the carried state [N, layers, hidden], the
+        backbone over [memory token, ego-history token, BOS]."""
+        n = ego.shape[0]
+        ego_tok, frame, ego_feat = self._ego_and_frame(ego, objects, grid, ego_feat)
+        mem: Any = self.model.memory
+        x = torch.cat([mem.pool(frame).flatten(1), ego_tok], dim=1)
+        hidden = [b.transpose(0, 1).contiguous() for b in bufs]  # nn.LSTM / nn.GRU: [layers, N, hidden]
+        y, new = self.rnn_cell(x[:, None], tuple(hidden) if len(hidden) == 2 else hidden[0])
+        new_bufs = [t.transpose(0, 1) for t in (new if isinstance(new, tuple) else (new,))]
+        seq = torch.stack([mem.out(y[:, 0]), ego_tok, self.model.bos.expand(n, -1)], dim=1)
+        for blk in self.b_early:
+            seq = blk(seq, self.b_rot)
+        return self._last_block(seq), new_bufs, ego_feat
 
     def _last_block(self, x: torch.Tensor) -> torch.Tensor:
         """The backbone's last block at the decision position only, then the action head: [N, S, d] -> logits."""

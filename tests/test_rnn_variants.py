@@ -157,8 +157,11 @@ def test_stepper_and_streaming_equal_the_sequence_forward(variant: str, tiny_con
     length = len(obs)
     assert length > model.cfg.span
     fast, ref = Stepper(model), Stepper(model, fast=False)
+    traced, compiled = Stepper(model, trace=True), Stepper(model, compile=True)  # compile: eager for an RNN
     acted = torch.stack([fast.logits(o) for o in obs])
     referenced = torch.stack([ref.logits(o) for o in obs])
+    for other in (traced, compiled):
+        torch.testing.assert_close(torch.stack([other.logits(o) for o in obs]), acted, atol=ATOL, rtol=0)
     x = _stack(obs)
     init = torch.zeros(1, length, dtype=torch.bool)
     with torch.no_grad():
