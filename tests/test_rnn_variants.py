@@ -220,6 +220,31 @@ def test_torchrl_actor_recurrent_mode_equals_its_rollout(variant: str, tiny_conf
     torch.testing.assert_close(again["logits"], roll["logits"], atol=ATOL, rtol=0)
 
 
+@pytest.mark.parametrize("variant", RNNS)
+def test_gae_under_vmap_equals_gae_without(variant: str, tiny_config: Any) -> None:
+    # torchrl's GAE with its default arguments vmaps the critic, where the fused LSTM / GRU kernels have no
+    # batching rule: the written-out cell equations run there and must give the same values.
+    from test_policy_torchrl import FakeMemdriveEnv
+    from torchrl.envs import GymWrapper
+    from torchrl.objectives.value import GAE
+
+    base = GymWrapper(FakeMemdriveEnv(), categorical_action_encoding=True)
+    torch.manual_seed(0)
+    actor = ca.make_actor(base, variant, tiny_config(variant, rnn_layers=2))
+    _perturb(get_model(actor))
+    critic = ca.make_critic(actor)
+    env = ca.wrap_env(base, actor)
+    env.set_seed(1)
+    with torch.no_grad():
+        data = env.rollout(20, actor, break_when_any_done=False)
+        assert bool(data["is_init"][1:].any())
+        a, b = data.clone(), data.clone()
+        GAE(gamma=0.99, lmbda=0.95, value_network=critic)(a)
+        GAE(gamma=0.99, lmbda=0.95, value_network=critic, deactivate_vmap=True)(b)
+    for key in ("state_value", "advantage", ("next", "state_value")):
+        torch.testing.assert_close(a[key], b[key], atol=ATOL, rtol=0)
+
+
 # ---------------------------------------------------------------------------------------------- training
 def _rows(cfg: CompactVAConfig, episodes: int = 4, steps: int = 12) -> TensorDict:
     """Synthetic BC rows: every step's acceleration tokens are the label shown in frame 0's grid."""

@@ -10,12 +10,15 @@ Recurrent mode (several steps at once) follows the memory variants' convention: 
 and at every `is_init` step is loaded there, which is also what torchrl's LSTMModule does in recurrent mode.
 Training (no next state wanted) runs the whole sequence through torchrl's recurrent mode in one call; when
 the state after every step is wanted, each step runs through the module in sequential mode, because
-recurrent mode returns the final state of each segment only.
+recurrent mode returns the final state of each segment only. Under `torch.vmap` (torchrl's GAE with its
+default arguments) the same equations run as plain torch ops on the module's weights: the fused kernels have
+no batching rule.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 from torchrl.modules import GRUModule, LSTMModule, set_recurrent_mode
@@ -66,6 +69,11 @@ class RecurrentMemory(nn.Module):
         """x [B, L, in], state entries [B, L, layers, hidden] (stored before each step), is_init [B, L] ->
         memory tokens [B, L, d] and (with `next_state`) the state after each step [B, L, layers, hidden]."""
         b, length = is_init.shape
+        if torch._C._functorch.is_batchedtensor(x):
+            # Under torch.vmap (torchrl's GAE with its default arguments vmaps the critic) the fused LSTM / GRU
+            # kernels have no batching rule: the same cell equations, written out.
+            y, after = self._cell_steps(x, state, is_init)
+            return self.out(y), after if next_state else {}
         if not next_state:
             init = is_init.clone()
             init[:, 0] = True  # step 0 loads its stored state (torchrl starts a segment there anyway)
@@ -91,3 +99,40 @@ class RecurrentMemory(nn.Module):
                 for k in self.state_keys:
                     nexts[k].append(carry[k])
         return self.out(torch.stack(ys, 1)), {k: torch.stack(v, 1) for k, v in nexts.items()}
+
+    def _cell_steps(self, x: torch.Tensor, state: dict[str, torch.Tensor], is_init: torch.Tensor
+                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The recurrence step by step in plain torch ops (PyTorch's LSTM / GRU equations and gate order, the
+        module's own weights): last-layer outputs [B, L, hidden] and the state after every step."""
+        cell: nn.RNNBase = self.rnn.lstm if isinstance(self.rnn, LSTMModule) else self.rnn.gru
+        lstm = isinstance(self.rnn, LSTMModule)
+        b, length = is_init.shape
+        carry = {k: state[k][:, 0] for k in self.state_keys}
+        ys: list[torch.Tensor] = []
+        nexts: dict[str, list[torch.Tensor]] = {k: [] for k in self.state_keys}
+        for t in range(length):
+            if t:
+                reload = is_init[:, t].view(b, 1, 1)
+                carry = {k: torch.where(reload, state[k][:, t], v) for k, v in carry.items()}
+            inp, hs, cs = x[:, t], [], []
+            for layer in range(self.cfg.rnn_layers):
+                gi = F.linear(inp, getattr(cell, f"weight_ih_l{layer}"), getattr(cell, f"bias_ih_l{layer}"))
+                gh = F.linear(carry["rnn_h"][:, layer], getattr(cell, f"weight_hh_l{layer}"),
+                              getattr(cell, f"bias_hh_l{layer}"))
+                if lstm:
+                    i, f, g, o = (gi + gh).chunk(4, dim=-1)
+                    c = torch.sigmoid(f) * carry["rnn_c"][:, layer] + torch.sigmoid(i) * torch.tanh(g)
+                    h = torch.sigmoid(o) * torch.tanh(c)
+                    cs.append(c)
+                else:
+                    ir, iz, i_n = gi.chunk(3, dim=-1)
+                    hr, hz, h_n = gh.chunk(3, dim=-1)
+                    r, z = torch.sigmoid(ir + hr), torch.sigmoid(iz + hz)
+                    h = (1 - z) * torch.tanh(i_n + r * h_n) + z * carry["rnn_h"][:, layer]
+                hs.append(h)
+                inp = h
+            carry = {"rnn_h": torch.stack(hs, 1), **({"rnn_c": torch.stack(cs, 1)} if lstm else {})}
+            ys.append(inp)
+            for k in self.state_keys:
+                nexts[k].append(carry[k])
+        return torch.stack(ys, 1), {k: torch.stack(v, 1) for k, v in nexts.items()}
