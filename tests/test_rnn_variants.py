@@ -387,3 +387,25 @@ def test_tiny_ppo_run_moves_the_recurrent_weights(variant: str, tmp_path: Any) -
     start, final = (load_file(str(p / "model.safetensors")) for p in (src, tmp_path / "run" / "checkpoints" / "final"))
     moved = [k for k in start if k.startswith("memory.rnn.") and not torch.equal(start[k], final[k])]
     assert moved, "PPO did not update the recurrent cell"
+
+
+def test_tiny_recipe_bc_dagger_ppo_eval_runs_an_lstm(tmp_path: Any) -> None:
+    # The whole pipeline a v1 recipe runs (expert data, BC, a DAgger round, PPO, evaluation) on `lstm`.
+    from test_train_e2e import tiny_recipe
+
+    from compact_agent.collect import collect
+    from compact_agent.dataset_ids import default_dataset_id
+    from compact_agent.train.pipeline import train
+    from compact_agent.train.recipe import parse_recipe
+
+    env_id = "memdrive/OccludedCrossing-v0"
+    root = tmp_path / "data"
+    collect(env_id, "expert", 2, 0, root, workers=1, dataset_id=default_dataset_id(env_id, "expert"), progress=False)
+    recipe = parse_recipe(tiny_recipe(root, variant="lstm", dagger={"rounds": 1, "episodes": 1, "steps": 2,
+                                                                     "seed": 50_000}))
+    summary = train(recipe, tmp_path / "run", progress=False)
+    c = summary["counters"]
+    assert (c["bc_step"], c["dagger_round"], c["ppo_frames"]) == (4, 1, 32)
+    ev = json.loads((tmp_path / "run" / "eval.json").read_text())
+    assert 0.0 <= ev[env_id]["final"]["metrics"]["success_rate"] <= 1.0
+    assert get_model(ca.load(tmp_path / "run" / "checkpoints" / "final")).cfg.variant == "lstm"
