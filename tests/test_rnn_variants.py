@@ -373,11 +373,11 @@ def test_tiny_ppo_run_moves_the_recurrent_weights(variant: str, tmp_path: Any) -
     from compact_agent.train.pipeline import build_actor, train
     from compact_agent.train.recipe import parse_recipe
 
-    base = parse_recipe(tiny_recipe(tmp_path / "no-data", variant=variant, eval={"episodes": 0}))
+    base = parse_recipe({**tiny_recipe(tmp_path / "no-data", eval={"episodes": 0}), "variant": variant})
     torch.manual_seed(5)
     src = save(build_actor(base), tmp_path / "init")
-    rec = tiny_recipe(tmp_path / "no-data", variant=variant, init=f"checkpoint:{src}", bc={"steps": 0},
-                      eval={"episodes": 0})
+    rec = {**tiny_recipe(tmp_path / "no-data", bc={"steps": 0}, eval={"episodes": 0}), "variant": variant,
+           "init": f"checkpoint:{src}"}
     summary = train(parse_recipe(rec), tmp_path / "run", progress=False)
     assert summary["counters"]["ppo_frames"] == 32
     rows = [r for r in read_metrics(tmp_path / "run", "ppo") if "frames" in r]
@@ -401,8 +401,8 @@ def test_tiny_recipe_bc_dagger_ppo_eval_runs_an_lstm(tmp_path: Any) -> None:
     env_id = "memdrive/OccludedCrossing-v0"
     root = tmp_path / "data"
     collect(env_id, "expert", 2, 0, root, workers=1, dataset_id=default_dataset_id(env_id, "expert"), progress=False)
-    recipe = parse_recipe(tiny_recipe(root, variant="lstm", dagger={"rounds": 1, "episodes": 1, "steps": 2,
-                                                                     "seed": 50_000}))
+    rec = tiny_recipe(root, dagger={"rounds": 1, "episodes": 1, "steps": 2, "seed": 50_000})
+    recipe = parse_recipe({**rec, "variant": "lstm"})
     summary = train(recipe, tmp_path / "run", progress=False)
     c = summary["counters"]
     assert (c["bc_step"], c["dagger_round"], c["ppo_frames"]) == (4, 1, 32)
