@@ -332,7 +332,6 @@ class StreamingDecider:
         n, d = ego.shape[0], self.d
         if self.rnn_cell is not None:
             return self._decide_rnn(ego, objects, grid, bufs, ego_feat)
-        # Ego-history token: this state's features once, then the FIFO of features (zeros = not seen yet).
         ego_tok, frame, ego_feat = self._ego_and_frame(ego, objects, grid, ego_feat)
         # Memory: the new frame through the cascade, pushed into every level's FIFO.
         if self.raw:

@@ -169,6 +169,7 @@ class CompactVA(nn.Module):
         steps a loss counts); the decision outputs are then flat over those steps, [n_decoded, ...].
         `next_state=False` (with `decode`): leave out the `next_<name>` entries, so the memory is gathered
         for the decoded steps only (what a loss needs; the outputs are the same).
+        `lstm` / `gru`: the memory is the RNN's one output token per step (`compact_agent.model.recurrent`).
         """
         cfg = self.cfg
         b, length = is_init.shape
