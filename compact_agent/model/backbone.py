@@ -120,9 +120,9 @@ class CompactVA(nn.Module):
         self.cfg = cfg
         self.tokenizer = FrameTokenizer(cfg)
         self.ego_enc = EgoHistoryEncoder(cfg)
+        # Modules are built in this order (memory, latent, BOS, backbone): it fixes which random draws each
+        # one's initial weights take, so a seeded model is the same as before the recurrent variants existed.
         self.memory: HierarchicalMemory | RecurrentMemory
-        self.latent = IntentLatent(cfg) if cfg.intent != "none" else None
-        self.bos = nn.Parameter(torch.randn(cfg.d_model) * 0.02)
         if cfg.recurrent:
             # lstm / gru: one memory token (the RNN's output), then the same tail as every variant.
             self.memory = RecurrentMemory(cfg)
@@ -132,6 +132,8 @@ class CompactVA(nn.Module):
             base = float(cfg.span * cfg.n_cam * cfg.n_img)  # first position after the uncompressed frames
             tail = base + torch.arange(2 + 2 * cfg.horizon, dtype=torch.float32)
             positions = torch.cat([self.memory.positions, tail])
+        self.latent = IntentLatent(cfg) if cfg.intent != "none" else None
+        self.bos = nn.Parameter(torch.randn(cfg.d_model) * 0.02)
         self.backbone = Backbone(cfg, positions)
 
     # ------------------------------------------------------------------ state
