@@ -17,11 +17,12 @@ from tensordict import TensorDict
 
 import compact_agent as ca
 from compact_agent.config import VARIANTS, CompactVAConfig
+from compact_agent.data import BCData
 from compact_agent.model.backbone import CompactVA, compute_bc_loss
 from compact_agent.policy import actor_from_model, config_for_env, get_model
 from compact_agent.stepper import BatchStepper, Stepper
 from compact_agent.streaming import StreamingDecider
-from compact_agent.train.bc import BCData, make_optimizer
+from compact_agent.train.bc import make_optimizer
 
 RNNS = ("lstm", "gru")
 ENV = "memdrive/AllWayStop-v0"
