@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 import torch
 
-from compact_agent.bench import efficiency
+from compact_agent.bench import efficiency, measure, policy_latency
 
 
 def test_case_configs_match_the_paper_token_counts() -> None:
@@ -59,7 +59,7 @@ def test_alloc_peak_counts_only_what_a_call_keeps_live_at_once() -> None:
         c = b * 2  # 1 MiB, b and c live
         del b, c
 
-    assert efficiency.alloc_peak_mb(two_live_then_one) == pytest.approx(2.0, rel=0.01)
+    assert measure.alloc_peak_mb(two_live_then_one) == pytest.approx(2.0, rel=0.01)
 
 
 # ---------------------------------------------------------------------------------------------- --policies
@@ -95,7 +95,7 @@ def test_policies_run_times_every_path_and_batch_and_pairs_dense(tmp_path: Any, 
     assert efficiency.run(args) == 0
     res = json.loads(out.read_text())
     got = {(r["variant"], r["path"], r["batch"]) for r in res["rows"]}
-    assert got == {(v, p, b) for v in ("dense", "compact") for p in efficiency.PATHS for b in (1, 32)}
+    assert got == {(v, p, b) for v in ("dense", "compact") for p in policy_latency.PATHS for b in (1, 32)}
     assert all(r["decision_ms"] > 0 and r["alloc_peak_mb"] > 0 for r in res["rows"])
     # The fast path dispatches fewer aten ops than the reference, for either method.
     ops = {(r["variant"], r["path"]): r["aten_ops"] for r in res["rows"] if r["batch"] == 1}
@@ -109,7 +109,7 @@ def test_policies_run_times_every_path_and_batch_and_pairs_dense(tmp_path: Any, 
 
 def test_loaded_machine_refuses_json_unless_allowed(tmp_path: Any) -> None:
     out = tmp_path / "x.json"
-    start = efficiency.load_average()
+    start = measure.load_average()
     # --max-load -1: any machine counts as loaded.
     assert efficiency._write_checked(_policy_args(["--json", str(out), "--max-load", "-1"]), {}, start) == 2
     assert not out.exists()
@@ -122,15 +122,15 @@ def test_loaded_machine_refuses_json_unless_allowed(tmp_path: Any) -> None:
 
 def test_bad_policy_names_are_refused() -> None:
     with pytest.raises(ValueError, match="expected 'pretrained:NAME' or 'checkpoint:PATH'"):
-        efficiency.resolve_named_model("expert")
+        policy_latency.resolve_named_model("expert")
     with pytest.raises(ValueError, match="needs --env"):
-        efficiency.resolve_named_model("checkpoint:/nowhere")
+        policy_latency.resolve_named_model("checkpoint:/nowhere")
 
 
 def test_peak_rss_rises_with_what_the_process_touches() -> None:
     import numpy as np
 
-    before = efficiency.peak_rss_kb()
+    before = measure.peak_rss_kb()
     block = np.ones((before + 64 * 1024) * 1024 // 8)  # touched: the live set alone passes the old peak
-    assert efficiency.peak_rss_kb() >= before + 60 * 1024
+    assert measure.peak_rss_kb() >= before + 60 * 1024
     del block

@@ -331,7 +331,7 @@ def test_recipe_accepts_the_recurrent_variants() -> None:
 
 
 def test_bench_efficiency_policies_time_an_lstm_checkpoint(tmp_path: Any, tiny_config: Any) -> None:
-    from compact_agent.bench import efficiency
+    from compact_agent.bench import policy_latency
 
     env = gym.make("memdrive/OccludedCrossing-v0")
     try:
@@ -339,9 +339,9 @@ def test_bench_efficiency_policies_time_an_lstm_checkpoint(tmp_path: Any, tiny_c
     finally:
         env.close()
     name = "checkpoint:" + str(ca.save(actor_from_model(model), tmp_path / "lstm"))
-    res = efficiency.bench_policies([name], "memdrive/OccludedCrossing-v0", rounds=1, decisions=1,
+    res = policy_latency.bench_policies([name], "memdrive/OccludedCrossing-v0", rounds=1, decisions=1,
                                     thread_counts=[1], timeout=60.0, rss=False)
-    assert {(r["path"], r["batch"]) for r in res["rows"]} == {(p, b) for p in efficiency.PATHS for b in (1, 32)}
+    assert {(r["path"], r["batch"]) for r in res["rows"]} == {(p, b) for p in policy_latency.PATHS for b in (1, 32)}
     assert all(r["variant"] == "lstm" and r["memory_tokens"] == 1 and r["decision_ms"] > 0 for r in res["rows"])
 
 
