@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         env = gym.make(env_id)
         cls = type(env.unwrapped)
         env.close()
-        from memdrive.scenario import COMMON_SPEC
+        from memdrive.config import COMMON_SPEC
 
         spec = {**COMMON_SPEC, **cls.SPEC}
         for key, (typ, lo, hi, _default) in spec.items():

@@ -14,7 +14,8 @@ import gymnasium as gym
 import memdrive
 import numpy as np
 import pytest
-from memdrive.scenario import MemDriveEnv, UnknownConfigKeyError
+from memdrive.config import UnknownConfigKeyError
+from memdrive.scenario import MemDriveEnv
 
 # A non-default value of one scenario key per env, and of a common key (episode length, decisions per s).
 OVERRIDES = {
@@ -209,7 +210,7 @@ def test_same_value_both_ways_is_accepted() -> None:
 def test_values_outside_the_validated_ranges_warn_and_still_run() -> None:
     import warnings
 
-    from memdrive.scenario import ConfigRangeWarning
+    from memdrive.config import ConfigRangeWarning
 
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConfigRangeWarning)  # defaults and validated values: no warning

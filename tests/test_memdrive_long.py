@@ -120,7 +120,7 @@ def test_invalid_config_raises(env_id: str, kwargs: dict, match: str) -> None:
 
 
 def test_long_defaults_and_validated_range_warning() -> None:
-    from memdrive.scenario import ConfigRangeWarning
+    from memdrive.config import ConfigRangeWarning
 
     cfg = gym.make(OC).unwrapped.config
     assert cfg["time_limit"] == 80.0 and cfg["sensor_range"] == 200.0 and (cfg["hold_min"], cfg["hold_max"]) == (30, 36)

@@ -8,7 +8,8 @@ import itertools
 import gymnasium as gym
 import memdrive
 import pytest
-from memdrive.scenario import LATE_AFTER_S, REWARD_TERMS, REWARDS, STOP_ZONE, V_STOP, step_reward
+from memdrive.config import LATE_AFTER_S, REWARD_TERMS, REWARDS, step_reward
+from memdrive.scenario import STOP_ZONE, V_STOP
 
 EVENTS = ("new_violation", "new_roll_through", "crashed", "arrived", "waiting", "timed_out", "new_late")
 TERM_OF = {"new_violation": "violation", "new_roll_through": "roll_through", "crashed": "collision",

@@ -38,7 +38,7 @@ def _env_classes() -> dict[str, type]:
 
 def _spec_cases() -> list[tuple[str, str, Any, str]]:
     """(env id, key, bad value, kind) for every numeric config key each env defines."""
-    from memdrive.scenario import COMMON_SPEC
+    from memdrive.config import COMMON_SPEC
 
     cases = []
     for env_id, cls in _env_classes().items():

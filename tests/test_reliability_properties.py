@@ -149,7 +149,7 @@ def _specs() -> list[tuple[str, str, tuple]]:
     import importlib
 
     from memdrive import _ENTRY_POINTS
-    from memdrive.scenario import COMMON_SPEC
+    from memdrive.config import COMMON_SPEC
 
     out = []
     for env_id, entry in _ENTRY_POINTS.items():

@@ -251,7 +251,7 @@ def _check_ppo(recipe: Recipe) -> None:
                          f"ppo.frames_per_batch ({p.frames_per_batch}), got {p.minibatch}")
     if not (math.isfinite(p.temperature) and p.temperature > 0):
         raise ValueError(f"ppo.temperature: expected a finite number > 0, got {p.temperature!r}")
-    from memdrive.scenario import REWARD_TERMS
+    from memdrive.config import REWARD_TERMS
 
     for term, value in p.reward.items():
         if term not in REWARD_TERMS:
