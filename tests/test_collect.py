@@ -396,7 +396,8 @@ def test_a_second_collection_of_a_dataset_is_refused_and_live_builds_are_kept(tm
     build directory of another live collection survives a collection, a dead one's is removed."""
     import fcntl
 
-    from compact_agent.collect import BUILD_PREFIX, LOCK_PREFIX
+    from compact_agent.collect import LOCK_PREFIX
+    from compact_agent.dataset_build import BUILD_PREFIX
 
     out = tmp_path / "root"
     out.mkdir()

@@ -224,7 +224,7 @@ def test_collect_resume_with_a_pickled_staged_episode_never_runs(tmp_path: Path)
     staging.mkdir()
     import json
 
-    from compact_agent.collect import RunConfig
+    from compact_agent.dataset_build import RunConfig
 
     (staging / "run.json").write_text(json.dumps(RunConfig(memdrive.ENV_IDS[1], "rule-history", 2, 0,
                                                            "b-v0").to_dict(), indent=2))

@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from compact_agent.collect import COLLECTION_FILE, POSE_INFO_KEYS
+from compact_agent.collect import POSE_INFO_KEYS
+from compact_agent.dataset_build import COLLECTION_FILE
 
 MAX_PROBLEMS = 10
 
