@@ -112,27 +112,8 @@ def _opt(x: float | None) -> float | None:
 
 def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = DEFAULT_CONFIG) -> dict[str, Any]:
     """Summarise one episode from its per-step info dicts (after each env.step, in order)."""
-    if len(infos) == 0:
-        raise ValueError("episode_record: expected at least one info dict, got none")
-    t = _column(infos, "time", float)
-    v = _column(infos, "ego_speed", float)
-    x = _column(infos, "line_offset", float)
-    stop_req = _column(infos, "stop_required", bool)
-    row = _column(infos, "right_of_way", bool)
-    crashed = _column(infos, "crashed", bool)
-    violation = _column(infos, "violation", bool)
-    arrived = _column(infos, "arrived", bool)
-    bg_crash = _column(infos, "background_crash", bool)
-    seeds = {int(info["seed"]) for info in infos}
-    if len(seeds) != 1:
-        raise ValueError(f"episode_record: expected one seed per episode, got {sorted(seeds)}")
-    for name, arr in (("time", t), ("ego_speed", v), ("line_offset", x)):
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"episode_record: non-finite {name!r} values {arr[~np.isfinite(arr)][:3].tolist()}")
-    if np.any(np.diff(t) <= 0):
-        k = int(np.argmax(np.diff(t) <= 0))
-        raise ValueError(f"episode_record: 'time' must increase; step {k + 1} has {t[k + 1]} after {t[k]}")
-
+    c, seed = _episode_columns(infos)
+    t, v, x, row = c["time"], c["ego_speed"], c["line_offset"], c["right_of_way"]
     n = len(t)
     # The step period each sample stands for: time to the next sample (the last one stands for nothing).
     dt = np.append(np.diff(t), 0.0)
@@ -148,7 +129,7 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
     stop_mask_strict = before & in_zone & (v < config.v_stop_strict)
     stopped_in_zone = bool(stop_mask.any())
     stopped_in_zone_strict = bool(stop_mask_strict.any())
-    stop_required = bool(stop_req.any())
+    stop_required = bool(c["stop_required"].any())
 
     # Stop position: the last stopped sample before crossing within the approach window (the stop the ego
     # left from); stops further back are queueing or standing starts.
@@ -158,33 +139,12 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
     stop_time = float(t[np.argmax(stop_mask)]) if stopped_in_zone else None
     stop_duration = float(dt[stop_mask].sum())
 
-    # Departure: the last sample before crossing at which the ego was still stopped; after it the ego does
-    # not stop again before crossing.
-    right_of_way_first = None
-    right_of_way_time = None
-    departure_time = None
-    departure_delay = None
-    if stopped_in_zone:
-        k_stop = int(np.argmax(stop_mask))
-        k_dep = int(np.nonzero(before & (v < config.v_stop))[0][-1]) if crossed else None
-        if k_dep is not None:
-            departure_time = float(t[k_dep])
-        for s, e in _runs(row, k_stop):
-            if right_of_way_first is None:
-                right_of_way_first = float(t[s])
-            # A right of way withdrawn within t_tol, that the ego did not take, is not charged: a policy within
-            # the tolerance may miss it (e.g. a tied vehicle stopping a moment later takes the turn).
-            withdrawn_early = e + 1 < n and t[e + 1] - t[s] < config.t_tol
-            if withdrawn_early and (k_dep is None or e < k_dep):
-                continue
-            right_of_way_time = float(t[s])
-            break
-        if departure_time is not None and right_of_way_time is not None:
-            departure_delay = departure_time - right_of_way_time
+    right_of_way_first, right_of_way_time, departure_time, departure_delay = _departure(
+        t, v, row, before, stop_mask, crossed, config)
 
-    any_crash = bool(crashed.any())
-    any_violation = bool(violation.any())
-    any_arrived = bool(arrived.any())
+    any_crash = bool(c["crashed"].any())
+    any_violation = bool(c["violation"].any())
+    any_arrived = bool(c["arrived"].any())
     go_success = bool(
         stop_required
         and stopped_in_zone
@@ -201,7 +161,7 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
     )
     scenario = infos[0].get("scenario")
     return {
-        "seed": seeds.pop(),
+        "seed": seed,
         "scenario": None if scenario is None else str(scenario),
         "steps": n,
         "end_time_s": float(t[-1]),
@@ -223,10 +183,67 @@ def episode_record(infos: Sequence[Mapping[str, Any]], config: MetricsConfig = D
         "arrived": any_arrived,
         "collision": any_crash,
         "violation": any_violation,
-        "background_crash": bool(bg_crash.any()),
+        "background_crash": bool(c["background_crash"].any()),
         "success": bool(any_arrived and not any_crash and not any_violation),
         "timeout": bool(not any_arrived and not any_crash),
     }
+
+
+_EPISODE_COLUMNS: tuple[tuple[str, type], ...] = (
+    ("time", float), ("ego_speed", float), ("line_offset", float), ("stop_required", bool), ("right_of_way", bool),
+    ("crashed", bool), ("violation", bool), ("arrived", bool), ("background_crash", bool))
+
+
+def _episode_columns(infos: Sequence[Mapping[str, Any]]) -> tuple[dict[str, np.ndarray], int]:
+    """The info keys episode_record reads, one array per key over the steps, and the episode's one seed;
+    ValueError on no steps, several seeds, non-finite values or a time that does not increase."""
+    if len(infos) == 0:
+        raise ValueError("episode_record: expected at least one info dict, got none")
+    c = {key: _column(infos, key, typ) for key, typ in _EPISODE_COLUMNS}
+    t, v, x = c["time"], c["ego_speed"], c["line_offset"]
+    seeds = {int(info["seed"]) for info in infos}
+    if len(seeds) != 1:
+        raise ValueError(f"episode_record: expected one seed per episode, got {sorted(seeds)}")
+    for name, arr in (("time", t), ("ego_speed", v), ("line_offset", x)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"episode_record: non-finite {name!r} values {arr[~np.isfinite(arr)][:3].tolist()}")
+    if np.any(np.diff(t) <= 0):
+        k = int(np.argmax(np.diff(t) <= 0))
+        raise ValueError(f"episode_record: 'time' must increase; step {k + 1} has {t[k + 1]} after {t[k]}")
+
+    return c, seeds.pop()
+
+
+def _departure(t: np.ndarray, v: np.ndarray, row: np.ndarray, before: np.ndarray, stop_mask: np.ndarray,
+               crossed: bool, config: MetricsConfig
+               ) -> tuple[float | None, float | None, float | None, float | None]:
+    """(first right of way, the right of way charged, departure time, departure delay) after the ego's first
+    stop in the zone (`stop_mask`); all None if it never stopped there."""
+    n = len(t)
+    # Departure: the last sample before crossing at which the ego was still stopped; after it the ego does
+    # not stop again before crossing.
+    right_of_way_first = None
+    right_of_way_time = None
+    departure_time = None
+    departure_delay = None
+    if bool(stop_mask.any()):
+        k_stop = int(np.argmax(stop_mask))
+        k_dep = int(np.nonzero(before & (v < config.v_stop))[0][-1]) if crossed else None
+        if k_dep is not None:
+            departure_time = float(t[k_dep])
+        for s, e in _runs(row, k_stop):
+            if right_of_way_first is None:
+                right_of_way_first = float(t[s])
+            # A right of way withdrawn within t_tol, that the ego did not take, is not charged: a policy within
+            # the tolerance may miss it (e.g. a tied vehicle stopping a moment later takes the turn).
+            withdrawn_early = e + 1 < n and t[e + 1] - t[s] < config.t_tol
+            if withdrawn_early and (k_dep is None or e < k_dep):
+                continue
+            right_of_way_time = float(t[s])
+            break
+        if departure_time is not None and right_of_way_time is not None:
+            departure_delay = departure_time - right_of_way_time
+    return right_of_way_first, right_of_way_time, departure_time, departure_delay
 
 
 def _runs(flags: np.ndarray, start: int) -> list[tuple[int, int]]:
