@@ -55,6 +55,60 @@ def _check_array(name: str, arr: np.ndarray, shape: tuple, dtype: Any, problems:
         problems.append(f"{name}: {int((~np.isfinite(arr)).sum())} NaN/inf values")
 
 
+def _check_episode(i: int, ep: Any, obs_space: Any, act_space: Any, episode_meta: list[dict], collection: dict | None,
+                   info_keys: list[str] | None, problems: list[str]) -> list[str] | None:
+    """Append episode i's problems (shapes, dtypes, actions, ends, info keys, seed) to `problems`; return its
+    sorted info keys, or None if it has no steps."""
+    import gymnasium as gym
+
+    obs_spaces = obs_space.spaces if isinstance(obs_space, gym.spaces.Dict) else {"": obs_space}
+    t = len(ep.rewards)
+    if t < 1:
+        problems.append(f"episode {i}: no steps")
+        return None
+    obs = ep.observations if isinstance(obs_space, gym.spaces.Dict) else {"": ep.observations}
+    if set(obs) != set(obs_spaces):
+        problems.append(f"episode {i}: observation keys {sorted(obs)}, expected {sorted(obs_spaces)}")
+    for k, sp in obs_spaces.items():
+        if k in obs:
+            _check_array(
+                f"episode {i} obs {k}", np.asarray(obs[k]), (t + 1, *(sp.shape or ())), sp.dtype, problems
+            )
+    actions = np.asarray(ep.actions)
+    _check_array(f"episode {i} actions", actions, (t, *act_space.shape), None, problems)
+    if (
+        isinstance(act_space, gym.spaces.Discrete)
+        and actions.size
+        and (actions.min() < act_space.start or actions.max() >= act_space.start + act_space.n)
+    ):
+        problems.append(f"episode {i}: actions outside {act_space}")
+    _check_array(
+        f"episode {i} rewards", np.asarray(ep.rewards, dtype=np.float64), (t,), None, problems
+    )
+    ends = np.asarray(ep.terminations, bool) | np.asarray(ep.truncations, bool)
+    if ends.shape != (t,) or not ends[-1] or ends[:-1].any():
+        problems.append(
+            f"episode {i}: must end with exactly one terminal/truncated step (truncated data?)"
+        )
+    keys = sorted(ep.infos)
+    if info_keys is not None and keys != info_keys:
+        problems.append(f"episode {i}: info keys differ from episode 0")
+    missing = [k for k in POSE_INFO_KEYS if k not in ep.infos]
+    if missing:
+        problems.append(f"episode {i}: missing pose info keys {missing}")
+    for k in keys:
+        v = np.asarray(ep.infos[k])
+        _check_array(f"episode {i} info {k}", v, (t + 1, *v.shape[1:]), None, problems)
+    meta_i = episode_meta[i]
+    if "seed" not in meta_i:
+        problems.append(f"episode {i}: no seed in the episode metadata")
+    elif collection is not None and meta_i["seed"] != collection["seed"] + i:
+        problems.append(
+            f"episode {i}: seed {meta_i['seed']}, expected {collection['seed'] + i}"
+        )
+    return keys
+
+
 def check_dataset(path: str) -> dict:
     """Verify the dataset at `path`; return a summary dict or raise ValueError listing the problems."""
     import gymnasium as gym
@@ -95,52 +149,12 @@ def check_dataset(path: str) -> dict:
     try:
         for i, ep in enumerate(ds.iterate_episodes()):
             seen += 1
-            t = len(ep.rewards)
-            steps += t
-            if t < 1:
-                problems.append(f"episode {i}: no steps")
+            steps += len(ep.rewards)
+            keys = _check_episode(i, ep, obs_space, act_space, episode_meta, collection, info_keys, problems)
+            if keys is None:
                 continue
-            obs = ep.observations if isinstance(obs_space, gym.spaces.Dict) else {"": ep.observations}
-            if set(obs) != set(obs_spaces):
-                problems.append(f"episode {i}: observation keys {sorted(obs)}, expected {sorted(obs_spaces)}")
-            for k, sp in obs_spaces.items():
-                if k in obs:
-                    _check_array(
-                        f"episode {i} obs {k}", np.asarray(obs[k]), (t + 1, *(sp.shape or ())), sp.dtype, problems
-                    )
-            actions = np.asarray(ep.actions)
-            _check_array(f"episode {i} actions", actions, (t, *act_space.shape), None, problems)
-            if (
-                isinstance(act_space, gym.spaces.Discrete)
-                and actions.size
-                and (actions.min() < act_space.start or actions.max() >= act_space.start + act_space.n)
-            ):
-                problems.append(f"episode {i}: actions outside {act_space}")
-            _check_array(
-                f"episode {i} rewards", np.asarray(ep.rewards, dtype=np.float64), (t,), None, problems
-            )
-            ends = np.asarray(ep.terminations, bool) | np.asarray(ep.truncations, bool)
-            if ends.shape != (t,) or not ends[-1] or ends[:-1].any():
-                problems.append(
-                    f"episode {i}: must end with exactly one terminal/truncated step (truncated data?)"
-                )
-            keys = sorted(ep.infos)
             if info_keys is None:
                 info_keys = keys
-            elif keys != info_keys:
-                problems.append(f"episode {i}: info keys differ from episode 0")
-            missing = [k for k in POSE_INFO_KEYS if k not in ep.infos]
-            if missing:
-                problems.append(f"episode {i}: missing pose info keys {missing}")
-            for k in keys:
-                v = np.asarray(ep.infos[k])
-                _check_array(f"episode {i} info {k}", v, (t + 1, *v.shape[1:]), None, problems)
-            if "seed" not in episode_meta[i]:
-                problems.append(f"episode {i}: no seed in the episode metadata")
-            elif collection is not None and episode_meta[i]["seed"] != collection["seed"] + i:
-                problems.append(
-                    f"episode {i}: seed {episode_meta[i]['seed']}, expected {collection['seed'] + i}"
-                )
             if len(problems) >= MAX_PROBLEMS:
                 break
     except (OSError, KeyError, ValueError, TypeError) as exc:
