@@ -33,18 +33,17 @@ from memdrive.metrics import (
 )
 from tqdm import tqdm
 
+from compact_agent.batched_eval import Result, run_policy_batched
 from compact_agent.checks import require_int
 from compact_agent.io import atomic_path, write_json
 from compact_agent.ray_backend import add_backend_arguments, check_backend
 from compact_agent.rollout import (
     EXPERT,
     PolicySpec,
-    jsonable,
     make_env,
     resolve_policy,
     run_episode,
     set_intent_intervention,
-    to_env_action,
     torch_threads,
 )
 from compact_agent.rollout import policy_label as _policy_label
@@ -100,72 +99,6 @@ def _run_task(
     return _WORKER[1].run(task)
 
 
-def _run_batched_chunk(job: tuple[tuple[Any, ...], list[tuple[str, int, int]]]) -> list[tuple[str, int, dict[str, Any], Any]]:
-    (env_id, env_kwargs, checkpoint, batch, config, keep_infos, intent, device), tasks = job
-    return run_batched(env_id, env_kwargs, checkpoint, tasks, batch, config, keep_infos, intent=intent, device=device)
-
-
-# These interventions draw codes from one generator per batched run: their episodes must stay in one group.
-_SEQUENTIAL_INTENTS = ("shuffle", "randomize")
-
-
-def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: str, tasks: Sequence[tuple[str, int, int]],
-                batch: int, config: MetricsConfig, keep_infos: bool,
-                on_done: Callable[[], None] | None = None,
-                intent: str = "none", device: str = "cpu") -> list[tuple[str, int, dict[str, Any], Any]]:
-    """Episodes of a `checkpoint:` policy on `batch` envs in lockstep, one batched forward per step.
-
-    Each env runs its episodes exactly as `run_episode` does (reset with the episode's seed, the action
-    space seeded, the memory emptied), so every per-seed record equals the one-env path's.
-    """
-    from compact_agent.stepper import BatchStepper
-
-    envs = [make_env(env_id, env_kwargs) for _ in range(min(batch, len(tasks)))]
-    try:
-        # The one-env resolution (names, run directories, checksums, layout checks, device), loaded once.
-        stepper = BatchStepper(resolve_policy(checkpoint, envs[0], device).model, len(envs))  # type: ignore[attr-defined]
-        if intent != "none":
-            set_intent_intervention(stepper, intent)
-        queue = list(tasks)
-        live: dict[int, dict[str, Any]] = {}  # slot -> episode in progress
-        results = []
-
-        def start(slot: int) -> None:
-            role, index, seed = queue.pop(0)
-            obs, _ = envs[slot].reset(seed=seed)
-            envs[slot].action_space.seed(seed)
-            stepper.reset(slot)
-            live[slot] = {"task": (role, index, seed), "obs": obs, "infos": [], "return": 0.0}
-
-        for slot in range(len(envs)):
-            start(slot)
-        while live:
-            slots = sorted(live)
-            actions = stepper.act(slots, [live[s]["obs"] for s in slots])
-            for slot, action in zip(slots, actions, strict=True):
-                ep = live[slot]
-                env = envs[slot]
-                obs, reward, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
-                ep["obs"], ep["return"] = obs, ep["return"] + float(reward)
-                ep["infos"].append({k: jsonable(v, k) for k, v in info.items()})
-                if terminated or truncated:
-                    role, index, seed = ep["task"]
-                    outcome = {"return": ep["return"], "terminated": bool(terminated), "truncated": bool(truncated)}
-                    record = {"episode": index, **episode_record(ep["infos"], config), **outcome}
-                    if record["seed"] != seed:
-                        raise ValueError(f"env reported info['seed']={record['seed']} after reset(seed={seed})")
-                    results.append((role, index, record, ep["infos"] if keep_infos else None))
-                    del live[slot]
-                    if on_done is not None:
-                        on_done()
-                    if queue:
-                        start(slot)
-        return results
-    finally:
-        for env in envs:
-            env.close()
-
-
 def _write_atomic(path: Path, write: Callable[[Any], None]) -> None:
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         write(f)
@@ -190,6 +123,95 @@ def reference_records(result: Mapping[str, Any]) -> list[dict[str, Any]] | None:
     if result["expert_records"] is not None:
         return result["expert_records"]
     return result["records"] if result["expert"] is not None and result["expert"] == result["policy"] else None
+
+
+def _check_arguments(policy_name: PolicySpec, episodes: int, seed: int, workers: int, batch: int, device: str,
+                     backend: str, address: str | None) -> bool:
+    """evaluate's argument checks, each a one-line error before any episode; True if the policy runs batched."""
+    check_backend(backend, address)
+    require_int("episodes", episodes, 1)
+    require_int("workers", workers, 1)
+    require_int("seed", seed, 0)
+    require_int("batch", batch, 1)
+    from compact_agent.checks import resolve_device
+
+    resolve_device(device)  # a missing CUDA fails here, in one line, before any episode
+    batched = batch > 1 and isinstance(policy_name, str) and policy_name.startswith(("checkpoint:", "pretrained:"))
+    if batch > 1 and not batched:
+        raise ValueError(f"batch={batch}: batched evaluation is for 'checkpoint:PATH' and 'pretrained:NAME' "
+                         f"policies, got {policy_name!r}")
+    return batched
+
+
+def _run_unbatched(runner: _Runner, tasks: list[tuple[str, int, int]], init_args: tuple[Any, ...], workers: int,
+                   backend: str, address: str | None, on_done: Callable[[], None]) -> list[Result]:
+    """The tasks one episode at a time: on `runner` in this process, or on the worker pool (or Ray)."""
+    results: list[Result] = []
+    if workers == 1 and backend == "local":
+        # One decision of batch 1 is too small to split: a second torch thread only spin-waits
+        # (measured: the same wall time, twice the CPU time).
+        with torch_threads(1):
+            for task in tasks:
+                results.append(runner.run(task))
+                on_done()
+        return results
+    for role, spec in init_args[2].items():
+        try:
+            pickle.dumps(spec)
+        except (pickle.PicklingError, AttributeError, TypeError) as exc:
+            raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
+    from compact_agent.rollout import run_tasks
+
+    for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
+                            what="evaluation worker", backend=backend, address=address):
+        results.append(res)
+        on_done()
+    return results
+
+
+def _write_trace(path: Path, results: Sequence[Result]) -> None:
+    """The policy's per-step infos as JSON lines {"episode", "step", **info} (the `--trace` file)."""
+
+    def write(f: Any) -> None:
+        for _, index, _, infos in results:
+            for step, info in enumerate(infos or []):
+                if "episode" in info or "step" in info:
+                    raise ValueError(f"info keys {sorted(info)}: 'episode' and 'step' are reserved by --trace")
+                f.write(json.dumps({"episode": index, "step": step, **info}, allow_nan=False) + "\n")
+
+    _write_atomic(path, write)
+
+
+def _roles(policy_name: PolicySpec, expert: PolicySpec | None, expert_records: Sequence[Mapping[str, Any]] | None,
+           episodes: int, seed: int) -> tuple[dict[str, PolicySpec], bool]:
+    """The roles to run ({"policy"}, plus "expert" unless it is the policy or its records are reused) and whether
+    the expert is the policy; reused expert records are checked against the seeds here."""
+    specs: dict[str, PolicySpec] = {"policy": policy_name}
+    expert_is_policy = expert is not None and policy_name == expert
+    if expert_records is not None:
+        _check_expert_records(expert_records, expert, episodes, seed)
+    if expert is not None and not expert_is_policy and expert_records is None:
+        specs["expert"] = expert
+    return specs, expert_is_policy
+
+
+def _progress_bar(policy_name: PolicySpec, episodes: int, roles: int, progress: bool) -> Any:
+    """A bar counting the policy's episodes: the expert's reference episodes on the same seeds fill it too
+    (each task is 1/roles of an episode), so `--episodes 20` shows 20, not 40."""
+    desc = f"eval {_policy_label(policy_name)}" + (" (+ expert reference)" if roles > 1 else "")
+    return tqdm(total=episodes, desc=desc, disable=not progress, file=sys.stderr,
+                bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
+
+
+def _paired_expert_records(results: Sequence[Result], records: list[dict[str, Any]], expert_is_policy: bool,
+                           reused: Sequence[Mapping[str, Any]] | None) -> list[dict[str, Any]] | None:
+    """The expert's records to pair the policy's with: its own when it is the expert, the reused ones (copied),
+    or those the expert ran here (None if no expert ran)."""
+    if expert_is_policy:
+        return records
+    if reused is not None:
+        return [dict(r) for r in reused]
+    return [r[2] for r in results if r[0] == "expert"] or None
 
 
 def evaluate(
@@ -223,88 +245,31 @@ def evaluate(
     `expert_records`: the expert's records on these env settings and seeds from an earlier evaluation (its
     `"expert_records"`), reused instead of running the expert again; they must cover exactly these seeds.
     """
-    check_backend(backend, address)
-    require_int("episodes", episodes, 1)
-    require_int("workers", workers, 1)
-    require_int("seed", seed, 0)
-    require_int("batch", batch, 1)
-    from compact_agent.checks import resolve_device
-
-    resolve_device(device)  # a missing CUDA fails here, in one line, before any episode
-    batched = batch > 1 and isinstance(policy_name, str) and policy_name.startswith(("checkpoint:", "pretrained:"))
-    if batch > 1 and not batched:
-        raise ValueError(f"batch={batch}: batched evaluation is for 'checkpoint:PATH' and 'pretrained:NAME' "
-                         f"policies, got {policy_name!r}")
-    specs: dict[str, PolicySpec] = {"policy": policy_name}
-    expert_is_policy = expert is not None and policy_name == expert
-    if expert_records is not None:
-        _check_expert_records(expert_records, expert, episodes, seed)
-    if expert is not None and not expert_is_policy and expert_records is None:
-        specs["expert"] = expert
+    batched = _check_arguments(policy_name, episodes, seed, workers, batch, device, backend, address)
+    specs, expert_is_policy = _roles(policy_name, expert, expert_records, episodes, seed)
     keep_infos = trace_path is not None
     tasks = [(role, i, seed + i) for role in specs for i in range(episodes)]
     start = time.perf_counter()
     # Built in this process first, so that a bad env id or policy name fails here with its own message.
     runner = _Runner(env_id, env_kwargs, specs, config, keep_infos, intent, device)
-    results: list[tuple[str, int, dict[str, Any], list[dict[str, Any]] | None]] = []
-    # The bar counts episodes of the policy; the expert's reference episodes on the same seeds fill it too
-    # (each task is 1/len(specs) of an episode), so `--episodes 20` shows 20, not 40.
-    desc = f"eval {_policy_label(policy_name)}" + (" (+ expert reference)" if len(specs) > 1 else "")
-    bar = tqdm(total=episodes, desc=desc, disable=not progress, file=sys.stderr,
-               bar_format="{l_bar}{bar}| {n:.0f}/{total} [{elapsed}<{remaining}]")
+    results: list[Result] = []
+    bar = _progress_bar(policy_name, episodes, len(specs), progress)
     step = 1 / len(specs)
     try:
-        if batched and backend == "ray":
-            # Groups of episodes, each a batched run in one Ray task; per-seed records do not depend on grouping.
-            policy_tasks = [t for t in tasks if t[0] == "policy"]
-            groups = 1 if intent in _SEQUENTIAL_INTENTS else min(workers, len(policy_tasks))
-            args = (env_id, dict(env_kwargs or {}), str(policy_name), batch, config, keep_infos, intent, device)
-            chunks = [(args, policy_tasks[g::groups]) for g in range(groups)]
-            from compact_agent.rollout import run_tasks
-
-            for _, res in run_tasks(_run_batched_chunk, chunks, workers, what="evaluation worker", backend=backend,
-                                    address=address):
-                results += res
-                bar.update(step * len(res))
+        if batched:
+            results += run_policy_batched(env_id, env_kwargs, str(policy_name), [t for t in tasks if t[0] == "policy"],
+                                          batch, config, keep_infos, intent, device, workers, backend, address,
+                                          lambda n: bar.update(step * n))
             tasks = [t for t in tasks if t[0] != "policy"]
-        elif batched:
-            results += run_batched(env_id, env_kwargs, str(policy_name), [t for t in tasks if t[0] == "policy"],
-                                   batch, config, keep_infos, on_done=lambda: bar.update(step), intent=intent,
-                                   device=device)
-            tasks = [t for t in tasks if t[0] != "policy"]
-        if not tasks:
-            pass
-        elif workers == 1 and backend == "local":
-            # One decision of batch 1 is too small to split: a second torch thread only spin-waits
-            # (measured: the same wall time, twice the CPU time).
-            with torch_threads(1):
-                for task in tasks:
-                    results.append(runner.run(task))
-                    bar.update(step)
-        else:
-            for role, spec in specs.items():
-                try:
-                    pickle.dumps(spec)
-                except (pickle.PicklingError, AttributeError, TypeError) as exc:
-                    raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
-            from compact_agent.rollout import run_tasks
-
+        if tasks:
             init_args = (env_id, dict(env_kwargs or {}), specs, config, keep_infos, intent, device)
-            for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
-                                    what="evaluation worker", backend=backend, address=address):
-                results.append(res)
-                bar.update(step)
+            results += _run_unbatched(runner, tasks, init_args, workers, backend, address, lambda: bar.update(step))
     finally:
         bar.close()
         runner.close()
     results.sort(key=lambda r: (r[0] != "policy", r[1]))
     records = [r[2] for r in results if r[0] == "policy"]
-    if expert_is_policy:
-        expert_records = records
-    elif expert_records is not None:
-        expert_records = [dict(r) for r in expert_records]
-    else:
-        expert_records = [r[2] for r in results if r[0] == "expert"] or None
+    expert_records = _paired_expert_records(results, records, expert_is_policy, expert_records)
     agg = aggregate(records, expert_records, config)
     out: dict[str, Any] = {
         "env": env_id,
@@ -321,15 +286,7 @@ def evaluate(
         "elapsed_s": time.perf_counter() - start,
     }
     if trace_path is not None:
-
-        def write_trace(f: Any) -> None:
-            for _, index, _, infos in results:
-                for step, info in enumerate(infos or []):
-                    if "episode" in info or "step" in info:
-                        raise ValueError(f"info keys {sorted(info)}: 'episode' and 'step' are reserved by --trace")
-                    f.write(json.dumps({"episode": index, "step": step, **info}, allow_nan=False) + "\n")
-
-        _write_atomic(Path(trace_path), write_trace)
+        _write_trace(Path(trace_path), results)
     if json_path is not None:
         write_json(json_path, out)
     return out

@@ -14,6 +14,7 @@ from memdrive.metrics import METRICS, aggregate, episode_record
 
 from compact_agent import evaluate as ev
 from compact_agent import render as rd
+from compact_agent import rollout
 
 ACCEL = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
 DT = 0.25
@@ -278,9 +279,9 @@ def test_bad_inputs() -> None:
     with pytest.raises(ValueError):
         ev.resolve_policy("no-such-policy", env)
     with pytest.raises(ValueError, match="expected one integer"):
-        ev.to_env_action([1, 2], env.action_space)
+        rollout.to_env_action([1, 2], env.action_space)
     with pytest.raises(ValueError, match="JSON-representable"):
-        ev.jsonable(object(), "thing")
+        rollout.jsonable(object(), "thing")
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
