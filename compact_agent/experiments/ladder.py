@@ -136,20 +136,9 @@ def _cpu_s() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Sequence[int], episodes: int,
-               seed: int, out: str | Path, workers: int = 1, resume: bool = False,
-               baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
-               overrides: Sequence[str] = (), progress: bool = True, batch: int = 1,
-               interventions: Sequence[str] = (), device: str = "cpu", backend: str = "local",
-               address: str | None = None, train_missing: bool = True) -> dict[str, Any]:
-    """Train and evaluate every (variant, training seed) cell; return the summary.
-
-    `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results).
-    `interventions` (mean, shuffle, randomize, remove) are also evaluated on every trained `compact` cell, on
-    the same seeds, as cells `compact-s<seed>-intent-<mode>`. `backend="ray"` trains the missing cells as
-    parallel Ray tasks (`workers` at a time; OUT must be a directory every Ray node sees) after collecting
-    the dataset once, and evaluates episodes as Ray tasks. `train_missing=False` trains nothing: the summary
-    covers the complete cells only (a variant without any is left out)."""
+def _check_arguments(variants: Sequence[str], train_seeds: Sequence[int], episodes: int, seed: int, workers: int,
+                     reference: str | None, interventions: Sequence[str], backend: str, address: str | None) -> str:
+    """run_ladder's argument checks, each a one-line error before anything runs; return the reference variant."""
     from compact_agent.model.latent import INTERVENTIONS
     from compact_agent.ray_backend import check_backend
 
@@ -159,8 +148,6 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         if mode not in INTERVENTIONS or mode == "none":
             raise ValueError(f"--interventions: {mode!r} is not one of {[m for m in INTERVENTIONS if m != 'none']}")
     from compact_agent.config import VARIANTS
-    from compact_agent.train.recipe import load_recipe
-    from compact_agent.train.shipped import resolve_recipe
 
     require_int("episodes", episodes, 1)
     require_int("seed", seed, 0)
@@ -177,11 +164,65 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     ref = reference or ("compact" if "compact" in variants else variants[0])
     if ref not in variants:
         raise ValueError(f"--reference {ref!r}: expected one of the --variants {list(variants)}")
+    return ref
+
+
+def _load_ladder_recipe(recipe_path: str | Path, overrides: Sequence[str]) -> tuple[str, dict[str, Any]]:
+    """The recipe (a path or a shipped name, with overrides) as (its one env id, its dict)."""
+    from compact_agent.train.recipe import load_recipe
+    from compact_agent.train.shipped import resolve_recipe
+
     recipe = load_recipe(resolve_recipe(recipe_path), overrides)
     if len(recipe.env) != 1:
         raise ValueError(f"recipe env: the ladder evaluates one scenario per recipe, got {recipe.env}")
-    env_id = recipe.env[0]
-    recipe_data = recipe.to_dict()
+    return recipe.env[0], recipe.to_dict()
+
+
+def _train_on_ray(recipe_data: Mapping[str, Any], variants: Sequence[str], train_seeds: Sequence[int], out: Path,
+                  device: str, workers: int, address: str | None, progress: bool) -> dict[str, tuple[float, float]]:
+    """Train the cells without a cell file as parallel Ray tasks; {cell name: (wall s, CPU s)}."""
+    trained: dict[str, tuple[float, float]] = {}
+    todo = [(v, s) for v in variants for s in train_seeds
+            if not (out / "cells" / f"{cell_name(v, s)}.json").is_file()]
+    if todo:
+        # Once, before the cells train in parallel: they would race to collect the shared OUT/data.
+        from compact_agent.train.pipeline import collect_datasets
+
+        collect_datasets(cell_recipe(recipe_data, *todo[0], out), out, progress=False, backend="ray",
+                         address=address)
+        from compact_agent.rollout import run_tasks
+
+        jobs = [(recipe_data, v, s, str(out), device, False) for v, s in todo]
+        for _, (name, wall, cpu) in run_tasks(_train_cell, jobs, workers, what="ladder cell", backend="ray",
+                                              address=address):
+            _log(progress, f"cell {name}: trained on Ray in {wall:.0f} s")
+            trained[name] = (wall, cpu)
+    return trained
+
+
+def _write_summary(out: Path, summary: Mapping[str, Any]) -> None:
+    """OUT/summary.json and its table OUT/summary.md, each written atomically."""
+    write_json(out / "summary.json", summary)
+    with atomic_path(out / "summary.md") as tmp:
+        tmp.write_text(format_summary(summary) + "\n")
+
+
+def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Sequence[int], episodes: int,
+               seed: int, out: str | Path, workers: int = 1, resume: bool = False,
+               baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
+               overrides: Sequence[str] = (), progress: bool = True, batch: int = 1,
+               interventions: Sequence[str] = (), device: str = "cpu", backend: str = "local",
+               address: str | None = None, train_missing: bool = True) -> dict[str, Any]:
+    """Train and evaluate every (variant, training seed) cell; return the summary.
+
+    `batch` > 1 evaluates trained cells with that many envs in lockstep (same per-seed results).
+    `interventions` (mean, shuffle, randomize, remove) are also evaluated on every trained `compact` cell, on
+    the same seeds, as cells `compact-s<seed>-intent-<mode>`. `backend="ray"` trains the missing cells as
+    parallel Ray tasks (`workers` at a time; OUT must be a directory every Ray node sees) after collecting
+    the dataset once, and evaluates episodes as Ray tasks. `train_missing=False` trains nothing: the summary
+    covers the complete cells only (a variant without any is left out)."""
+    ref = _check_arguments(variants, train_seeds, episodes, seed, workers, reference, interventions, backend, address)
+    env_id, recipe_data = _load_ladder_recipe(recipe_path, overrides)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = _settings(recipe_data, episodes, seed)
@@ -206,23 +247,8 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
         base_cells[name] = cell_eval(baseline_cell_path(out, name), name, name, {})
     cells: dict[str, dict[int, dict[str, Any]]] = {v: {} for v in variants}
     intervened: dict[str, dict[int, dict[str, Any]]] = {}
-    trained: dict[str, tuple[float, float]] = {}
-    if backend == "ray" and train_missing:
-        todo = [(v, s) for v in variants for s in train_seeds
-                if not (out / "cells" / f"{cell_name(v, s)}.json").is_file()]
-        if todo:
-            # Once, before the cells train in parallel: they would race to collect the shared OUT/data.
-            from compact_agent.train.pipeline import collect_datasets
-
-            collect_datasets(cell_recipe(recipe_data, *todo[0], out), out, progress=False, backend="ray",
-                             address=address)
-            from compact_agent.rollout import run_tasks
-
-            jobs = [(recipe_data, v, s, str(out), device, False) for v, s in todo]
-            for _, (name, wall, cpu) in run_tasks(_train_cell, jobs, workers, what="ladder cell", backend=backend,
-                                                  address=address):
-                _log(progress, f"cell {name}: trained on Ray in {wall:.0f} s")
-                trained[name] = (wall, cpu)
+    trained = (_train_on_ray(recipe_data, variants, train_seeds, out, device, workers, address, progress)
+               if backend == "ray" and train_missing else {})
     for v in variants:
         for s in train_seeds:
             name = cell_name(v, s)
@@ -255,9 +281,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
     summary = summarise(cells, base_cells, ref, env_id, episodes, seed)
     summary["interventions"] = summarise_interventions(cells.get("compact", {}), intervened, base_cells)
     summary["settings"] = settings
-    write_json(out / "summary.json", summary)
-    with atomic_path(out / "summary.md") as tmp:
-        tmp.write_text(format_summary(summary) + "\n")
+    _write_summary(out, summary)
     return summary
 
 
