@@ -33,7 +33,7 @@ import json
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +151,86 @@ def _restore(model: Any, state: dict[str, Any], tensors: dict[str, Any]) -> None
     model.ep_success_buffer = deque(maxlen=model._stats_window_size)  # memdrive infos carry no `is_success`
 
 
+def _check_arguments(env_id: str, algo: str, timesteps: int, seed: int, out: str | Path, n_envs: int,
+                     extractor: str, tensorboard_log: str | None, threads: int | None, checkpoint_every: int | None,
+                     resume: bool) -> Path:
+    """train_baseline's argument checks (one-line errors before any training); sets torch's thread count to
+    `threads`; return `out` as a Path."""
+    import torch
+
+    from compact_agent.rollout import make_env
+
+    if algo not in ALGOS:
+        raise ValueError(f"algo {algo!r}: expected one of {list(ALGOS)}")
+    if extractor not in EXTRACTORS:
+        raise ValueError(f"extractor {extractor!r}: expected one of {list(EXTRACTORS)}")
+    require_int("timesteps", timesteps, 1)
+    require_int("n_envs", n_envs, 1)
+    require_int("seed", seed, 0)
+    out = Path(out)
+    if out.suffix != ".zip":
+        raise ValueError(f"out {str(out)!r}: expected a path ending in .zip (SB3 appends .zip otherwise)")
+    if checkpoint_every is not None:
+        require_int("checkpoint_every", checkpoint_every, 1)
+    if (checkpoint_every is not None or resume) and algo not in RESUMABLE:
+        raise ValueError(f"algo {algo!r}: checkpoints and --resume are for {list(RESUMABLE)} "
+                         "(DQN's replay buffer is not saved)")
+    _check_tensorboard(tensorboard_log)
+    if threads is not None:
+        require_int("threads", threads, 1)
+        # Small MLP updates on a shared 2-core CPU: extra intra-op threads measured ~15x slower, not faster.
+        torch.set_num_threads(threads)
+    make_env(env_id).close()  # an unknown id fails here with the list of known ones
+    return out
+
+
+def _start_state(ckpt: Path, settings: dict[str, Any], resume: bool
+                 ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """(state, tensors) to start from: a fresh state, or the checkpoint's when resuming (its settings must equal
+    this run's); a checkpoint without `resume` is refused."""
+    state: dict[str, Any] = {"settings": settings, "num_timesteps": 0, "n_updates": 0, "wall_s": 0.0,
+                             "ep_info": [], "resumed_at": []}
+    tensors: dict[str, Any] | None = None
+    if ckpt.exists():
+        if not resume:
+            raise ValueError(f"checkpoint {str(ckpt)!r} exists: pass --resume to continue it, or delete it")
+        state, tensors = _load_checkpoint(ckpt)
+        for key, value in settings.items():
+            if state["settings"].get(key) != value:
+                raise ValueError(f"checkpoint {str(ckpt)!r} was trained with {key}={state['settings'].get(key)!r}, "
+                                 f"this run asks for {value!r}; use another --out or delete the checkpoint")
+        state["resumed_at"].append(state["num_timesteps"])
+    return state, tensors
+
+
+def _segment_steps(timesteps: int, checkpoint_every: int | None, params: Mapping[str, Any], n_envs: int) -> int:
+    """Steps per learn() call: all of them, or `checkpoint_every` rounded up to whole rollouts, so that the
+    segments train exactly as one learn() call would."""
+    if checkpoint_every is None:
+        return timesteps
+    rollout = params["n_steps"] * n_envs
+    return -(-checkpoint_every // rollout) * rollout
+
+
+def _learn(model: Any, timesteps: int, segment: int, fresh: bool, checkpoint_every: int | None, ckpt: Path,
+           state: dict[str, Any], wall_before: float, start: float, verbose: int) -> None:
+    """model.learn() in segments of `segment` steps up to `timesteps`, saving a checkpoint after each one when
+    `checkpoint_every` is set (`start`: when this process began training, for the recorded wall time)."""
+    while model.num_timesteps < timesteps:
+        model.learn(total_timesteps=min(segment, timesteps - model.num_timesteps), progress_bar=False,
+                    reset_num_timesteps=fresh)
+        fresh = False
+        if checkpoint_every is not None:
+            state.update(num_timesteps=int(model.num_timesteps), n_updates=int(model._n_updates),
+                         wall_s=wall_before + time.perf_counter() - start,
+                         ep_info=[{k: float(v) for k, v in ep.items()} for ep in model.ep_info_buffer])
+            _save_checkpoint(ckpt, model, state)
+            if verbose:
+                recent = [ep["r"] for ep in state["ep_info"]]
+                print(f"checkpoint {model.num_timesteps}/{timesteps} steps, {state['wall_s']:.0f} s, "
+                      f"mean return {np.mean(recent) if recent else float('nan'):+.3f}", file=sys.stderr)
+
+
 def train_baseline(
     env_id: str,
     algo: str,
@@ -174,27 +254,8 @@ def train_baseline(
     from compact_agent.rollout import make_env
     from compact_agent.sb3 import MemDriveExtractor, algo_class
 
-    if algo not in ALGOS:
-        raise ValueError(f"algo {algo!r}: expected one of {list(ALGOS)}")
-    if extractor not in EXTRACTORS:
-        raise ValueError(f"extractor {extractor!r}: expected one of {list(EXTRACTORS)}")
-    require_int("timesteps", timesteps, 1)
-    require_int("n_envs", n_envs, 1)
-    require_int("seed", seed, 0)
-    out = Path(out)
-    if out.suffix != ".zip":
-        raise ValueError(f"out {str(out)!r}: expected a path ending in .zip (SB3 appends .zip otherwise)")
-    if checkpoint_every is not None:
-        require_int("checkpoint_every", checkpoint_every, 1)
-    if (checkpoint_every is not None or resume) and algo not in RESUMABLE:
-        raise ValueError(f"algo {algo!r}: checkpoints and --resume are for {list(RESUMABLE)} "
-                         "(DQN's replay buffer is not saved)")
-    _check_tensorboard(tensorboard_log)
-    if threads is not None:
-        require_int("threads", threads, 1)
-        # Small MLP updates on a shared 2-core CPU: extra intra-op threads measured ~15x slower, not faster.
-        torch.set_num_threads(threads)
-    make_env(env_id).close()  # an unknown id fails here with the list of known ones
+    out = _check_arguments(env_id, algo, timesteps, seed, out, n_envs, extractor, tensorboard_log, threads,
+                           checkpoint_every, resume)
 
     params = default_hyperparams(algo, n_envs)
     if gamma is not None:
@@ -203,18 +264,7 @@ def train_baseline(
         params["gamma"] = float(gamma)
     settings = _settings(env_id, algo, seed, n_envs, extractor, params)
     ckpt = checkpoint_path(out)
-    state: dict[str, Any] = {"settings": settings, "num_timesteps": 0, "n_updates": 0, "wall_s": 0.0,
-                             "ep_info": [], "resumed_at": []}
-    tensors: dict[str, Any] | None = None
-    if ckpt.exists():
-        if not resume:
-            raise ValueError(f"checkpoint {str(ckpt)!r} exists: pass --resume to continue it, or delete it")
-        state, tensors = _load_checkpoint(ckpt)
-        for key, value in settings.items():
-            if state["settings"].get(key) != value:
-                raise ValueError(f"checkpoint {str(ckpt)!r} was trained with {key}={state['settings'].get(key)!r}, "
-                                 f"this run asks for {value!r}; use another --out or delete the checkpoint")
-        state["resumed_at"].append(state["num_timesteps"])
+    state, tensors = _start_state(ckpt, settings, resume)
     done, wall_before = int(state["num_timesteps"]), float(state["wall_s"])
     if extractor == "memdrive":
         params["policy_kwargs"]["features_extractor_class"] = MemDriveExtractor
@@ -227,27 +277,9 @@ def train_baseline(
                             tensorboard_log=tensorboard_log, **params)
     if tensors is not None:
         _restore(model, state, tensors)
-    if checkpoint_every is None:
-        segment = timesteps
-    else:
-        # Whole rollouts per segment, so that segments train exactly as one learn() call would.
-        rollout = params["n_steps"] * n_envs
-        segment = -(-checkpoint_every // rollout) * rollout
+    segment = _segment_steps(timesteps, checkpoint_every, params, n_envs)
     start = time.perf_counter()
-    fresh = tensors is None
-    while model.num_timesteps < timesteps:
-        model.learn(total_timesteps=min(segment, timesteps - model.num_timesteps), progress_bar=False,
-                    reset_num_timesteps=fresh)
-        fresh = False
-        if checkpoint_every is not None:
-            state.update(num_timesteps=int(model.num_timesteps), n_updates=int(model._n_updates),
-                         wall_s=wall_before + time.perf_counter() - start,
-                         ep_info=[{k: float(v) for k, v in ep.items()} for ep in model.ep_info_buffer])
-            _save_checkpoint(ckpt, model, state)
-            if verbose:
-                recent = [ep["r"] for ep in state["ep_info"]]
-                print(f"checkpoint {model.num_timesteps}/{timesteps} steps, {state['wall_s']:.0f} s, "
-                      f"mean return {np.mean(recent) if recent else float('nan'):+.3f}", file=sys.stderr)
+    _learn(model, timesteps, segment, tensors is None, checkpoint_every, ckpt, state, wall_before, start, verbose)
     wall = wall_before + time.perf_counter() - start
     with atomic_path(out, suffix=".zip") as tmp:
         model.save(str(tmp))
