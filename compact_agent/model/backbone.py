@@ -162,6 +162,10 @@ class CompactVA(nn.Module):
         """Run B sequences of L steps. obs [B, L, ...]; state [B, L, ...] = state stored before each step;
         is_init [B, L] bool (re-load the stored state there; step 0 always loads it).
 
+        Over ~80 lines on purpose: every caller (BC, PPO, the reference acting path) goes through this one pass,
+        and the modes below only choose which steps decode; split per mode, the memory update and the state
+        bookkeeping they share would be written once per mode.
+
         Returns accel_logits [B, L, n_accel], value [B, L], the decision features `features` [B, L, d] that
         the action and value heads read, next-state entries `next_<name>` [B, L, ...],
         memory tokens and latent terms; with traj [B, L, 2H] also teacher-forced logits of every token.
@@ -284,6 +288,9 @@ def _as_bl(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
 
 def compute_bc_loss(model: CompactVA, batch: TensorDictBase, action_weight: float = 0.0) -> dict[str, Any]:
     """Behaviour-cloning loss L_traj + lambda_KL*KL(q||p) + lambda_commit*L_commit (+ lambda_post_rec*L_rec).
+
+    One function over ~80 lines on purpose: the paper's loss reads term by term, top to bottom, as its
+    method section writes it; split, each term's masking and weighting would be read in two places.
 
     `batch` is a TensorDict with batch dims [B, L] (or [L]) holding, per step:
       "ego", "objects", "grid" (observations as in docs/contracts.md), "is_init" [.., 1] bool (episode or

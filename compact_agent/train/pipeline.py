@@ -92,37 +92,14 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
     from compact_agent.checks import resolve_device
 
     dev = resolve_device(device)  # before any work: a missing CUDA is a one-line error
-    import numpy as np
-    import torch
-
-    from compact_agent.saving import latest_checkpoint
     from compact_agent.train import bc
     from compact_agent.train.checkpoint import RunState, read_metadata
     from compact_agent.train.logging import RunLogger
 
     out = Path(out)
     recipe_file = out / "recipe.json"
-    latest = latest_checkpoint(out) if out.exists() else None
-    if resume:
-        if recipe_file.is_file():
-            from compact_agent.train.recipe import with_defaults
-
-            stored = with_defaults(json.loads(recipe_file.read_text()))
-            diff = recipe_diff(stored, recipe.to_dict())
-            if diff:
-                raise ValueError(f"--resume: the recipe differs from the one {out} was started with at {diff}; "
-                                 "resume with the same recipe and --set values, or use another --out")
-    elif latest is not None or recipe_file.is_file():
-        raise ValueError(f"--out {str(out)!r} already holds a run; pass --resume to continue it or choose another --out")
-
-    if recipe.threads:
-        torch.set_num_threads(recipe.threads)
-        # Inherited by the collection/evaluation worker processes spawned later (they start their own torch).
-        os.environ["OMP_NUM_THREADS"] = str(recipe.threads)
-    random.seed(recipe.seed)
-    np.random.seed(recipe.seed)
-    torch.manual_seed(recipe.seed)
-    np_rng = np.random.default_rng(recipe.seed)
+    latest = _checked_out_dir(recipe, out, resume)
+    np_rng = _seed_and_threads(recipe)
     # The model is built right after seeding, as before datasets existed in the run, so inits are unchanged.
     from compact_agent.policy import get_model
     from compact_agent.train.checkpoint import load_actor_weights
@@ -178,6 +155,42 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
                    "checkpoint": str(out / "checkpoints" / "final"), "metrics": run_.metrics}
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
+
+
+def _checked_out_dir(recipe: Any, out: Path, resume: bool) -> Path | None:
+    """The latest checkpoint of the run in `out` (None if new); refuses a resume with another recipe and a new
+    run over an existing one."""
+    from compact_agent.saving import latest_checkpoint
+
+    recipe_file = out / "recipe.json"
+    latest = latest_checkpoint(out) if out.exists() else None
+    if resume:
+        if recipe_file.is_file():
+            from compact_agent.train.recipe import with_defaults
+
+            stored = with_defaults(json.loads(recipe_file.read_text()))
+            diff = recipe_diff(stored, recipe.to_dict())
+            if diff:
+                raise ValueError(f"--resume: the recipe differs from the one {out} was started with at {diff}; "
+                                 "resume with the same recipe and --set values, or use another --out")
+    elif latest is not None or recipe_file.is_file():
+        raise ValueError(f"--out {str(out)!r} already holds a run; pass --resume to continue it or choose another --out")
+    return latest
+
+
+def _seed_and_threads(recipe: Any) -> Any:
+    """Seed python, numpy and torch from the recipe, set its torch threads; return the run's numpy Generator."""
+    import numpy as np
+    import torch
+
+    if recipe.threads:
+        torch.set_num_threads(recipe.threads)
+        # Inherited by the collection/evaluation worker processes spawned later (they start their own torch).
+        os.environ["OMP_NUM_THREADS"] = str(recipe.threads)
+    random.seed(recipe.seed)
+    np.random.seed(recipe.seed)
+    torch.manual_seed(recipe.seed)
+    return np.random.default_rng(recipe.seed)
 
 
 def _cpu_seconds() -> float:
