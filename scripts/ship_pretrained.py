@@ -2,9 +2,11 @@
 
     python scripts/ship_pretrained.py --ladder runs/ladder-oc --prefix oc [--cells compact-s0 short-s0 ...]
     python scripts/ship_pretrained.py --run runs/oc-ppo --checkpoint ppo-best --name oc-compact-ppo-s0
+    python scripts/ship_pretrained.py --run RESULTS_DIR/occluded_crossing/s1 --checkpoint ppo-best --name occluded-crossing-s1
 
 The second form ships one checkpoint of a `compact-agent train` run (e.g. the PPO iterate chosen on
-validation seeds) with the held-out results of its final evaluation (`eval/<env>/<label>.json`).
+validation seeds) with the held-out results of its final evaluation (`eval/<env>/<label>.json`), from the run
+directory or from the results folder `scripts/v1_cells.sh` writes for a cell (`weights/<tag>`, `<label>.json.gz`).
 
 For each cell, `<ladder>/runs/<cell>/checkpoints/final/{config.json, model.safetensors}` goes to
 `compact_agent/pretrained/<prefix>-<cell>/` with its sha256 manifest, and `index.json` gets the cell's
@@ -85,14 +87,16 @@ def _copy_weights(src: Path, name: str) -> int:
 
 def ship_run(run: Path, tag: str, name: str) -> int:
     """Ship checkpoint `tag` of a train run with the results its final evaluation recorded for it."""
-    from compact_agent.io import write_json
+    from compact_agent.io import read_json, write_json
 
     recipe = json.loads((run / "recipe.json").read_text())
-    src = run / "checkpoints" / tag
-    meta = json.loads((src / "metadata.json").read_text())
     label = {"ppo-best": "ppo_best"}.get(tag, tag)
     env_id = recipe["env"][0]
-    rec = json.loads((run / "eval" / env_id.replace("/", "_") / f"{label}.json").read_text())
+    if (run / "weights").is_dir():  # a v1 cell's results folder (scripts/v1_cells.sh): weights/<tag>, <label>.json.gz
+        src, rec = run / "weights" / tag, read_json(run / f"{label}.json")
+    else:  # a run directory
+        src, rec = run / "checkpoints" / tag, read_json(run / "eval" / env_id.replace("/", "_") / f"{label}.json")
+    meta = json.loads((src / "metadata.json").read_text())
     size = _copy_weights(src, name)
     index_file = DEST / "index.json"
     index = json.loads(index_file.read_text()) if index_file.is_file() else {}

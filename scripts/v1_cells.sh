@@ -3,7 +3,8 @@
 # Run it from a git worktree at a fixed commit (so editing the package does not change a running sweep); each
 # cell trains in runs/v1/RECIPE-sSEED (resumed if it exists) on one dataset per recipe (runs/v1/data), and when
 # it finishes its small result files (recipe, summary with per-phase CPU time, eval, per-policy evaluations
-# gzipped, the commit) are copied to RESULTS_DIR/RECIPE/sSEED for committing.
+# gzipped, the commit, and the selected weights under weights/) are copied to RESULTS_DIR/RECIPE/sSEED; commit
+# the small files to docs/results/v1 and ship the weights with scripts/ship_pretrained.py (not into docs/results).
 set -euo pipefail
 results=$1; shift
 commit=$(git rev-parse HEAD)
@@ -20,5 +21,13 @@ for cell in "$@"; do
   cp "$out/recipe.json" "$out/summary.json" "$out/eval.json" "$dest/"
   for f in "$out"/eval/*/*.json; do gzip -c "$f" > "$dest/$(basename "$f").gz"; done
   echo "$commit" > "$dest/COMMIT"
+  # The selected weights too (config + safetensors + checksums, < 1 MB each): a run directory lives outside git,
+  # and a cell whose weights are lost cannot be shipped: `scripts/ship_pretrained.py --run DEST` ships them from here.
+  for tag in ppo-best final; do
+    if [ -d "$out/checkpoints/$tag" ]; then
+      mkdir -p "$dest/weights/$tag"
+      cp "$out/checkpoints/$tag"/{config.json,model.safetensors,checksums.json,metadata.json} "$dest/weights/$tag/"
+    fi
+  done
   echo "[v1] $cell: finished ($(date -u +%H:%M))"
 done
