@@ -23,6 +23,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 INDEX = ROOT / "compact_agent" / "pretrained" / "index.json"
+V1 = "docs/results/v1"  # the v1 recipes' cells (scripts/v1_cells.sh), per recipe and training seed
 BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
 
 
@@ -79,10 +80,9 @@ def _pretrained(name: str) -> dict[str, Any]:
 # ---- README ---------------------------------------------------------------------------------------------
 
 HEADLINE = [  # (policy label, source): the best shipped policy of each scenario and the rule references
-    ("pretrained:oc-l1x8-compact-ppo-s2", ("pretrained", "oc-l1x8-compact-ppo-s2")),
-    ("pretrained:oc-l1x8-compact-s0", ("pretrained", "oc-l1x8-compact-s0")),
-    ("rule-history", ("cell", "ladder-oc", "baseline-rule-history")),
-    ("rule-memoryless", ("cell", "ladder-oc", "baseline-rule-memoryless")),
+    ("pretrained:occluded-crossing", ("pretrained", "occluded-crossing")),
+    ("rule-history", ("file", f"{V1}/occluded_crossing/s1/rule-history.json")),
+    ("rule-memoryless", ("file", f"{V1}/occluded_crossing/s1/rule-memoryless.json")),
     ("pretrained:aws-compact-s0", ("pretrained", "aws-compact-s0")),
     ("rule-history", ("cell", "ladder-aws", "baseline-rule-history")),
     ("rule-memoryless", ("cell", "ladder-aws", "baseline-rule-memoryless")),
@@ -100,13 +100,17 @@ def headline() -> str:
         if src[0] == "pretrained":
             rec, env = _pretrained(src[1]), _index()[src[1]]["env"]
             where = "`compact-agent pretrained " + src[1] + "`"
+        elif src[0] == "file":
+            rec, where = _read(src[1]), f"`{src[1]}.gz`"
+            env = rec["env"]
         else:
             rec, where = _cell(src[1], src[2])
             env = rec["env"]
         m, ci = rec["metrics"], rec["ci95"]
-        rows.append([f"`{env}`", f"`{label}`", pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
+        seeds = f"{rec['seed']}-{rec['seed'] + rec['episodes'] - 1}"
+        rows.append([f"`{env}`", f"`{label}`", seeds, pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
                      pct(m.get("collision_rate")), where])
-    return _table(["env", "policy", "success % [95% CI]", "Go SR %", "collision %", "source"], rows)
+    return _table(["env", "policy", "episode seeds", "success % [95% CI]", "Go SR %", "collision %", "source"], rows)
 
 
 # ---- the ablation ladders (docs/ladder.md) ---------------------------------------------------------------
@@ -406,7 +410,6 @@ def finding_layouts() -> str:
 
 # ---- v1 recipes --------------------------------------------------------------------------------------------
 
-V1 = "docs/results/v1"
 PHASES = ("collect", "bc", "dagger", "ppo", "eval")
 
 
@@ -438,6 +441,34 @@ def v1() -> str:
                          f"{pct(statistics.mean(succ))} +- {pct(statistics.stdev(succ))}", *["-"] * 11, "-"])
     head = ["recipe", "training seed", "success % [95% CI]", "Go SR %", "collision %", "BC + DAgger success %",
             "rule-history %", "rule-memoryless %", *(f"{k} CPU-min" for k in PHASES), "total CPU-min", "source"]
+    return _table(head, rows)
+
+
+AWS_TRIALS = "docs/results/v1-aws-trials"
+
+
+def aws_trials() -> str:
+    """Attempts at the AllWayStop imitation gap on 200 test seeds: each trial's success, violations and timeouts,
+    and its paired difference to the unchanged recipe (`base`) on the same seeds."""
+    from memdrive.metrics import paired_difference
+
+    trials = _read(f"{AWS_TRIALS}/trials.json")
+    base = _read(f"{AWS_TRIALS}/base/final.json")["records"]
+    rows = []
+    for name, change in trials.items():
+        rel = f"{AWS_TRIALS}/{name}"
+        res = _read(f"{rel}/{'ppo_best' if name == 'D' else 'final'}.json")
+        m, ci = res["metrics"], res["ci95"]
+        d = "-" if name == "base" else diff_ci(paired_difference(res["records"], base, "success_rate"))
+        cpu = sum(p["cpu_s"] for p in _read(f"{rel}/summary.json").get("phases", {}).values()) / 60
+        rows.append([f"`{name}`", change, pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")), pct(m["violation_rate"]),
+                     pct(m["timeout_rate"]), d, f"{cpu:.1f}", f"`{rel}`"])
+    rh = _read(f"{AWS_TRIALS}/base/rule-history.json")
+    rows.append(["`rule-history`", "the reference on the same seeds", pct_ci(rh["metrics"], rh["ci95"], "success_rate"),
+                 pct(rh["metrics"].get("go_sr")), pct(rh["metrics"]["violation_rate"]), pct(rh["metrics"]["timeout_rate"]),
+                 "-", "-", f"`{AWS_TRIALS}/base`"])
+    head = ["trial", "change from `all_way_stop`", "success % [95% CI]", "Go SR %", "violation %", "timeout %",
+            "success - base, points [95% CI]", "CPU-min", "source"]
     return _table(head, rows)
 
 
@@ -494,6 +525,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "efficiency": efficiency,
     "efficiency-policies": efficiency_policies,
     "seed-level": seed_level,
+    "aws-trials": aws_trials,
     "env-speed": env_speed,
     "train-speed": train_speed,
     "finding-memory": finding_memory,

@@ -20,7 +20,7 @@ INDEX = "index.json"
 
 # The names the wheel ships (pyproject.toml's package-data lists the same directories; a test checks both).
 WHEEL: tuple[str, ...] = (
-    "oc-l1x8-compact-ppo-s2", "oc-l1x8-compact-s0", "oc-dense-s0",
+    "occluded-crossing", "oc-dense-s0",
     "aws-compact-s0", "aws-dense-s0",
     "ul-rh-compact-ppo-s0", "ul-rh-compact-s0", "ul-dense-s0",
 )
