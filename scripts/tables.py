@@ -444,6 +444,21 @@ def v1() -> str:
     return _table(head, rows)
 
 
+def config_ranges_headline() -> str:
+    """The OccludedCrossing headline policy with each config key at the ends of its range, beside the expert."""
+    from memdrive.metrics import wilson_interval
+
+    rel = "docs/results/config-ranges-v1/occluded-crossing.json"
+    rows = []
+    for r in _read(rel):
+        e, q = r["expert"], r["pretrained:occluded_crossing"]
+        lo, hi = wilson_interval(q[0], q[1]) or (0.0, 0.0)
+        rows.append([f"`{r['key']}`", f"{r['value']}", f"{e[0]}/{e[1]}", f"{q[0]}/{q[1]} [{pct(lo)}, {pct(hi)}]",
+                     f"{100 * (e[0] / e[1] - q[0] / q[1]):+.0f}", "yes" if r["holds"] else "**no**"])
+    return _table(["key", "value", "expert success", "`occluded-crossing` success [95% CI]",
+                   "expert - policy (points)", "within 10 points"], rows) + f"\nSource: `{rel}`.\n"
+
+
 AWS_TRIALS = "docs/results/v1-aws-trials"
 
 
@@ -526,6 +541,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "efficiency-policies": efficiency_policies,
     "seed-level": seed_level,
     "aws-trials": aws_trials,
+    "config-ranges-headline": config_ranges_headline,
     "env-speed": env_speed,
     "train-speed": train_speed,
     "finding-memory": finding_memory,
