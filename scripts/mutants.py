@@ -40,8 +40,8 @@ MUTANTS: dict[str, tuple[str, str, str]] = {
     "posterior ignores the future trajectory": (
         "compact_agent/model/latent.py", "e = torch.stack([self.accel(", "e = 0 * torch.stack([self.accel("),
     "backbone uses unscaled positions": (
-        "compact_agent/model/backbone.py", "Backbone(cfg, torch.cat([self.memory.positions, tail]))",
-        "Backbone(cfg, torch.arange(self.memory.n_tokens + len(tail), dtype=torch.float32))"),
+        "compact_agent/model/backbone.py", "positions = torch.cat([self.memory.positions, tail])",
+        "positions = torch.arange(self.memory.n_tokens + len(tail), dtype=torch.float32)"),
     "no RoPE in the Q-former": (
         "compact_agent/model/memory.py", "rots = [self.rot_q, torch.cat([self.rot_in, unrotated])]",
         "rots = [torch.zeros_like(self.rot_q) + torch.tensor([1.0, 0.0]), "
