@@ -459,6 +459,31 @@ def config_ranges_headline() -> str:
                    "expert - policy (points)", "within 10 points"], rows) + f"\nSource: `{rel}`.\n"
 
 
+def long_tier_gap() -> str:
+    """docs/scenarios.md: the reference policies on the long tier, overall, on the memory and nominal cases."""
+    rel = "docs/results/long-tier/gap.json"
+    names = {"rule-history-10s": "rule-history, 10 s track memory"}
+
+    def rate(r: Mapping[str, Any]) -> str:
+        (k, n), (lo, hi) = r["counts"], r["ci95"]
+        return f"{100 * r['value']:.1f}% ({k}/{n}) [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+    def share(r: Mapping[str, Any]) -> str:
+        return f"{100 * r['value']:.1f}% ({r['counts'][0]}/{r['counts'][1]})"
+
+    order = ("OccludedCrossingLong", "AllWayStopLong", "UnprotectedLeftLong")
+    envs = _read(rel)["envs"]
+    rows = []
+    for env_id in sorted(envs, key=lambda e: order.index(e.split("/")[1].removesuffix("-v0"))):
+        for policy, r in envs[env_id]["policies"].items():
+            rt = r["rates"]
+            rows.append([env_id.split("/")[1].removesuffix("-v0"), names.get(policy, policy), rate(rt["success_rate"]),
+                         rate(r["memory_success"]), rate(r["nominal_success"]), share(rt["violation_rate"]),
+                         share(rt["collision_rate"]), share(rt["timeout_rate"])])
+    return _table(["scenario", "policy", "success", "memory cases", "nominal cases", "violations", "collisions",
+                   "timeouts"], rows)
+
+
 AWS_TRIALS = "docs/results/v1-aws-trials"
 
 
@@ -541,6 +566,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "efficiency-policies": efficiency_policies,
     "seed-level": seed_level,
     "aws-trials": aws_trials,
+    "long-tier-gap": long_tier_gap,
     "config-ranges-headline": config_ranges_headline,
     "env-speed": env_speed,
     "train-speed": train_speed,

@@ -54,7 +54,7 @@ def test_unknown_table_name_is_refused(tables: Any) -> None:
 
 
 # Pages another branch owns (their tables are theirs to move into generated blocks).
-OWNED_ELSEWHERE = {"docs/scenarios.md"}  # its five reference tables are not generated blocks yet
+OWNED_ELSEWHERE = {"docs/scenarios.md"}  # four reference tables there (reward, config ranges, memory gap) are not generated yet
 
 
 def _results_tables_outside_blocks(text: str, blocks: re.Pattern[str]) -> list[str]:
