@@ -134,3 +134,17 @@ def test_peak_rss_rises_with_what_the_process_touches() -> None:
     block = np.ones((before + 64 * 1024) * 1024 // 8)  # touched: the live set alone passes the old peak
     assert measure.peak_rss_kb() >= before + 60 * 1024
     del block
+
+
+@pytest.mark.slow
+def test_policies_compile_path_is_timed_without_an_op_count(tmp_path: Any, tiny_config: Any) -> None:
+    # dynamo refuses to run under the op counter's dispatch mode: the compiled rows carry time and memory only.
+    names = _tiny_checkpoints(tmp_path, tiny_config)
+    out = tmp_path / "pol.json"
+    args = _policy_args(["--policies", *names, "--env", "memdrive/OccludedCrossing-v0", "--rounds", "1",
+                         "--decisions", "1", "--policy-threads", "1", "--no-rss", "--compile", "--json", str(out),
+                         "--allow-loaded"])
+    assert efficiency.run(args) == 0
+    rows = [r for r in json.loads(out.read_text())["rows"] if r["path"] == policy_latency.COMPILE_PATH]
+    assert {(r["variant"], r["batch"]) for r in rows} == {(v, b) for v in ("dense", "compact") for b in (1, 32)}
+    assert all(r["decision_ms"] > 0 and r["alloc_peak_mb"] > 0 and "aten_ops" not in r for r in rows)

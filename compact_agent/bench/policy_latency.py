@@ -172,10 +172,15 @@ def bench_policies(names: list[str], env_id: str | None, rounds: int, decisions:
                        "rounds": rounds, "decisions_per_round": decisions}
                 if threads == thread_counts[0]:
                     feed = feeds[(n, p, b)]
-                    with torch.inference_mode():
+                    if p == COMPILE_PATH:
+                        # A compiled graph runs fused kernels, not aten ops, and dynamo refuses to run under a
+                        # dispatch mode; it also runs under no_grad (its own mode), not inference_mode.
                         row["alloc_peak_mb"] = alloc_peak_mb(feed.decide)
-                    if b == 1:
-                        row["aten_ops"] = count_aten_ops(feed.decide)
+                    else:
+                        with torch.inference_mode():
+                            row["alloc_peak_mb"] = alloc_peak_mb(feed.decide)
+                        if b == 1:
+                            row["aten_ops"] = count_aten_ops(feed.decide)
                 rows.append(row)
     finally:
         torch.set_num_threads(old_threads)
