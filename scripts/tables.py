@@ -551,6 +551,36 @@ def efficiency_policies() -> str:
                    "compact b32 ms", "dense / compact b32"], rows) + f"\nSource: `{rel}`.\n"
 
 
+def efficiency_compile() -> str:
+    """The OccludedCrossing headline pair per decision on every path, the torch.compile'd one included."""
+    rel = "docs/results/efficiency-v1/compile-oc.json"
+    d = _read(rel)
+    ms = {(r["variant"], r["path"], r["batch"]): r["decision_ms"] for r in d["rows"] if r["threads"] == 1}
+    rows = []
+    for path in ("reference", "fast", "fast-trace", "fast-compile"):
+        cells = []
+        for b in (1, 32):
+            dn, cp = ms[("dense", path, b)], ms[("compact", path, b)]
+            cells += [f"{dn:.2f}", f"{cp:.2f}", f"x{dn / cp:.2f}"]
+        rows.append([path, *cells])
+    return _table(["path", "dense b1 ms", "compact b1 ms", "dense / compact b1", "dense b32 ms", "compact b32 ms",
+                   "dense / compact b32"], rows) + f"\nSource: `{rel}`.\n"
+
+
+def efficiency_depth() -> str:
+    """Compact vs dense per decision on the fast path as the backbone deepens (untrained, shipped width)."""
+    rel = "docs/results/efficiency-depth/depth.json"
+    d = _read(rel)
+    by = {(r["d_model"], r["n_layers"], r["variant"], r["batch"]): r for r in d["rows"]}
+    rows = []
+    for dm, depth, b in sorted({(k[0], k[1], k[3]) for k in by}):
+        dn, cp = by[(dm, depth, "dense", b)], by[(dm, depth, "compact", b)]
+        rows.append([str(dm), str(depth), str(b), f"{dn['decision_ms']:.2f}", f"{cp['decision_ms']:.2f}",
+                     f"x{dn['decision_ms'] / cp['decision_ms']:.2f}", f"{dn['params']:,}", f"{cp['params']:,}"])
+    return _table(["d_model", "backbone layers", "batch", "dense ms", "compact ms", "dense / compact",
+                   "dense params", "compact params"], rows) + f"\nSource: `{rel}`.\n"
+
+
 TABLES: dict[str, Callable[[], str]] = {
     "headline": headline,
     "v1": v1,
@@ -564,6 +594,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "sb3": sb3,
     "efficiency": efficiency,
     "efficiency-policies": efficiency_policies,
+    "efficiency-compile": efficiency_compile,
+    "efficiency-depth": efficiency_depth,
     "seed-level": seed_level,
     "aws-trials": aws_trials,
     "long-tier-gap": long_tier_gap,

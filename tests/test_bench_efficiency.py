@@ -148,3 +148,17 @@ def test_policies_compile_path_is_timed_without_an_op_count(tmp_path: Any, tiny_
     rows = [r for r in json.loads(out.read_text())["rows"] if r["path"] == policy_latency.COMPILE_PATH]
     assert {(r["variant"], r["batch"]) for r in rows} == {(v, b) for v in ("dense", "compact") for b in (1, 32)}
     assert all(r["decision_ms"] > 0 and r["alloc_peak_mb"] > 0 and "aten_ops" not in r for r in rows)
+
+
+def test_policies_pair_by_scenario_whatever_the_env_version() -> None:
+    # A -v1 compact policy (the v1 recipes) and a -v0 dense one read the same observations: they pair.
+    def row(policy: str, env: str, variant: str, ms: float) -> dict[str, Any]:
+        return {"policy": policy, "env": env, "variant": variant, "path": "fast", "batch": 1, "threads": 1,
+                "decision_ms": ms, "alloc_peak_mb": ms}
+
+    rows = [row("pretrained:c", "memdrive/OccludedCrossing-v1", "compact", 2.0),
+            row("pretrained:d", "memdrive/OccludedCrossing-v0", "dense", 1.0),
+            row("pretrained:u", "memdrive/UnprotectedLeft-v1", "compact", 1.0)]
+    (pair,) = policy_latency.summarise_policies(rows).values()
+    assert (pair["dense"], pair["other"], pair["env"]) == ("pretrained:d", "pretrained:c", "memdrive/OccludedCrossing")
+    assert pair["latency_fast_b1_t1"] == 0.5

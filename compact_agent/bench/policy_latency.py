@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -193,10 +194,13 @@ def bench_policies(names: list[str], env_id: str | None, rounds: int, decisions:
 
 
 def summarise_policies(rows: list[dict[str, Any]], rss_rows: list[dict[str, Any]] | None = None) -> dict[str, Any]:
-    """Dense / other ratios per scenario: latency per decision (path, batch, threads), allocator peak, RSS."""
+    """Dense / other ratios per scenario: latency per decision (path, batch, threads), allocator peak, RSS.
+
+    Policies pair by scenario, whatever their env version (`-v0` and `-v1` differ in the reward only, so a
+    `-v1` compact policy and a `-v0` dense one read the same observations)."""
     out: dict[str, Any] = {}
     by = {(r["policy"], r["path"], r["batch"], r["threads"]): r for r in rows}
-    policies = {r["policy"]: (r["env"], r["variant"]) for r in rows}
+    policies = {r["policy"]: (re.sub(r"-v\d+$", "", r["env"]), r["variant"]) for r in rows}
     dense = [p for p, (_, v) in policies.items() if v == "dense"]
     for d in dense:
         for p, (env, v) in policies.items():
