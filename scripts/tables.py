@@ -512,6 +512,32 @@ def aws_trials() -> str:
     return _table(head, rows)
 
 
+UL_TRIALS = "docs/results/v1-ul-trials"
+
+
+def ul_trials() -> str:
+    """UnprotectedLeft seed 1 repaired by the OccludedCrossing PPO settings: its BC + DAgger start and the PPO
+    iterate chosen on validation seeds, per evaluation range, with the paired difference."""
+    from memdrive.metrics import paired_difference
+
+    rows = []
+    for name, where in (("P", "200 test seeds"), ("P-report", "500 report seeds")):
+        rel = f"{UL_TRIALS}/{name}"
+        if not (RESULTS / "v1-ul-trials" / name / "summary.json").is_file():
+            continue
+        start, best = _read(f"{rel}/bc.json"), _read(f"{rel}/ppo_best.json")
+        seeds = f"{best['seed']}-{best['seed'] + best['episodes'] - 1}"
+        cpu = sum(p["cpu_s"] for p in _read(f"{rel}/summary.json").get("phases", {}).values()) / 60
+        for label, res in (("BC + DAgger (start)", start), ("PPO, chosen on validation", best)):
+            m, ci = res["metrics"], res["ci95"]
+            d = "-" if res is start else diff_ci(paired_difference(res["records"], start["records"], "success_rate"))
+            rows.append([f"`{name}`", where, seeds, label, pct_ci(m, ci, "success_rate"), pct(m["violation_rate"]),
+                         pct(m["collision_rate"]), d, f"{cpu:.1f}" if res is best else "-", f"`{rel}`"])
+    head = ["trial", "evaluated on", "episode seeds", "policy", "success % [95% CI]", "violation %", "collision %",
+            "PPO - start, points [95% CI]", "CPU-min (PPO + evaluation)", "source"]
+    return _table(head, rows)
+
+
 def seed_level() -> str:
     """compact - X over training seeds in every ladder: each method's per-seed success, and the difference with
     an interval that resamples training seeds and episodes (`scripts/seed_level.py`)."""
@@ -598,6 +624,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "efficiency-depth": efficiency_depth,
     "seed-level": seed_level,
     "aws-trials": aws_trials,
+    "ul-trials": ul_trials,
     "long-tier-gap": long_tier_gap,
     "config-ranges-headline": config_ranges_headline,
     "env-speed": env_speed,
