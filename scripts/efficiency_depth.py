@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     """Time every (d_model, depth, method, batch) configuration; print the table; write --json."""
     import torch
 
-    from compact_agent.bench.measure import load_average
+    from compact_agent.bench.measure import load_average, machine_loaded
     from compact_agent.bench.policy_latency import _Feed, record_observations
     from compact_agent.config import CompactVAConfig
     from compact_agent.io import write_json
@@ -76,8 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             times[key].append((time.perf_counter() - t0) / args.decisions)
     load_end = load_average()
     cores = load_end["cores"]
-    loaded = (load_start["load1_per_core"] > args.max_load
-              or (load_end["load1"] - 1.0) / cores > args.max_load)  # the run's own thread counts once at the end
+    loaded = machine_loaded(load_start, load_end, args.max_load)
     rows = []
     for (d, depth, variant, b), ts in times.items():
         rows.append({"d_model": d, "n_layers": depth, "variant": variant, "batch": b,

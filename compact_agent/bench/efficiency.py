@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from compact_agent.bench.measure import alloc_peak_mb, load_average, peak_rss_kb
+from compact_agent.bench.measure import alloc_peak_mb, load_average, machine_loaded, peak_rss_kb
 from compact_agent.bench.policy_latency import (
     COMPILE_PATH,
     PATHS,
@@ -246,10 +246,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _write_checked(args: argparse.Namespace, payload: dict[str, Any], load_start: dict[str, float]) -> int:
     """Record the load at the end; write --json unless the machine was loaded (then only with --allow-loaded)."""
     load_end = load_average()
-    # The run's own last rounds use every core, so at the end up to one runnable thread per core is its own:
-    # only what exceeds that counts against the machine (else an idle machine is always flagged).
-    loaded = (load_start["load1_per_core"] > args.max_load
-              or load_end["load1_per_core"] - 1.0 > args.max_load)
+    loaded = machine_loaded(load_start, load_end, args.max_load)
     payload["load"] = {"start": load_start, "end": load_end, "max_load_per_core": args.max_load, "loaded": loaded}
     print(f"load average (1 min) at start {load_start['load1']:.2f}, at end {load_end['load1']:.2f} on "
           f"{load_end['cores']} cores" + (" -- LOADED: timings are not fair" if loaded else ""))

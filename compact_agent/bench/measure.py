@@ -48,3 +48,10 @@ def load_average() -> dict[str, float]:
     one, five, fifteen = os.getloadavg()
     cores = os.cpu_count() or 1
     return {"load1": one, "load5": five, "load15": fifteen, "cores": cores, "load1_per_core": one / cores}
+
+
+def machine_loaded(load_start: dict[str, float], load_end: dict[str, float], max_load: float) -> bool:
+    """Whether a timing run's machine was loaded: the 1-min load per core above `max_load` at the start, or at
+    the end beyond the one runnable thread per core that the run's own last rounds account for."""
+    # Without that allowance an idle machine would always be flagged at the end.
+    return load_start["load1_per_core"] > max_load or load_end["load1_per_core"] - 1.0 > max_load
