@@ -4,7 +4,9 @@
 #   compact-agent train unprotected_left --out runs/ul
 # Taught by the privileged expert, the student copies departures timed on what it cannot see (an oncoming car
 # that will yield); rule-history sees only what the student sees, so its labels can be learned. PPO samples at
-# temperature 1 and meets the case BC gets wrong (a car that keeps its speed) four times as often.
+# temperature 1 and meets the case BC gets wrong (a car that keeps its speed) four times as often; its update
+# slices span each env copy's whole 128-step segment, as in occluded_crossing, so the gradient reaches the frames
+# that showed that car (docs/findings.md: the first recipe's 16-step slices left seed 1 at 92.2%).
 name: unprotected_left
 env: memdrive/UnprotectedLeft-v1
 variant: compact
@@ -44,12 +46,12 @@ dagger:              # driven by the student alone (beta 0), as on OccludedCross
   seed: 50000
   teacher: rule-history
 ppo:
-  frames: 32768        # 16 iterations of 2,048 frames
-  frames_per_batch: 2048
+  frames: 49152        # 48 iterations of 1,024 frames
+  frames_per_batch: 1024
   envs: 8
   epochs: 4
   minibatch: 256
-  slice_len: 16
+  slice_len: 128       # the whole segment of each env copy: gradients reach the frames that showed the car
   clip: 0.2
   gamma: 0.99
   lmbda: 0.95
@@ -57,12 +59,13 @@ ppo:
   critic_warmup_iters: 3
   kl_to_bc: 0.1
   temperature: 1.0
-  lr: 3.0e-5
+  lr: 1.0e-4
   critic_lr: 3.0e-4
   reward: {wait: 0.0}
+  privileged_critic: true
   env_kwargs: {yield_prob: 0.25}   # training envs only; validation and evaluation keep the scenario's own
   val_episodes: 200
-  val_every: 4
+  val_every: 8
   val_seed: 200000
 eval:
   episodes: 500

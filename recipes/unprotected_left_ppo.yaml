@@ -20,12 +20,12 @@ bc:
 dagger:
   rounds: 0
 ppo:
-  frames: 32768        # 16 iterations of 2,048 frames
-  frames_per_batch: 2048
+  frames: 49152        # 48 iterations of 1,024 frames
+  frames_per_batch: 1024
   envs: 8
   epochs: 4
   minibatch: 256
-  slice_len: 16
+  slice_len: 128       # the whole segment of each env copy: gradients reach the frames that showed the car
   clip: 0.2
   gamma: 0.99
   lmbda: 0.95
@@ -33,12 +33,13 @@ ppo:
   critic_warmup_iters: 3
   kl_to_bc: 0.1
   temperature: 1.0
-  lr: 3.0e-5
+  lr: 1.0e-4
   critic_lr: 3.0e-4
   reward: {wait: 0.0}
+  privileged_critic: true
   env_kwargs: {yield_prob: 0.25}   # training envs only; validation and evaluation keep the scenario's own
   val_episodes: 200
-  val_every: 4
+  val_every: 8
   val_seed: 200000
 eval:
   episodes: 500

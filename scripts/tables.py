@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 INDEX = ROOT / "compact_agent" / "pretrained" / "index.json"
 V1 = "docs/results/v1"  # the v1 recipes' cells (scripts/v1_cells.sh), per recipe and training seed
+V1_UL_FIRST = "docs/results/v1-ul-first"  # the first unprotected_left recipe's cells (16-step PPO), since replaced
 BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
 
 
@@ -413,13 +414,13 @@ def finding_layouts() -> str:
 PHASES = ("collect", "bc", "dagger", "ppo", "eval")
 
 
-def v1() -> str:
+def v1(root: str = V1) -> str:
     """Each v1 recipe on its report seeds, per training seed: the selected policy, BC + DAgger alone, the rule
     references on the same episodes, and the CPU minutes of each phase (the cells of `scripts/v1_cells.sh`)."""
     import statistics
 
     rows = []
-    for recipe_dir in sorted((ROOT / V1).iterdir()) if (ROOT / V1).is_dir() else []:
+    for recipe_dir in sorted((ROOT / root).iterdir()) if (ROOT / root).is_dir() else []:
         if not recipe_dir.is_dir():
             continue
         succ = []
@@ -610,6 +611,7 @@ def efficiency_depth() -> str:
 TABLES: dict[str, Callable[[], str]] = {
     "headline": headline,
     "v1": v1,
+    "v1-ul-first": lambda: v1(V1_UL_FIRST),
     "ladder-oc": lambda: _ladder("ladder-oc"),
     "ladder-oc-l1x8": lambda: _ladder("ladder-oc-l1x8"),
     "ladder-aws": lambda: _ladder("ladder-aws"),

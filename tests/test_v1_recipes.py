@@ -84,6 +84,9 @@ def test_the_documented_best_settings_are_in_the_recipe_files() -> None:
     ul = load_recipe(shipped_recipe("unprotected_left"))
     assert ul.dataset.policy == "rule-history" and ul.dagger.teacher == "rule-history"
     assert ul.ppo.temperature == 1.0 and ul.ppo.env_kwargs == {"yield_prob": 0.25}
+    q = ul.ppo
+    assert (q.frames // q.frames_per_batch, q.slice_len, q.lr, q.privileged_critic, q.val_every) == (48, 128, 1e-4,
+                                                                                                   True, 8)
 
 
 @pytest.mark.parametrize("name", ["occluded_crossing", "unprotected_left"])
