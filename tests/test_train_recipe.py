@@ -191,6 +191,33 @@ def test_ppo_env_kwargs_are_validated_and_reach_only_the_training_envs() -> None
             parse_recipe({"env": "memdrive/UnprotectedLeft-v1", "ppo": {"env_kwargs": bad}})
 
 
+def test_ppo_env_kwargs_are_checked_without_building_an_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The recipe check uses the scenario's class-level config validation (over the id's registered kwargs)."""
+    import gymnasium
+
+    def no_make(*args: object, **kwargs: object) -> None:
+        raise AssertionError("parse_recipe built an env")
+
+    monkeypatch.setattr(gymnasium, "make", no_make)
+    r = parse_recipe({"env": ["memdrive/UnprotectedLeft-v1", "memdrive/UnprotectedLeft-v2"],
+                      "ppo": {"env_kwargs": {"yield_prob": 0.25}}})
+    assert r.ppo.env_kwargs == {"yield_prob": 0.25}
+    with pytest.raises(ValueError, match="memdrive/OccludedCrossing-v1 refuses .*unknown config key"):
+        parse_recipe({"env": "memdrive/OccludedCrossing-v1", "ppo": {"env_kwargs": {"yield_prob": 0.25}}})
+
+
+def test_scenario_validate_config_equals_the_constructors_config() -> None:
+    import gymnasium
+
+    from memdrive.unprotected_left import UnprotectedLeftEnv
+
+    env = gymnasium.make("memdrive/UnprotectedLeft-v1", yield_prob=0.3)
+    assert UnprotectedLeftEnv.validate_config({"reward_version": 1, "yield_prob": 0.3}) == env.unwrapped.config
+    env.close()
+    with pytest.raises(ValueError, match="yield_prob"):
+        UnprotectedLeftEnv.validate_config({"yield_prob": -1})
+
+
 def test_ppo_reward_overrides_are_validated_and_reach_the_training_envs() -> None:
     """ppo.reward overrides terms of PPO's training envs only; unknown terms and non-numbers are refused."""
     from compact_agent.train.ppo_envs import gym_train_env, train_env_kwargs

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import gymnasium
 import yaml
 
 from compact_agent.config import VARIANTS
@@ -167,29 +168,32 @@ class Recipe:
 
 
 def _check_ppo_env_kwargs(env_ids: list[str], kwargs: dict[str, Any]) -> None:
-    """Each recipe env must accept `ppo.env_kwargs` (the scenario validates its own config on construction)."""
-    from compact_agent.rollout import make_env
-
+    """Each recipe env must accept `ppo.env_kwargs`: checked by the scenario's own config validation, over the
+    id's registered kwargs, without building an env."""
     if not isinstance(kwargs, dict) or not all(isinstance(k, str) for k in kwargs):
         raise ValueError(f"ppo.env_kwargs: expected a mapping of scenario config keys, got {kwargs!r}")
     if "reward" in kwargs:
         raise ValueError("ppo.env_kwargs.reward: reward terms go in ppo.reward")
-    for env_id in env_ids:
+    for env_id in env_ids:  # registered memdrive ids (checked before)
+        spec = gymnasium.spec(env_id)
         try:
-            make_env(env_id, kwargs).close()
+            _scenario_class(env_id).validate_config({**spec.kwargs, **kwargs})
         except (ValueError, TypeError) as exc:
             raise ValueError(f"ppo.env_kwargs: {env_id} refuses {kwargs!r}: {exc}") from None
 
 
-def _check_val_metric(env_ids: list[str], metric: str) -> None:
-    """Go SR (and so `go_sr`, `success_go`) exists only for scenarios with a stop line (docs/metrics.md)."""
-    import gymnasium
+def _scenario_class(env_id: str) -> Any:
+    """The scenario class a registered memdrive id builds (its config checks and class attributes)."""
     from gymnasium.envs.registration import load_env_creator
 
+    entry = gymnasium.spec(env_id).entry_point
+    return load_env_creator(entry) if isinstance(entry, str) else entry
+
+
+def _check_val_metric(env_ids: list[str], metric: str) -> None:
+    """Go SR (and so `go_sr`, `success_go`) exists only for scenarios with a stop line (docs/metrics.md)."""
     for env_id in env_ids:  # registered memdrive ids (checked before): `stop_required` is a scenario class attribute
-        entry = gymnasium.spec(env_id).entry_point
-        scenario = load_env_creator(entry) if isinstance(entry, str) else entry
-        if not getattr(scenario, "stop_required", False):
+        if not getattr(_scenario_class(env_id), "stop_required", False):
             raise ValueError(f"ppo.val_metric={metric!r}: {env_id} has no stop line, so Go SR is undefined there; "
                              "use 'success'")
 

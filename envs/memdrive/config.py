@@ -156,13 +156,20 @@ class ConfigurableScenario:
         base = self._pending_config if self._pending_config is not None else self.config
         self._pending_config = self._validate({**base, **update})
 
-    def _validate(self, config: dict[str, Any]) -> dict[str, Any]:
-        spec = {**COMMON_SPEC, **self.SPEC}
-        unknown = sorted(set(config) - set(spec) - set(self._extra_keys()) - {"action_type"}, key=str)
+    @classmethod
+    def validate_config(cls, config: Mapping[str, Any]) -> dict[str, Any]:
+        """The full config these keys give (defaults filled in), checked as the constructor checks it, without
+        building an env; raises ValueError (UnknownConfigKeyError for a key the scenario does not have)."""
+        return cls._validate(dict(config))
+
+    @classmethod
+    def _validate(cls, config: dict[str, Any]) -> dict[str, Any]:
+        spec = {**COMMON_SPEC, **cls.SPEC}
+        unknown = sorted(set(config) - set(spec) - set(cls._extra_keys()) - {"action_type"}, key=str)
         if unknown:
             raise UnknownConfigKeyError(
-                f"unexpected keyword argument {unknown[0]!r}: unknown config key for {self.SCENARIO}; allowed keys: "
-                f"{sorted(set(spec) | set(self._extra_keys()) | {'action_type', 'render_mode'})}")
+                f"unexpected keyword argument {unknown[0]!r}: unknown config key for {cls.SCENARIO}; allowed keys: "
+                f"{sorted(set(spec) | set(cls._extra_keys()) | {'action_type', 'render_mode'})}")
         action_type = config.get("action_type", ACTION_TYPES[0])
         if not isinstance(action_type, str) or action_type not in ACTION_TYPES:
             raise ValueError(f"config action_type={action_type!r}: expected one of {ACTION_TYPES}")
@@ -170,15 +177,15 @@ class ConfigurableScenario:
         for key, (typ, lo, hi, default) in spec.items():
             out[key] = check_number(key, config[key], typ, lo, hi) if key in config else default
         out["action_type"] = action_type
-        for key in self._extra_keys():
-            out[key] = self._validate_extra(key, config.get(key))
-        self._validate_pairs(out)
+        for key in cls._extra_keys():
+            out[key] = cls._validate_extra(key, config.get(key))
+        cls._validate_pairs(out)
         sim, pol = out["simulation_frequency"], out["policy_frequency"]
         if sim % pol != 0:
             raise ValueError(f"config simulation_frequency={sim} must be a multiple of policy_frequency={pol}")
-        for key, (lo, hi) in {**COMMON_VALIDATED, **self.VALIDATED}.items():
+        for key, (lo, hi) in {**COMMON_VALIDATED, **cls.VALIDATED}.items():
             if key in config and not lo <= out[key] <= hi:
-                warnings.warn(f"memdrive {self.SCENARIO}: config {key}={out[key]} is outside [{lo}, {hi}], the range "
+                warnings.warn(f"memdrive {cls.SCENARIO}: config {key}={out[key]} is outside [{lo}, {hi}], the range "
                               "where the reference policies are validated (docs/scenarios.md); the expert's "
                               "success there is not guaranteed", ConfigRangeWarning, stacklevel=4)
         return out
@@ -187,7 +194,8 @@ class ConfigurableScenario:
     def _extra_keys(cls) -> tuple[str, ...]:
         return ("reward",)
 
-    def _validate_extra(self, key: str, value: Any) -> Any:
+    @classmethod
+    def _validate_extra(cls, key: str, value: Any) -> Any:
         if key != "reward" or value is None:
             return value
         if not isinstance(value, Mapping):
@@ -202,7 +210,8 @@ class ConfigurableScenario:
             out[str(term)] = float(v)
         return out
 
-    def _validate_pairs(self, config: dict[str, Any]) -> None:
+    @classmethod
+    def _validate_pairs(cls, config: dict[str, Any]) -> None:
         for key in config:
             if key.endswith("_min"):
                 base = key[:-4]

@@ -37,7 +37,8 @@ class OccludedCrossingEnv(MemDriveEnv):
     def _extra_keys(cls) -> tuple[str, ...]:
         return (*super()._extra_keys(), "occluders")
 
-    def _validate_extra(self, key: str, value: Any) -> Any:
+    @classmethod
+    def _validate_extra(cls, key: str, value: Any) -> Any:
         if key != "occluders":
             return super()._validate_extra(key, value)
         if value is None:
