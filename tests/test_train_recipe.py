@@ -208,7 +208,6 @@ def test_ppo_env_kwargs_are_checked_without_building_an_env(monkeypatch: pytest.
 
 def test_scenario_validate_config_equals_the_constructors_config() -> None:
     import gymnasium
-
     from memdrive.unprotected_left import UnprotectedLeftEnv
 
     env = gymnasium.make("memdrive/UnprotectedLeft-v1", yield_prob=0.3)
