@@ -55,10 +55,10 @@ def _env_label(env: Any) -> str:
 
 def pretrained_name(directory: str | os.PathLike[str]) -> str | None:
     """The shipped policy's name when `directory` is one of the package's pretrained directories."""
-    from compact_agent.pretrained import _root, index
+    from compact_agent.pretrained import index, package_root
 
     d = Path(directory).resolve()
-    root = Path(str(_root())).resolve()
+    root = Path(str(package_root())).resolve()
     if d.parent == root and d.name in index():
         return d.name
     return None

@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from compact_agent.bench.measure import load_average, machine_loaded
-    from compact_agent.bench.policy_latency import _Feed, record_observations
+    from compact_agent.bench.policy_latency import Feed, record_observations
     from compact_agent.config import CompactVAConfig
     from compact_agent.io import write_json
     from compact_agent.model.backbone import CompactVA
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                 model = CompactVA(cfg.replace(n_layers=depth, d_model=d, n_heads=d // 16)).eval()
                 params[(d, depth, cfg.variant)] = sum(p.numel() for p in model.parameters())
                 for b in args.batches:
-                    feeds[(d, depth, cfg.variant, b)] = _Feed(model, "fast", b, obs)
+                    feeds[(d, depth, cfg.variant, b)] = Feed(model, "fast", b, obs)
     times: dict[tuple[int, int, str, int], list[float]] = {k: [] for k in feeds}
     for _ in range(args.rounds):
         for key, feed in feeds.items():  # alternated: every configuration once per round

@@ -26,7 +26,7 @@ NOMINAL: dict[str, tuple[str, dict[str, Any]]] = {
 METRICS = ("success_rate", "collision_rate", "violation_rate", "timeout_rate")
 
 
-def _pct(x: float | None) -> str:
+def pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
                                          expert=None, progress=False, json_path=path,
                                          batch=1 if name == "rule-history" else args.batch)
             m = results[name]["metrics"]
-            lines.append(f"| {env_id.split('/')[1]} | {name} | " + " | ".join(_pct(m.get(k)) for k in METRICS) + " |")
+            lines.append(f"| {env_id.split('/')[1]} | {name} | " + " | ".join(pct(m.get(k)) for k in METRICS) + " |")
         for comp in (n for n in policies if "-compact-s" in n):
             short = comp.replace("-compact-", "-short-")
             if short not in results:

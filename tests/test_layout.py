@@ -25,3 +25,15 @@ def test_memdrive_never_imports_torch_or_compact_agent() -> None:
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             assert not any(n.split(".")[0] in ("torch", "compact_agent", "tensordict", "torchrl") for n in names), f
+
+
+def test_no_private_name_is_imported_from_another_module() -> None:
+    """A `_name` is its module's own; what another module needs is public (package, envs and scripts)."""
+    found = []
+    for top in ("compact_agent", "envs/memdrive", "scripts"):
+        for f in (ROOT / top).rglob("*.py"):
+            for node in ast.walk(ast.parse(f.read_text())):
+                if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+                    found += [f"{f.relative_to(ROOT)}: {node.module}.{a.name}" for a in node.names
+                              if a.name.startswith("_") and not a.name.startswith("__")]
+    assert found == []

@@ -72,7 +72,7 @@ def _stepper(model: Any, path: str, batch: int) -> Any:
     return Stepper(model, **kw) if batch == 1 else BatchStepper(model, batch, **kw)
 
 
-class _Feed:
+class Feed:
     """A stepper and the recorded observations it decides on (row i of a batch reads a shifted stream)."""
 
     def __init__(self, model: Any, path: str, batch: int, obs: list[dict[str, Any]]) -> None:
@@ -116,7 +116,7 @@ def policy_rss_worker(name: str, env_id: str | None, path: str, batch: int, deci
     model, env = resolve_named_model(name, env_id)
     obs = record_observations(env, 64)
     rss_before_kb = peak_rss_kb()
-    feed = _Feed(model, path, batch, obs)
+    feed = Feed(model, path, batch, obs)
     for _ in range(decisions):
         feed.decide()
     peak_kb = peak_rss_kb()
@@ -156,7 +156,7 @@ def bench_policies(names: list[str], env_id: str | None, rounds: int, decisions:
     try:
         for threads in thread_counts:
             torch.set_num_threads(threads)
-            feeds = {(n, p, b): _Feed(models[n], p, b, obs_by_env[envs[n]])
+            feeds = {(n, p, b): Feed(models[n], p, b, obs_by_env[envs[n]])
                      for n in names for p in paths for b in POLICY_BATCHES}
             per_round: dict[tuple[str, str, int], list[float]] = {k: [] for k in feeds}
             for _ in range(rounds):

@@ -30,7 +30,7 @@ from memdrive.metrics import aggregate, paired_difference, seed_level_difference
 
 from compact_agent.checks import require_int
 from compact_agent.evaluate import evaluate
-from compact_agent.experiments.suite import PAIRED_METRICS, _diff_cell, _pct, load_cell, slug
+from compact_agent.experiments.suite import PAIRED_METRICS, diff_cell, load_cell, pct, slug
 from compact_agent.io import atomic_path, write_json
 from compact_agent.rollout import EXPERT
 
@@ -267,7 +267,7 @@ def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Se
                 cost = _cost(run_dir, wall, cpu)
                 cost["resumed"] = (run_dir / "metrics.jsonl").is_file() and _was_resumed(run_dir)
                 cell = cell_eval(path, f"cell:{name}", policy, {"variant": v, "train_seed": s, "cost": cost})
-            _log(progress, f"cell {name}: success {_pct(cell['metrics']['success_rate'])}%")
+            _log(progress, f"cell {name}: success {pct(cell['metrics']['success_rate'])}%")
             cells[v][s] = cell
             if v == "compact":
                 for mode in interventions:
@@ -370,7 +370,7 @@ def _value(agg: Mapping[str, Any], m: str) -> str:
         return f"- (0/{den})"
     if m in MEANS:
         return f"{value:.2f} [{ci[0]:.2f}, {ci[1]:.2f}] (n={num})" if ci else f"{value:.2f} (n={num})"
-    return f"{_pct(value)} [{_pct(ci[0])}, {_pct(ci[1])}] ({num}/{den})"
+    return f"{pct(value)} [{pct(ci[0])}, {pct(ci[1])}] ({num}/{den})"
 
 
 def _pooled(p: Mapping[str, Any], m: str) -> str:
@@ -412,7 +412,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
                   "", "| variant | train seed | " + " | ".join(dheads) + " |", "|---|---|" + "---|" * len(dheads)]
         for v, row in summary["paired"].items():
             for s, rows in row.items():
-                lines.append(f"| {v} | {s} | " + " | ".join(_diff_cell(rows[m], m) for m in PAIRED_METRICS) + " |")
+                lines.append(f"| {v} | {s} | " + " | ".join(diff_cell(rows[m], m) for m in PAIRED_METRICS) + " |")
     if summary.get("seed_level"):
         lines += ["", f"Over training seeds, {summary['reference']} - variant: the difference of the means over "
                   "training seeds; the 95% interval resamples training seeds and episodes (points):", "",
@@ -420,7 +420,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
                   "|---|---|" + "---|" * len(SEED_LEVEL_METRICS)]
         for v, rows in summary["seed_level"].items():
             n = rows[SEED_LEVEL_METRICS[0]]["train_seeds"]
-            lines.append(f"| {v} | {n[0]}, {n[1]} | " + " | ".join(_diff_cell(rows[m], m) for m in SEED_LEVEL_METRICS)
+            lines.append(f"| {v} | {n[0]}, {n[1]} | " + " | ".join(diff_cell(rows[m], m) for m in SEED_LEVEL_METRICS)
                          + " |")
     if summary.get("interventions"):
         lines += ["", "Intent interventions on the trained `compact` cells (z_skill changed at inference only), "
@@ -430,8 +430,8 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         for mode, row in summary["interventions"].items():
             for s, agg in row.items():
                 lines.append(f"| {mode} | {s} | " + " | ".join(_value(agg, m) for m, _ in COLUMNS) + " | "
-                             + _diff_cell(agg["paired"]["success_rate"], "success_rate") + " | "
-                             + _diff_cell(agg["paired"]["go_sr"], "go_sr") + " |")
+                             + diff_cell(agg["paired"]["success_rate"], "success_rate") + " | "
+                             + diff_cell(agg["paired"]["go_sr"], "go_sr") + " |")
     return "\n".join(lines)
 
 

@@ -233,7 +233,8 @@ def summarise(
     }
 
 
-def _pct(x: float | None) -> str:
+def pct(x: float | None) -> str:
+    """A rate in percent with one decimal; '-' for an undefined rate."""
     return "-" if x is None else f"{100 * x:.1f}"
 
 
@@ -241,10 +242,11 @@ def _rate_cell(agg: Mapping[str, Any], m: str) -> str:
     value, ci, (num, den) = agg["metrics"][m], agg["ci95"][m], agg["counts"][m]
     if value is None:
         return f"- (0/{den})"
-    return f"{_pct(value)} [{_pct(ci[0])}, {_pct(ci[1])}] ({num}/{den})"
+    return f"{pct(value)} [{pct(ci[0])}, {pct(ci[1])}] ({num}/{den})"
 
 
-def _diff_cell(row: Mapping[str, Any], metric: str) -> str:
+def diff_cell(row: Mapping[str, Any], metric: str) -> str:
+    """One paired difference as a table cell: points (or seconds) with its 95% interval and the pair count."""
     if row["diff"] is None:
         return "- (0 pairs)"
     if metric in RATE_METRICS:
@@ -272,7 +274,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
             lines += ["", f"Paired by seed, policy - {summary['reference']} (rates in points, bootstrap 95% CI):",
                       "", "| policy | " + " | ".join(heads) + " |", "|---|" + "---|" * len(heads)]
             for policy, rows in pairs.items():
-                lines.append(f"| {policy} | " + " | ".join(_diff_cell(rows[m], m) for m in PAIRED_METRICS) + " |")
+                lines.append(f"| {policy} | " + " | ".join(diff_cell(rows[m], m) for m in PAIRED_METRICS) + " |")
     return "\n".join(lines)
 
 

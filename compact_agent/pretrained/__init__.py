@@ -26,19 +26,20 @@ WHEEL: tuple[str, ...] = (
 )
 
 
-def _root() -> Traversable:
+def package_root() -> Traversable:
+    """The folder of the shipped policies inside the installed package."""
     return resources.files(__name__)
 
 
 def index() -> dict[str, dict[str, Any]]:
     """name -> what the policy is and the held-out results it came with (every indexed policy)."""
-    f = _root() / INDEX
+    f = package_root() / INDEX
     return json.loads(f.read_text()) if f.is_file() else {}
 
 
 def installed(name: str) -> bool:
     """Whether this install holds the policy's weights (a wheel holds only `WHEEL`; a checkout holds all)."""
-    return (_root() / name / "model.safetensors").is_file()
+    return (package_root() / name / "model.safetensors").is_file()
 
 
 def pretrained_dir(name: str) -> Traversable:
@@ -50,4 +51,4 @@ def pretrained_dir(name: str) -> Traversable:
         raise ValueError(f"pretrained policy {name!r} is an ablation cell kept in the repository, not in the wheel "
                          f"(the wheel ships {list(WHEEL)}); clone the repository and `pip install -e .`, or load "
                          f"checkpoint:compact_agent/pretrained/{name} from the checkout")
-    return _root() / name
+    return package_root() / name

@@ -25,7 +25,7 @@ import numpy as np
 
 from memdrive.all_way_stop import EGO_BRAKE, AllWayStopEnv
 from memdrive.occluded_crossing import OccludedCrossingEnv
-from memdrive.unprotected_left import TURNER_WAIT, UnprotectedLeftEnv, _turner_polyline
+from memdrive.unprotected_left import TURNER_WAIT, UnprotectedLeftEnv, turner_polyline
 from memdrive.vehicles import BOX, LANE_WIDTH, STOP_BRAKE_START, Vehicle, route_from_polyline
 
 LONG_CROSS_LEN = 320.0  # m of cross street before the box on the slow vehicle's lane (the standard lane is 160)
@@ -231,7 +231,7 @@ DECISION_AFTER_RELEASE_S = 3.0
 
 def _long_turner_route() -> Any:
     """The opposing left-turner's path with LONG_TURNER_LEN more of approach down its lane (x = 0.3)."""
-    short = _turner_polyline()
+    short = turner_polyline()
     n = int(LONG_TURNER_LEN / 0.25)
     pre = np.stack([np.full(n, short[0, 0]), np.linspace(short[0, 1] + LONG_TURNER_LEN, short[0, 1], n,
                                                          endpoint=False)], 1)

@@ -16,7 +16,8 @@ YIELD_COMMITTED = 1.0  # m/s^2: a yielder counts as yielding once its stopping d
 TURNER_WAIT = (5.25, 0.3)  # waiting position (centre y, centre x) of the opposing left-turner
 
 
-def _turner_polyline() -> np.ndarray:
+def turner_polyline() -> np.ndarray:
+    """The left turner's path through the box, as a polyline of (x, y) points."""
     x0, y_wait = 0.3, 5.0
     straight = np.stack([np.full(60, x0), np.linspace(30.0, y_wait, 60)], 1)
     phi = np.linspace(np.pi, 1.5 * np.pi, 40)[1:]
@@ -52,7 +53,7 @@ class UnprotectedLeftEnv(MemDriveEnv):
                  **kwargs: Any) -> None:
         super().__init__(config, render_mode=render_mode, **kwargs)
         self.turner_route = self.map.add_route(
-            route_from_polyline("N-left-turner", 2, 1, _turner_polyline(), 30.0 - BOX, 25.0 + 7.0 * np.pi / 2 + 0.7))
+            route_from_polyline("N-left-turner", 2, 1, turner_polyline(), 30.0 - BOX, 25.0 + 7.0 * np.pi / 2 + 0.7))
         self.oncoming_route = self.map.index[(2, "straight")]
         self.ego_route_index = self.map.index[(0, "left")]
         conf = self.map.conflict(self.ego_route_index, self.oncoming_route)
