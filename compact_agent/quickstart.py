@@ -21,9 +21,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from memdrive import REFERENCE_POLICIES
+
 # A shipped recipe's name (resolved from the package data, so it works from a wheel) or a file.
 DEFAULT_RECIPE = "quickstart"
-REFERENCE_POLICIES = ("expert", "rule-history", "rule-memoryless")
 COLUMNS = ("success_rate", "go_sr", "stop_sr", "collision_rate", "violation_rate", "timeout_rate")
 
 

@@ -26,6 +26,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from memdrive import RULE_BASELINES
 from memdrive.metrics import aggregate, paired_difference, seed_level_difference
 
 from compact_agent.checks import require_int
@@ -209,7 +210,7 @@ def _write_summary(out: Path, summary: Mapping[str, Any]) -> None:
 
 def run_ladder(recipe_path: str | Path, variants: Sequence[str], train_seeds: Sequence[int], episodes: int,
                seed: int, out: str | Path, workers: int = 1, resume: bool = False,
-               baselines: Sequence[str] = ("rule-history", "rule-memoryless"), reference: str | None = None,
+               baselines: Sequence[str] = RULE_BASELINES, reference: str | None = None,
                overrides: Sequence[str] = (), progress: bool = True, batch: int = 1,
                interventions: Sequence[str] = (), device: str = "cpu", backend: str = "local",
                address: str | None = None, train_missing: bool = True) -> dict[str, Any]:
@@ -437,7 +438,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `compact-agent bench ladder`."""
-    from compact_agent.train.recipe import VARIANTS
+    from compact_agent.config import VARIANTS
 
     parser.add_argument("recipe", help="training recipe (YAML file or shipped name); only variant and seed change "
                                        "between cells")
@@ -452,7 +453,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the cells train (not a setting: cells may resume on another device)")
     parser.add_argument("--interventions", nargs="*", default=[], metavar="MODE",
                         help="intent interventions evaluated on every compact cell: mean shuffle randomize remove")
-    parser.add_argument("--baselines", nargs="*", default=["rule-history", "rule-memoryless"],
+    parser.add_argument("--baselines", nargs="*", default=list(RULE_BASELINES),
                         help="reference policies evaluated once on the same seeds (the expert always is)")
     parser.add_argument("--reference", default=None, help="variant the others are paired against (default compact)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

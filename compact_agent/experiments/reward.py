@@ -13,8 +13,8 @@ import sys
 from typing import Any
 
 import numpy as np
+from memdrive import REFERENCE_POLICIES
 
-REFERENCE = ("expert", "rule-history", "rule-memoryless")
 CONSTANT_BINS = {"always +3 m/s2": 6, "always +1 m/s2": 4}
 
 
@@ -66,7 +66,7 @@ def run_reward_bench(episodes: int, seed: int, versions: list[int], progress: bo
 
     from compact_agent.evaluate import evaluate
 
-    policies: dict[str, Any] = {p: p for p in REFERENCE}
+    policies: dict[str, Any] = {p: p for p in REFERENCE_POLICIES}
     policies.update({name: constant(b) for name, b in CONSTANT_BINS.items()})
     out: dict[str, Any] = {}
     for version in versions:

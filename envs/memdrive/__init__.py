@@ -59,7 +59,7 @@ register_envs()
 # published reward, -v1 is the other reward version, -v2 adds object velocities, and all stay supported.
 warnings.filterwarnings("ignore", message=r".*memdrive/\w+-v[01] is out of date", category=DeprecationWarning)
 
-from memdrive.experts import POLICY_NAMES, make_policy  # noqa: E402
+from memdrive.experts import POLICY_NAMES, REFERENCE_POLICIES, RULE_BASELINES, make_policy  # noqa: E402
 
-__all__ = ["ACCEL_BINS", "ALL_ENV_IDS", "ENV_IDS", "ENV_IDS_LONG", "ENV_IDS_V1", "ENV_IDS_V2", "INFO_KEYS", "POLICY_NAMES", "make_policy",
+__all__ = ["ACCEL_BINS", "ALL_ENV_IDS", "ENV_IDS", "ENV_IDS_LONG", "ENV_IDS_V1", "ENV_IDS_V2", "INFO_KEYS", "POLICY_NAMES", "REFERENCE_POLICIES", "RULE_BASELINES", "make_policy",
            "register_envs"]

@@ -20,6 +20,10 @@ from memdrive.scenario import ACCEL_BINS, STOP_ZONE, V_STOP
 from memdrive.vehicles import BOX, LANE_WIDTH, idm_accel
 
 POLICY_NAMES: tuple[str, ...] = ("expert", "rule-history", "rule-memoryless", "random")
+# The two rule references every learned policy is compared with: the memory they have, and none.
+RULE_BASELINES: tuple[str, ...] = ("rule-history", "rule-memoryless")
+# The references of a memory gap: the privileged expert and the two rules.
+REFERENCE_POLICIES: tuple[str, ...] = ("expert", *RULE_BASELINES)
 V_CRUISE = 8.0
 BRAKE_START = 2.0  # m/s^2: start braking for the stop point once v^2/(2d) exceeds this
 STOP_POINT = -1.0  # line offset the controller stops at
