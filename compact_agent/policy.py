@@ -208,7 +208,7 @@ def get_model(obj: Any) -> CompactVA:
     raise ValueError(f"{type(obj).__name__}: expected a CompactVA actor, critic or network")
 
 
-def get_module(actor: Any) -> CompactVAModule:
+def get_module(actor: torch.nn.Module) -> CompactVAModule:
     """The CompactVAModule (with make_tensordict_primer) inside an actor."""
     for m in actor.modules():
         if isinstance(m, CompactVAModule):
@@ -216,17 +216,17 @@ def get_module(actor: Any) -> CompactVAModule:
     raise ValueError(f"{type(actor).__name__}: no CompactVAModule inside")
 
 
-def make_critic(actor: Any, features: bool = False) -> CompactVAModule:
+def make_critic(actor: torch.nn.Module, features: bool = False) -> CompactVAModule:
     """Value module sharing the actor's network (and memory); writes "state_value" (and, with `features`, the
     [d] decision features the value head read as "critic_features")."""
     return CompactVAModule(get_model(actor), role="critic", features=features)
 
 
-def make_env_transforms(actor: Any) -> Compose:
+def make_env_transforms(actor: torch.nn.Module) -> Compose:
     """InitTracker + the state primer, to append to the env the actor runs in."""
     return Compose(InitTracker(), get_module(actor).make_tensordict_primer())
 
 
-def wrap_env(env: Any, actor: Any) -> TransformedEnv:
+def wrap_env(env: Any, actor: torch.nn.Module) -> TransformedEnv:
     """A torchrl env with the transforms the recurrent actor needs."""
     return TransformedEnv(env, make_env_transforms(actor))

@@ -16,9 +16,12 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
+
+if TYPE_CHECKING:
+    from compact_agent.train.recipe import Recipe
 
 DEFAULT_RECIPE = "occluded_crossing"
 
@@ -156,7 +159,7 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
     return {"step_s": sec, "gflop": flops / 1e9, "gflops": flops / sec / 1e9, **ceiling}
 
 
-def ppo_figures(actor: Any, recipe: Any, frames: int, threads: int, envs: int = 1) -> dict[str, float]:
+def ppo_figures(actor: Any, recipe: Recipe, frames: int, threads: int, envs: int = 1) -> dict[str, float]:
     """PPO throughput of the recipe's model: Collector frames/s over `envs` env copies (streaming: one new frame
     compressed per step), frames/s of one ClipPPOLoss epoch in recurrent mode over that batch (slices of
     `ppo.slice_len`), and frames/s of an iteration as the recipe runs it (collection + `ppo.epochs` epochs)."""

@@ -26,6 +26,8 @@ from compact_agent.data import ROW_KEYS, BCData, load_rows
 from compact_agent.policy import get_model
 
 if TYPE_CHECKING:
+    from compact_agent.model.backbone import CompactVA
+    from compact_agent.train.recipe import Recipe
     from compact_agent.train.run import Run
 
 TOKENIZER_FILE = "tokenizer.json"
@@ -83,7 +85,7 @@ def read_rows(path: Path) -> TensorDict:
 # ----------------------------------------------------------------------------------------------- helpers
 
 
-def make_model(env: Any, recipe: Any) -> Any:
+def make_model(env: Any, recipe: Recipe) -> CompactVA:
     """A fresh actor for `env` with the recipe's variant and model configuration."""
     from compact_agent.policy import make_actor
     from compact_agent.train.recipe import model_config
@@ -107,7 +109,7 @@ def make_optimizer(model: torch.nn.Module, lr: float, weight_decay: float) -> to
                               {"params": no_decay, "weight_decay": 0.0}], lr=lr)
 
 
-def codebook_stats(model: Any) -> dict[str, float]:
+def codebook_stats(model: CompactVA) -> dict[str, float]:
     """Codebook utilisation of the VQ latent (empty for variants without one)."""
     latent = getattr(model, "latent", None)
     vq = getattr(latent, "vq", None) if latent is not None else None

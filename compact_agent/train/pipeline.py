@@ -9,10 +9,14 @@ import random
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from compact_agent.io import atomic_write_text, sha256_file, write_json
 from compact_agent.train.run import Run
+
+if TYPE_CHECKING:
+    from compact_agent.model.backbone import CompactVA
+    from compact_agent.train.recipe import Recipe
 
 # How the held-out evaluation is spread over envs and processes, not what it computes (the per-seed records
 # are equal, tested): a resumed run or ladder may change them.
@@ -28,19 +32,19 @@ def recipe_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [path] if a != b and not path.endswith(RESULT_NEUTRAL_KEYS) else []
 
 
-def dataset_root(recipe: Any, out: Path) -> Path:
+def dataset_root(recipe: Recipe, out: Path) -> Path:
     """The Minari datasets root of a run: `dataset.root`, or `<out>/data`."""
     return Path(recipe.dataset.root) if recipe.dataset.root is not None else out / "data"
 
 
-def dataset_path(recipe: Any, out: Path, env_id: str) -> Path:
+def dataset_path(recipe: Recipe, out: Path, env_id: str) -> Path:
     """Where the dataset of `env_id` lives: `<dataset root>/<env namespace>/<scenario>/<policy>-v0`."""
     from compact_agent.dataset_ids import default_dataset_id
 
     return dataset_root(recipe, out) / default_dataset_id(env_id, recipe.dataset.policy)
 
 
-def collect_datasets(recipe: Any, out: Path, progress: bool = True, backend: str = "local",
+def collect_datasets(recipe: Recipe, out: Path, progress: bool = True, backend: str = "local",
                      address: str | None = None) -> tuple[dict[str, str], dict[str, float]]:
     """Collect each env's expert dataset unless it already exists (resuming an interrupted collection);
     return every env's dataset path and the wall seconds of those collected now."""
@@ -71,7 +75,7 @@ def ensure_datasets(run: Run) -> dict[str, str]:
     return paths
 
 
-def build_actor(recipe: Any) -> Any:
+def build_actor(recipe: Recipe) -> Any:
     """A fresh actor for the recipe's first env, variant and model overrides (seeded by the caller)."""
     from compact_agent.rollout import make_env
     from compact_agent.train.bc import make_model
@@ -83,7 +87,7 @@ def build_actor(recipe: Any) -> Any:
         env.close()
 
 
-def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = True,
+def train(recipe: Recipe, out: str | Path, resume: bool = False, progress: bool = True,
           device: str = "cpu") -> dict[str, Any]:
     """Run a validated recipe in `out` (or continue it with resume=True); return the summary.
 
@@ -157,7 +161,7 @@ def train(recipe: Any, out: str | Path, resume: bool = False, progress: bool = T
     return summary
 
 
-def _checked_out_dir(recipe: Any, out: Path, resume: bool) -> Path | None:
+def _checked_out_dir(recipe: Recipe, out: Path, resume: bool) -> Path | None:
     """The latest checkpoint of the run in `out` (None if new); refuses a resume with another recipe and a new
     run over an existing one."""
     from compact_agent.saving import latest_checkpoint
@@ -178,7 +182,7 @@ def _checked_out_dir(recipe: Any, out: Path, resume: bool) -> Path | None:
     return latest
 
 
-def _seed_and_threads(recipe: Any) -> Any:
+def _seed_and_threads(recipe: Recipe) -> Any:
     """Seed python, numpy and torch from the recipe, set its torch threads; return the run's numpy Generator."""
     import numpy as np
     import torch
@@ -214,7 +218,7 @@ def _phase(phases: dict[str, Any], name: str, logger: Any) -> Iterator[None]:
     print(f"[train] {name}: done in {wall / 60:.1f} min wall, {cpu / 60:.1f} CPU-min", flush=True)
 
 
-def load_init_weights(model: Any, init: str) -> None:
+def load_init_weights(model: CompactVA, init: str) -> None:
     """Load the weights of `init` ("pretrained:NAME" or "checkpoint:PATH") into `model`, whose config must match."""
     from compact_agent.policy import get_model
     from compact_agent.saving import load_model, load_pretrained

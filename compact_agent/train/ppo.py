@@ -200,6 +200,9 @@ def train_ppo(run: Run) -> None:
     from compact_agent.policy import get_module
 
     p: PPOSpec = run.recipe.ppo
+    actor = run.actor
+    if actor is None:
+        raise ValueError("train_ppo: the run has no actor (BC builds it, or init: gives its weights)")
     learner = Learner(run)
     done_frames, it = run.state["ppo_frames"], run.state["ppo_iter"]
     collector, env = make_collector(run, ppo_seed(run.recipe.seed, it), p.frames - done_frames)
@@ -230,7 +233,7 @@ def train_ppo(run: Run) -> None:
                 _select(run, ckpt, it, **save_kw)
             collector.update_policy_weights_()
     finally:
-        get_module(run.actor).temperature = 1.0
+        get_module(actor).temperature = 1.0
         bar.close()
         collector.shutdown()
         if env is not None and not env.is_closed:  # the collector closes a ParallelEnv itself

@@ -7,9 +7,12 @@ critic, the env's right-of-way flag; the actor's state transforms are added to t
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
+
+if TYPE_CHECKING:
+    from compact_agent.train.recipe import PPOSpec
 
 INFO_KEYS = ("arrived", "crashed", "violation")
 # What the privileged critic reads of memdrive's info: whether the ego has the right of way now. The actor
@@ -17,7 +20,7 @@ INFO_KEYS = ("arrived", "crashed", "violation")
 PRIVILEGED_KEYS = ("right_of_way",)
 
 
-def train_env_kwargs(p: Any) -> dict[str, Any]:
+def train_env_kwargs(p: PPOSpec) -> dict[str, Any]:
     """The scenario kwargs of PPO's training envs: `ppo.env_kwargs`, plus `ppo.reward` as the `reward` key."""
     return {**p.env_kwargs, **({"reward": dict(p.reward)} if p.reward else {})}
 
@@ -79,7 +82,7 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
     return env
 
 
-def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: Any, total_frames: int,
+def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: PPOSpec, total_frames: int,
                        kwargs: dict[str, Any]) -> Any:
     """A torchrl RayCollector of `p.collectors` collectors, each on its own envs (seeded apart) with a copy
     of the actor; batches are stacked, one row per collector and env. Joins the Ray at RAY_ADDRESS, or

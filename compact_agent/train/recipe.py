@@ -20,6 +20,8 @@ from compact_agent.train.schema import build, check_bounds, coerce, field_types,
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
+    from compact_agent.config import CompactVAConfig
+
 DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
 # PPO model selection scores (`ppo.val_metric`): success rate; Go SR (a stop-required episode counts only if the
 # ego left within t_tol of its right of way, docs/metrics.md); their mean, which charges a late departure half
@@ -226,7 +228,7 @@ def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def model_config(recipe: Recipe) -> Any:
+def model_config(recipe: Recipe) -> CompactVAConfig:
     """The CompactVAConfig a recipe describes: `CompactVAConfig.small(variant)` + `model:`."""
     from compact_agent.config import CompactVAConfig
 
