@@ -94,7 +94,7 @@ def run_policy_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkp
     groups = 1 if intent in _SEQUENTIAL_INTENTS else min(workers, len(policy_tasks))
     args = (env_id, dict(env_kwargs or {}), checkpoint, batch, config, keep_infos, intent, device)
     chunks = [(args, policy_tasks[g::groups]) for g in range(groups)]
-    from compact_agent.rollout import run_tasks
+    from compact_agent.workers import run_tasks
 
     results: list[Result] = []
     for _, res in run_tasks(_run_batched_chunk, chunks, workers, what="evaluation worker", backend=backend,

@@ -374,7 +374,7 @@ def _run_tasks(
         # The package's one worker pool: a worker that dies (SIGKILL, out of memory) costs only the
         # episodes it held, which run again on a fresh worker; staged episodes are seeded and written
         # atomically, so the dataset equals an uninterrupted run's.
-        from compact_agent.rollout import run_tasks
+        from compact_agent.workers import run_tasks
 
         for _, (index, arrays) in run_tasks(_worker_episode, todo, workers, init=_worker_init,
                                             initargs=(cfg.env_id, cfg.policy), what="collection worker",

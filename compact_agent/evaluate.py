@@ -44,9 +44,9 @@ from compact_agent.rollout import (
     resolve_policy,
     run_episode,
     set_intent_intervention,
-    torch_threads,
 )
 from compact_agent.rollout import policy_label as _policy_label
+from compact_agent.workers import torch_threads
 
 
 class _Runner:
@@ -160,7 +160,7 @@ def _run_unbatched(runner: _Runner, tasks: list[tuple[str, int, int]], init_args
             pickle.dumps(spec)
         except (pickle.PicklingError, AttributeError, TypeError) as exc:
             raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
-    from compact_agent.rollout import run_tasks
+    from compact_agent.workers import run_tasks
 
     for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
                             what="evaluation worker", backend=backend, address=address):

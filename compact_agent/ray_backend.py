@@ -1,7 +1,7 @@
-"""The Ray backend of `rollout.run_tasks`: the same picklable tasks as Ray tasks, on a local Ray or a cluster.
+"""The Ray backend of `workers.run_tasks`: the same picklable tasks as Ray tasks, on a local Ray or a cluster.
 
 Ray is optional (the `ray` extra) and imported only here and by the PPO collector (`train/ppo.py`). A task
-runs `init(*initargs)` once per worker process and job (`rollout.run_tasks` passes the same worker set-up the
+runs `init(*initargs)` once per worker process and job (`workers.run_tasks` passes the same worker set-up the
 local pool runs: one torch thread, then the job's init), then `fn(task)`,
 so every caller of `run_tasks` (eval, collect, bench suite, the ladder) gets the same results on both backends.
 """

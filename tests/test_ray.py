@@ -19,10 +19,10 @@ import pytest
 ray = pytest.importorskip("ray")
 pytestmark = pytest.mark.ray  # `make test-ray` (Ray's workers start slowly: kept out of `make test`)
 
-from test_rollout import _always_die, _raise, _square_or_die, _threads  # noqa: E402
 from test_train_e2e import data_root, tiny_recipe  # noqa: E402,F401  (data_root: the module-scoped fixture)
+from test_workers import _always_die, _raise, _square_or_die, _threads  # noqa: E402
 
-from compact_agent.rollout import WorkerDied, run_tasks  # noqa: E402
+from compact_agent.workers import WorkerDied, run_tasks  # noqa: E402
 
 ENV = memdrive.ENV_IDS[1]
 TESTS = Path(__file__).resolve().parent

@@ -117,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # A missing extra and a worker pool that lost its workers are reported in one line; other errors
         # of these types are bugs and keep their traceback.
         from compact_agent.ray_backend import MissingExtraError
-        from compact_agent.rollout import WorkerDied
+        from compact_agent.workers import WorkerDied
 
         if isinstance(exc, (MissingExtraError, WorkerDied)):
             print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)

@@ -191,7 +191,7 @@ def _train_on_ray(recipe_data: Mapping[str, Any], variants: Sequence[str], train
 
         collect_datasets(cell_recipe(recipe_data, *todo[0], out), out, progress=False, backend="ray",
                          address=address)
-        from compact_agent.rollout import run_tasks
+        from compact_agent.workers import run_tasks
 
         jobs = [(recipe_data, v, s, str(out), device, False) for v, s in todo]
         for _, (name, wall, cpu) in run_tasks(_train_cell, jobs, workers, what="ladder cell", backend="ray",

@@ -1,4 +1,4 @@
-"""The worker pool (compact_agent.rollout): a dead worker's tasks run again, results equal a clean run's,
+"""The worker pool (compact_agent.workers): a dead worker's tasks run again, results equal a clean run's,
 repeated deaths stop with a one-line error, workers use one torch thread; `eval --workers 2` survives a
 SIGKILLed worker."""
 
@@ -16,7 +16,7 @@ import memdrive
 import pytest
 from test_reliability_crash import CHILD_ENV, _children
 
-from compact_agent.rollout import WorkerDied, run_tasks
+from compact_agent.workers import WorkerDied, run_tasks
 
 ENV = memdrive.ENV_IDS[1]
 
