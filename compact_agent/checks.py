@@ -28,3 +28,19 @@ def resolve_device(name: str) -> Any:
         raise ValueError(f"--device cuda: CUDA is not available (torch {torch.__version__}, {build}); "
                          "use --device cpu or --device auto")
     return torch.device(name)
+
+
+def set_torch_threads(threads: int | None) -> None:
+    """Set torch's intra-op threads for the process (None: leave them); the loaders' default 1 is the fast path
+    for one decision at a time (a few ms a step instead of hundreds with torch's default on a shared machine)."""
+    check_threads(threads)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def check_threads(threads: int | None) -> None:
+    """A torch thread count must be an int >= 1 (or None: leave torch's setting)."""
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads={threads!r}: expected an int >= 1, or None to leave torch's setting")

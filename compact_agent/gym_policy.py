@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from compact_agent.checks import check_threads, set_torch_threads
 from compact_agent.rollout import EXPERT, Policy, resolve_policy, to_env_action
 
 _TORCH_PREFIXES = ("pretrained:", "checkpoint:", "sb3:")
@@ -139,15 +140,12 @@ def load_policy(spec: str, env: Any, *, threads: int | None = 1, device: str = "
     instead of hundreds with torch's default on a shared machine); None leaves torch as it is.
     `allow_unverified` loads a checkpoint without `checksums.json`.
     """
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise ValueError(f"threads={threads!r}: expected an int >= 1, or None to leave torch's setting")
+    check_threads(threads)
     if not isinstance(spec, str) or not spec:
         raise ValueError(f"policy {spec!r}: expected a name such as 'pretrained:NAME', 'checkpoint:PATH' or "
                          f"{EXPERT!r}")
-    if threads is not None and spec.startswith(_TORCH_PREFIXES):
-        import torch
-
-        torch.set_num_threads(threads)
+    if spec.startswith(_TORCH_PREFIXES):
+        set_torch_threads(threads)
     if spec.startswith(("pretrained:", "checkpoint:")):
         from compact_agent.checks import resolve_device
         from compact_agent.saving import load_model

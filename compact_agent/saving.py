@@ -163,11 +163,15 @@ def seal(path: str | os.PathLike[str]) -> dict[str, str]:
     return sums
 
 
-def load_pretrained(name: str) -> CompactVAActor:
-    """A shipped pretrained policy by name (`compact-agent pretrained` lists them)."""
+def load_pretrained(name: str, threads: int | None = 1) -> CompactVAActor:
+    """A shipped pretrained policy by name (`compact-agent pretrained` lists them). `threads`: torch's intra-op
+    threads for the process, as in `load_policy` (1, the fast path for one env; None leaves them)."""
     from importlib.resources import as_file
 
+    from compact_agent.checks import set_torch_threads
     from compact_agent.pretrained import pretrained_dir
+
+    set_torch_threads(threads)
 
     with as_file(pretrained_dir(name)) as path:
         return load(path)

@@ -172,10 +172,14 @@ class BatchStepper:
 
 
 def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True,
-                 device: str = "cpu") -> Stepper:
+                 device: str = "cpu", threads: int | None = 1) -> Stepper:
     """A Stepper from a checkpoint directory, `checkpoint:PATH` or `pretrained:NAME` (on `device`); with
-    `env`, checks that it was trained for the env's scenario and observation/action layout."""
+    `env`, checks that it was trained for the env's scenario and observation/action layout. `threads`: torch's
+    intra-op threads for the process, as in `load_policy` (None leaves them)."""
+    from compact_agent.checks import set_torch_threads
     from compact_agent.scenarios import check_fits, checkpoint_path
+
+    set_torch_threads(threads)
 
     path = checkpoint_path(path)
     if env is not None:

@@ -54,11 +54,7 @@ def test_no_reference_to_documents_outside_the_repository() -> None:
     assert not hits, f"references to the design document outside the repository: {hits}"
 
 
-# Pages another branch owns: they are held to these rules once their owner has edited them (the README and every
-# other page already are). docs/scenarios.md still cites the notebook in two sentences of its text.
-OWNED_ELSEWHERE: set[str] = set()
-USER_PAGES = [p for p in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
-              if str(p.relative_to(ROOT)) not in OWNED_ELSEWHERE]
+USER_PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 
 def test_no_lab_notebook_in_the_user_docs() -> None:

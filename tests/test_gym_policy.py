@@ -56,6 +56,20 @@ def test_load_policy_drives_a_gym_loop_on_one_torch_thread(restore_threads: Any)
         ca.load_policy(OC, env, threads=0)
 
 
+@pytest.mark.parametrize("load", [lambda **kw: ca.load_stepper(OC, **kw),
+                                  lambda **kw: ca.load_pretrained(OC.removeprefix("pretrained:"), **kw)],
+                         ids=["load_stepper", "load_pretrained"])
+def test_the_other_loaders_take_the_one_thread_fast_path_too(restore_threads: Any, load: Any) -> None:
+    torch.set_num_threads(2)
+    load()
+    assert torch.get_num_threads() == 1
+    torch.set_num_threads(2)
+    load(threads=None)
+    assert torch.get_num_threads() == 2
+    with pytest.raises(ValueError, match="threads=True"):
+        load(threads=True)
+
+
 def test_predict_on_a_dummy_vec_env_matches_independent_episodes() -> None:
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor

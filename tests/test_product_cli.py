@@ -186,3 +186,16 @@ def test_step_events_name_what_rose() -> None:
     assert step_events(before, {**before, "ego_entered": True, "violation": True}) == [
         "departed (crossed the line)", "VIOLATION"]
     assert step_events(before, before) == []
+
+
+def test_output_into_a_closed_pipe_ends_quietly() -> None:
+    """`compact-agent pretrained NAME | head`: the reader is gone; no traceback, no error line, exit 141."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "compact_agent.cli", "pretrained", "occluded-crossing", "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()  # before the command writes anything
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141 and err == ""

@@ -43,8 +43,6 @@ def test_readme_has_the_four_snippets() -> None:
     assert "load_pretrained(" in BLOCKS[2] and "make_policy(" in BLOCKS[3]
 
 
-@pytest.mark.skipif(not hasattr(compact_agent, "load_policy"),
-                    reason="compact_agent.load_policy is not in this checkout yet (another branch adds it)")
 def test_gymnasium_and_sb3_snippets_run() -> None:
     pytest.importorskip("stable_baselines3")
     scope: dict[str, Any] = {"__name__": "readme"}

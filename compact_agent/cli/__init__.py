@@ -103,10 +103,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         os.environ[ALLOW_UNVERIFIED_ENV] = "1"  # read by every checkpoint load, inherited by the workers
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a closed pipe fails here, inside the handlers below, not at interpreter exit
+        return code
     except (UsageError, FileNotFoundError, ValueError) as exc:
         print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `compact-agent pretrained NAME | head`: the reader left; nothing to report
+        # Python would flush stdout again at exit and fail once more: point it at /dev/null first.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a shell reports a command killed by it
     except OSError as exc:  # a full disk, a read-only directory: the writers leave the previous files intact
         print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
         return 1
