@@ -578,6 +578,22 @@ def efficiency_policies() -> str:
                    "compact b32 ms", "dense / compact b32"], rows) + f"\nSource: `{rel}`.\n"
 
 
+def efficiency_ops() -> str:
+    """Aten ops per decision (batch 1) and the allocator peak of one decision, per shipped policy and path."""
+    rel = "docs/results/efficiency-v1/policies.json"
+    rows_in = [r for r in _read(rel)["rows"] if r["threads"] == 1]
+    by = {(r["policy"], r["path"], r["batch"]): r for r in rows_in}
+    rows = []
+    for policy in dict.fromkeys(r["policy"] for r in rows_in):
+        first = next(r for r in rows_in if r["policy"] == policy)
+        ops = [f"{by[(policy, p, 1)]['aten_ops']:.0f}" if "aten_ops" in by.get((policy, p, 1), {}) else "-"
+               for p in ("reference", "fast", "fast-trace")]
+        alloc = [" / ".join(f"{by[(policy, p, b)]['alloc_peak_mb']:.2f}" for p in ("reference", "fast")) for b in (1, 32)]
+        rows.append([f"`{policy.split(':', 1)[1]}`", first["variant"], str(first["memory_tokens"]), *ops, *alloc])
+    return _table(["policy", "variant", "memory tokens", "ops reference", "ops fast", "ops fast-trace",
+                   "alloc MB b1 reference / fast", "alloc MB b32 reference / fast"], rows) + f"\nSource: `{rel}`.\n"
+
+
 def efficiency_compile() -> str:
     """The OccludedCrossing headline pair per decision on every path, the torch.compile'd one included."""
     rel = "docs/results/efficiency-v1/compile-oc.json"
@@ -612,6 +628,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "headline": headline,
     "v1": v1,
     "v1-ul-first": lambda: v1(V1_UL_FIRST),
+    "efficiency-ops": efficiency_ops,
     "ladder-oc": lambda: _ladder("ladder-oc"),
     "ladder-oc-l1x8": lambda: _ladder("ladder-oc-l1x8"),
     "ladder-aws": lambda: _ladder("ladder-aws"),
