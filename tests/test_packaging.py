@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -134,8 +135,9 @@ def _fresh_venv(root: Path, wheel: Path) -> Path:
     return python
 
 
-@pytest.mark.slow
 def test_wheel_works_outside_the_checkout(tmp_path: Path) -> None:
+    """Built, installed in a fresh venv and run outside the checkout (~30 CPU-s): the shipped recipes and
+    policies, a tiny training run, an evaluation and the README's python snippets."""
     # Build from a copy: `pip wheel` writes build/ and *.egg-info next to pyproject.toml.
     src = tmp_path / "src"
     src.mkdir()
@@ -178,3 +180,8 @@ def test_wheel_works_outside_the_checkout(tmp_path: Path) -> None:
     _run(["-m", "compact_agent.cli", "eval", "--env", ENV, "--policy", f"checkpoint:{run / 'checkpoints' / 'final'}",
           "--episodes", "1", "--expert", "none", "--no-progress", "--json", str(out)], work, python)
     assert json.loads(out.read_text())["episodes"] == 1
+    # The README's python snippets, as a new user pastes them into one script, run from the wheel.
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    (work / "readme.py").write_text("\n".join(blocks))
+    printed = _run(["readme.py"], work, python).stdout
+    assert "arrived:" in printed and printed.strip().splitlines()[-1] in ("0.0", "1.0")
