@@ -24,7 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 INDEX = ROOT / "compact_agent" / "pretrained" / "index.json"
 V1 = "docs/results/v1"  # the v1 recipes' cells (scripts/v1_cells.sh), per recipe and training seed
-V1_UL_FIRST = "docs/results/v1-ul-first"  # the first unprotected_left recipe's cells (16-step PPO), since replaced
+V1_UL_FIRST = "docs/results/v1-ul-first"
+# Each v1 recipe's shipped dense twin (an older recipe's policy) on the same report seeds.
+V1_DENSE = "docs/results/v1-dense-twins"
+DENSE_TWIN = {"occluded_crossing": "oc-dense-s0", "all_way_stop": "aws-dense-s0", "unprotected_left": "ul-dense-s0"}  # the first unprotected_left recipe's cells (16-step PPO), since replaced
 BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
 
 
@@ -436,13 +439,26 @@ def v1(root: str = V1) -> str:
             bc = pct(ev.get("bc", ev["final"])["metrics"]["success_rate"])  # without PPO, final is BC + DAgger
             refs = [pct(ev[b]["metrics"]["success_rate"]) if b in ev else "-" for b in ("rule-history", "rule-memoryless")]
             rows.append([f"`{recipe_dir.name}`", cell.name, pct_ci(m, ci, "success_rate"), pct(m.get("go_sr")),
-                         pct(m["collision_rate"]), bc, *refs, *cpu, f"`{rel}/eval.json`"])
+                         pct(m["collision_rate"]), bc, *refs, _dense_twin(recipe_dir.name, _read(f"{rel}/recipe.json")["eval"]), *cpu,
+                         f"`{rel}/eval.json`"])
         if len(succ) > 1:
             rows.append([f"`{recipe_dir.name}`", f"mean +- sd ({len(succ)} seeds; worst {pct(min(succ))})",
-                         f"{pct(statistics.mean(succ))} +- {pct(statistics.stdev(succ))}", *["-"] * 11, "-"])
+                         f"{pct(statistics.mean(succ))} +- {pct(statistics.stdev(succ))}", *["-"] * 12, "-"])
     head = ["recipe", "training seed", "success % [95% CI]", "Go SR %", "collision %", "BC + DAgger success %",
-            "rule-history %", "rule-memoryless %", *(f"{k} CPU-min" for k in PHASES), "total CPU-min", "source"]
+            "rule-history %", "rule-memoryless %", "shipped dense twin %", *(f"{k} CPU-min" for k in PHASES),
+            "total CPU-min", "source"]
     return _table(head, rows)
+
+
+def _dense_twin(recipe: str, ev: Mapping[str, Any]) -> str:
+    """The recipe's shipped dense twin on the same report seeds (checked: the same episode seeds)."""
+    name = DENSE_TWIN.get(recipe)
+    if name is None or not (RESULTS / "v1-dense-twins" / f"{name}.json.gz").is_file():
+        return "-"
+    twin = _read(f"{V1_DENSE}/{name}.json")
+    if (twin["seed"], twin["episodes"]) != (ev["seed"], ev["episodes"]):
+        raise ValueError(f"{V1_DENSE}/{name}: seeds {twin['seed']}+{twin['episodes']} differ from the cell's")
+    return f"{pct(twin['metrics']['success_rate'])} (`{name}`)"
 
 
 def config_ranges_headline() -> str:
