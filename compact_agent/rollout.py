@@ -68,7 +68,7 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
 
                 directory = checkpoint_dir(path)
                 check_fits(directory, env, label=label)  # another scenario or layout: one line naming it
-                return load_stepper(directory, env, device=str(resolve_device(device)))
+                return load_stepper(directory, env, device=str(resolve_device(device)), threads=None)
             try:
                 import importlib
 

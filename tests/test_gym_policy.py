@@ -151,3 +151,12 @@ def test_training_checkpoints_always_carry_checksums(tmp_path: Path, tiny_config
                          np_rng=np.random.default_rng(0))
     assert set(json.loads((ck / "checksums.json").read_text())) == {"config.json", "model.safetensors"}
     ca.load_policy(f"checkpoint:{tmp_path / 'run'}", gym.make("memdrive/AllWayStop-v0"))  # a run dir: its latest
+
+
+def test_running_a_checkpoint_inside_the_package_leaves_torch_threads_alone(restore_threads: Any) -> None:
+    """Only the public loaders choose threads: evaluation, training init and the ladder keep the recipe's."""
+    from compact_agent.rollout import resolve_policy
+
+    torch.set_num_threads(2)
+    resolve_policy(OC, gym.make("memdrive/OccludedCrossing-v0"))
+    assert torch.get_num_threads() == 2

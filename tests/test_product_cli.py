@@ -199,3 +199,15 @@ def test_output_into_a_closed_pipe_ends_quietly() -> None:
     p.stdout.close()  # before the command writes anything
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 141 and err == ""
+
+
+def test_a_broken_pipe_that_is_not_stdout_is_reported(capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from compact_agent.cli import _dispatch
+
+    def run(args: argparse.Namespace) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+    assert _dispatch(argparse.Namespace(command="eval", _run=run)) == 1
+    assert "compact-agent eval: error: [Errno 32] Broken pipe" in capsys.readouterr().err

@@ -102,17 +102,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         from compact_agent.io import ALLOW_UNVERIFIED_ENV
 
         os.environ[ALLOW_UNVERIFIED_ENV] = "1"  # read by every checkpoint load, inherited by the workers
+    code = _dispatch(args)
+    # Buffered output is written here at the latest, inside this process's handling, not at interpreter exit.
+    return (code or 141) if _stdout_closed() else code
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    """Run the parsed command; bad input and known failures become one line on stderr and an exit code."""
     try:
-        code = int(args._run(args) or 0)
-        sys.stdout.flush()  # a closed pipe fails here, inside the handlers below, not at interpreter exit
-        return code
+        return int(args._run(args) or 0)
     except (UsageError, FileNotFoundError, ValueError) as exc:
         print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except BrokenPipeError:  # `compact-agent pretrained NAME | head`: the reader left; nothing to report
-        # Python would flush stdout again at exit and fail once more: point it at /dev/null first.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 141  # 128 + SIGPIPE, as a shell reports a command killed by it
+    except BrokenPipeError as exc:
+        if _stdout_closed(after_error=True):  # `compact-agent pretrained NAME | head`: the reader left
+            return 141  # 128 + SIGPIPE, as a shell reports a command killed by it
+        print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except OSError as exc:  # a full disk, a read-only directory: the writers leave the previous files intact
         print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
         return 1
@@ -129,6 +135,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)
             return 1
         raise
+
+
+def _stdout_closed(after_error: bool = False) -> bool:
+    """Flush stdout; True if that fails because its reader has gone (or, `after_error`, a write already failed
+    and the reader is gone), and then stdout points at /dev/null so that Python's own flush at exit does not
+    fail again."""
+    try:
+        sys.stdout.flush()
+        gone = after_error and _reader_gone(sys.stdout.fileno())
+    except BrokenPipeError:
+        gone = True
+    except (AttributeError, OSError, ValueError):  # stdout replaced by an object without a file descriptor
+        return False
+    if gone:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return gone
+
+
+def _reader_gone(fd: int) -> bool:
+    """Whether `fd` is a pipe whose reading end is closed (poll reports an error on it); False elsewhere."""
+    import select
+
+    if not hasattr(select, "poll"):
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(ev & select.POLLERR for _, ev in poller.poll(0))
 
 
 if __name__ == "__main__":

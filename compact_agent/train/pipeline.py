@@ -225,7 +225,7 @@ def load_init_weights(model: CompactVA, init: str) -> None:
 
     kind, ref = init.split(":", 1)
     # The package's loaders: checksums verified, safetensors only; pretrained_dir names the valid names.
-    source = get_model(load_pretrained(ref)) if kind == "pretrained" else load_model(ref)
+    source = get_model(load_pretrained(ref, threads=None)) if kind == "pretrained" else load_model(ref)
     theirs, ours = source.cfg.to_dict(), model.cfg.to_dict()
     diff = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
     if diff:
