@@ -24,10 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 INDEX = ROOT / "compact_agent" / "pretrained" / "index.json"
 V1 = "docs/results/v1"  # the v1 recipes' cells (scripts/v1_cells.sh), per recipe and training seed
-V1_UL_FIRST = "docs/results/v1-ul-first"
+V1_UL_FIRST = "docs/results/v1-ul-first"  # the first unprotected_left recipe's cells (16-step PPO), since replaced
 # Each v1 recipe's shipped dense twin (an older recipe's policy) on the same report seeds.
 V1_DENSE = "docs/results/v1-dense-twins"
-DENSE_TWIN = {"occluded_crossing": "oc-dense-s0", "all_way_stop": "aws-dense-s0", "unprotected_left": "ul-dense-s0"}  # the first unprotected_left recipe's cells (16-step PPO), since replaced
+DENSE_TWIN = {"occluded_crossing": "oc-dense-s0", "all_way_stop": "aws-dense-s0", "unprotected_left": "ul-dense-s0"}
 BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
 
 
@@ -453,7 +453,7 @@ def v1(root: str = V1) -> str:
 def _dense_twin(recipe: str, ev: Mapping[str, Any]) -> str:
     """The recipe's shipped dense twin on the same report seeds (checked: the same episode seeds)."""
     name = DENSE_TWIN.get(recipe)
-    if name is None or not (RESULTS / "v1-dense-twins" / f"{name}.json.gz").is_file():
+    if name is None or not any((RESULTS / "v1-dense-twins" / f"{name}{ext}").is_file() for ext in (".json", ".json.gz")):
         return "-"
     twin = _read(f"{V1_DENSE}/{name}.json")
     if (twin["seed"], twin["episodes"]) != (ev["seed"], ev["episodes"]):
@@ -602,8 +602,7 @@ def efficiency_ops() -> str:
     rows = []
     for policy in dict.fromkeys(r["policy"] for r in rows_in):
         first = next(r for r in rows_in if r["policy"] == policy)
-        ops = [f"{by[(policy, p, 1)]['aten_ops']:.0f}" if "aten_ops" in by.get((policy, p, 1), {}) else "-"
-               for p in ("reference", "fast", "fast-trace")]
+        ops = [f"{by[(policy, p, 1)]['aten_ops']:.0f}" for p in ("reference", "fast", "fast-trace")]
         alloc = [" / ".join(f"{by[(policy, p, b)]['alloc_peak_mb']:.2f}" for p in ("reference", "fast")) for b in (1, 32)]
         rows.append([f"`{policy.split(':', 1)[1]}`", first["variant"], str(first["memory_tokens"]), *ops, *alloc])
     return _table(["policy", "variant", "memory tokens", "ops reference", "ops fast", "ops fast-trace",

@@ -223,3 +223,20 @@ def test_values_outside_the_validated_ranges_warn_and_still_run() -> None:
         gym.make("memdrive/AllWayStop-v0", config={"time_limit": 10.0})
     with pytest.warns(ConfigRangeWarning, match="tie_window"):
         gym.make("memdrive/AllWayStop-v0").unwrapped.configure({"tie_window": 1.5})
+
+
+def test_a_range_warning_points_at_the_users_call() -> None:
+    """However deep memdrive and gymnasium call it, the warning names the user's line."""
+    import warnings
+
+    from memdrive.config import ConfigRangeWarning
+    from memdrive.occluded_crossing import OccludedCrossingEnv
+
+    bad = {"wall_length_min": 80.0, "wall_length_max": 90.0}
+    for make in (lambda: gym.make("memdrive/OccludedCrossing-v0", **bad), lambda: OccludedCrossingEnv(**bad),
+                 lambda: OccludedCrossingEnv.validate_config(bad)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            make()
+        ours = [w for w in caught if issubclass(w.category, ConfigRangeWarning)]
+        assert ours and all(w.filename == __file__ for w in ours), [(w.filename, w.lineno) for w in ours]

@@ -1,7 +1,6 @@
 """README.md: its python snippets run as written, in order, in one scope (the README's promise to new users).
 
-The gymnasium and SB3 snippets drive `compact_agent.load_policy`; where this checkout does not have it yet,
-those two are skipped and the others still run (the torchrl and rule-policy snippets build their own env).
+Here in the checkout; tests/test_packaging.py runs them again from the wheel, outside the checkout.
 """
 
 from __future__ import annotations

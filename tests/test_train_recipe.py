@@ -204,6 +204,13 @@ def test_ppo_env_kwargs_are_checked_without_building_an_env(monkeypatch: pytest.
     assert r.ppo.env_kwargs == {"yield_prob": 0.25}
     with pytest.raises(ValueError, match="memdrive/OccludedCrossing-v1 refuses .*unknown config key"):
         parse_recipe({"env": "memdrive/OccludedCrossing-v1", "ppo": {"env_kwargs": {"yield_prob": 0.25}}})
+    # highway-env's `config={...}` is merged as the env merges it; render_mode is not a config key.
+    ul = "memdrive/UnprotectedLeft-v1"
+    assert parse_recipe({"env": ul, "ppo": {"env_kwargs": {"config": {"yield_prob": 0.3}}}}).ppo.env_kwargs
+    with pytest.raises(ValueError, match="yield_prob' given twice"):
+        parse_recipe({"env": ul, "ppo": {"env_kwargs": {"config": {"yield_prob": 0.3}, "yield_prob": 0.2}}})
+    with pytest.raises(ValueError, match="render_mode is not a scenario config key"):
+        parse_recipe({"env": ul, "ppo": {"env_kwargs": {"render_mode": "rgb_array"}}})
 
 
 def test_scenario_validate_config_equals_the_constructors_config() -> None:

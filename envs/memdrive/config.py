@@ -125,6 +125,21 @@ def merge_config(config: Any, kwargs: Mapping[str, Any]) -> dict[str, Any]:
     return {**config, **kwargs}
 
 
+def _user_stacklevel() -> int:
+    """The `stacklevel` that points a warning at the first caller outside memdrive and gymnasium (the user's
+    `gym.make`, constructor, `configure` or `validate_config` call, however deep the call came from)."""
+    import os
+    import sys
+
+    import gymnasium
+
+    inside = (os.path.dirname(__file__), os.path.dirname(gymnasium.__file__))
+    frame, level = sys._getframe(1), 1  # the frame that calls warnings.warn is stacklevel 1
+    while frame is not None and frame.f_code.co_filename.startswith(inside):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
 class ConfigurableScenario:
     """The config half of a memdrive scenario env: its keys (COMMON_SPEC plus the class's SPEC), validation
     with one-line errors, range warnings (VALIDATED), and `configure()` updates applied at the next reset."""
@@ -187,7 +202,7 @@ class ConfigurableScenario:
             if key in config and not lo <= out[key] <= hi:
                 warnings.warn(f"memdrive {cls.SCENARIO}: config {key}={out[key]} is outside [{lo}, {hi}], the range "
                               "where the reference policies are validated (docs/scenarios.md); the expert's "
-                              "success there is not guaranteed", ConfigRangeWarning, stacklevel=4)
+                              "success there is not guaranteed", ConfigRangeWarning, stacklevel=_user_stacklevel())
         return out
 
     @classmethod
