@@ -1,10 +1,11 @@
 """`python -m compact_agent.quickstart` (what `make quickstart` runs): a small version of the whole pipeline.
 
-1. collect a small expert dataset (the shipped `quickstart` recipe, `recipes/quickstart.yaml` in the repository),
-2. train COMPACT-VA on it: BC, then a short PPO phase,
-3. train the `short` variant (1 s of history, no memory) the same way on the same data,
-4. evaluate both, and rule-memoryless, on held-out seeds; print the table and the wall time of each phase,
-5. write a GIF of one episode of the trained policy.
+1. collect an expert dataset (the shipped `quickstart` recipe, `recipes/quickstart.yaml` in the repository),
+2. train COMPACT-VA on it (BC, one DAgger round) and, at the same time in a second process, the `short`
+   variant (the same model with 1 s of history) the same way on the same data,
+3. evaluate both, and rule-memoryless, on 100 report seeds; print the table, one line with compact's paired
+   margin over each, and the wall time of each phase,
+4. write a GIF of one episode of the trained policy.
 
 `--reference` instead evaluates the reference policies (expert, rule-history, rule-memoryless) on every
 scenario with a few episodes and writes one GIF per scenario: no training, about a minute.
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from memdrive import REFERENCE_POLICIES
+
+VARIANTS = ("compact", "short")  # what the quickstart trains: the method, and the same model with 1 s of memory
 
 # A shipped recipe's name (resolved from the package data, so it works from a wheel) or a file.
 DEFAULT_RECIPE = "quickstart"
@@ -89,69 +92,105 @@ def reference(out: Path, episodes: int, seed: int, gif: bool, workers: int) -> i
 
 def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bool, progress: bool,
                pretrained_episodes: int = 100) -> dict[str, Any]:
-    """Train compact and short with the recipe (file or shipped name) on shared data, evaluate; return results."""
+    """Train compact and short with the recipe (file or shipped name) on shared data, evaluate; return results.
+
+    The dataset is collected once; the two variants then train at once, one process each (one torch thread
+    apiece: the machine's two cores), each logging to `OUT/<variant>.log`."""
     from compact_agent.evaluate import evaluate
-    from compact_agent.train.pipeline import train
+    from compact_agent.train.pipeline import collect_datasets
     from compact_agent.train.recipe import load_recipe
     from compact_agent.train.shipped import resolve_recipe
 
     recipe_path = resolve_recipe(recipe_name)
     t_start = time.perf_counter()
-    runs: dict[str, Path] = {}
-    summaries: dict[str, dict[str, Any]] = {}
     base_overrides = [f"dataset.root={out / 'data'}", *overrides]
-    for variant in ("compact", "short"):
-        # Evaluation is done below, once, on the same seeds for every policy.
-        recipe = load_recipe(recipe_path, [*base_overrides, f"variant={variant}", f"name=quickstart-{variant}",
-                                           "eval.episodes=0"])
-        run_dir = out / variant
-        runs[variant] = run_dir
-        if (run_dir / "summary.json").is_file():
-            print(f"{variant}: reusing the finished run in {run_dir}")
-            summaries[variant] = json.loads((run_dir / "summary.json").read_text())
-            continue
-        print(f"{variant}: training in {run_dir}", flush=True)
-        summaries[variant] = train(recipe, run_dir, resume=(run_dir / "recipe.json").is_file(), progress=progress)
     recipe = load_recipe(recipe_path, base_overrides)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"collecting {recipe.dataset.episodes} {recipe.dataset.policy} episodes per env into {out / 'data'}",
+          flush=True)
+    collect_datasets(recipe, out, progress=progress)
+    collect_s = time.perf_counter() - t_start
+    runs = {v: out / v for v in VARIANTS}
+    _train_variants(recipe_path, runs, base_overrides)
+    train_s = time.perf_counter() - t_start - collect_s
     if recipe.threads:  # as train() does: also for the evaluation workers spawned below
         import torch
 
         torch.set_num_threads(recipe.threads)
         os.environ["OMP_NUM_THREADS"] = str(recipe.threads)
     ev = recipe.eval
-    policies = {
-        "compact BC+PPO": f"checkpoint:{runs['compact'] / 'checkpoints' / 'final'}",
-        "compact BC": f"checkpoint:{runs['compact'] / 'checkpoints' / 'bc'}",
-        "short BC+PPO": f"checkpoint:{runs['short'] / 'checkpoints' / 'final'}",
-        **{name: name for name in ev.baselines},
-    }
+    trained = "BC+DAgger+PPO" if recipe.ppo.frames else "BC+DAgger" if recipe.dagger.rounds else "BC"
+    policies = {f"{v} {trained}": f"checkpoint:{runs[v] / 'checkpoints' / 'final'}" for v in VARIANTS}
+    policies.update({name: name for name in ev.baselines})
     t_eval = time.perf_counter()
     tables = {}
     for env_id in recipe.env:
-        rows = {label: evaluate(env_id, pol, episodes=ev.episodes, seed=ev.seed, workers=ev.workers,
-                                progress=progress) for label, pol in policies.items()}
+        rows = {label: evaluate(env_id, pol, episodes=ev.episodes, seed=ev.seed, workers=ev.workers, expert=None,
+                                batch=ev.batch if pol.startswith("checkpoint:") else 1, progress=progress)
+                for label, pol in policies.items()}
         tables[env_id] = rows
         print(format_table(rows, f"\n{env_id}  ({ev.episodes} held-out episodes, seeds {ev.seed}.."
                                  f"{ev.seed + ev.episodes - 1}; rates in % [95% CI])"))
+        print(margin_line(rows, f"compact {trained}", [f"short {trained}", *ev.baselines]))
     eval_s = time.perf_counter() - t_eval
     pretrained_rows = _pretrained_tables(recipe.env, pretrained_episodes, ev.seed, progress)
-    times = {v: _phase_times(p) for v, p in runs.items()}
-    print("\nwall time per phase (s): " + "; ".join(
-        f"{v}: " + ", ".join(f"{k} {s:.0f}" for k, s in t.items()) for v, t in times.items())
-        + f"; evaluation {eval_s:.0f}; total {time.perf_counter() - t_start:.0f}")
+    times = {"collect": collect_s, "train (both variants at once)": train_s, "evaluation": eval_s}
+    print("\nwall time (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
+          + f"; total {time.perf_counter() - t_start:.0f}")
     if gif:
         env_id = recipe.env[0]
         name = env_id.split("/")[-1].split("-")[0].lower()
-        print(f"wrote {_gif(env_id, policies['compact BC+PPO'], ev.seed, out / f'{name}_compact.gif')}")
+        print(f"wrote {_gif(env_id, policies[f'compact {trained}'], ev.seed, out / f'{name}_compact.gif')}")
     result = {"tables": {e: {k: {"metrics": r["metrics"], "ci95": r.get("ci95")} for k, r in rows.items()}
                          for e, rows in tables.items()},
               "pretrained": {e: {k: {"metrics": r["metrics"], "ci95": r.get("ci95")} for k, r in rows.items()}
                              for e, rows in pretrained_rows.items()},
-              "phase_wall_s": times, "eval_wall_s": eval_s, "total_wall_s": time.perf_counter() - t_start}
+              "phase_wall_s": {v: _phase_times(p) for v, p in runs.items()}, "wall_s": times,
+              "total_wall_s": time.perf_counter() - t_start}
     from compact_agent.io import atomic_write_text
 
     atomic_write_text(out / "quickstart.json", json.dumps(result, indent=1))
     return result
+
+
+def _train_variants(recipe_path: Any, runs: dict[str, Path], overrides: list[str]) -> None:
+    """Train every variant at once, one `compact-agent train` process each (resumed where one was started,
+    skipped where one finished); a failed run stops the quickstart with its log's last lines."""
+    import subprocess
+
+    procs = {}
+    for variant, run_dir in runs.items():
+        if (run_dir / "summary.json").is_file():
+            print(f"{variant}: reusing the finished run in {run_dir}")
+            continue
+        # Evaluation is done afterwards, once, on the same seeds for every policy.
+        sets = [*overrides, f"variant={variant}", f"name=quickstart-{variant}", "eval.episodes=0"]
+        cmd = [sys.executable, "-m", "compact_agent.cli", "train", str(recipe_path), "--out", str(run_dir),
+               "--no-progress", *(a for kv in sets for a in ("--set", kv))]
+        if (run_dir / "recipe.json").is_file():
+            cmd.append("--resume")
+        log = run_dir.with_suffix(".log")
+        print(f"{variant}: training in {run_dir} (log: {log})", flush=True)
+        with open(log, "a") as f:
+            procs[variant] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT), log)
+    failed = []
+    for variant, (proc, log) in procs.items():
+        if proc.wait() != 0:
+            failed.append(f"{variant} (exit {proc.returncode}): " + " | ".join(log.read_text().splitlines()[-3:]))
+    if failed:
+        raise ValueError("training failed: " + "; ".join(failed))
+
+
+def margin_line(rows: dict[str, dict[str, Any]], label: str, others: list[str]) -> str:
+    """One line: how far the trained compact policy's success is above each other row, paired by episode seed."""
+    from memdrive.metrics import paired_difference
+
+    parts = []
+    for other in others:
+        d = paired_difference(rows[label]["records"], rows[other]["records"], "success_rate")
+        lo, hi = d["ci95"]
+        parts.append(f"{other} by {100 * d['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]")
+    return f"{label} beats " + ", ".join(parts) + " (success, paired by episode; the target is >= 15 each)"
 
 
 def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool) -> dict[str, dict[str, Any]]:

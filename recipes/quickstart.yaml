@@ -1,58 +1,54 @@
-# The README's `make quickstart`: a small expert dataset, BC, one DAgger round, a short PPO phase, evaluation.
-# Its training is sized for <= 10 minutes on 2 CPU cores (7 min 22 s measured in docs/training.md, before
-# `make quickstart` also evaluated the shipped pretrained policies; --pretrained-episodes 0 skips those): a CPU-sized model with 6 s of
-# history (24 frames) and a few minutes of training, far too little for good driving (it reaches about the
-# memoryless rule's success). The full recipes are the per-scenario ones.
+# The README's `make quickstart`: the occluded_crossing recipe cut to minutes: 500 BC steps, one DAgger round, no
+# PPO; `compact` and `short` train at once, one core each (about 10 minutes on 2 cores, docs/training.md). Its
+# compact policy is far from the full recipe's (96-98% success) but beats `short` and rule-memoryless, which
+# forget the car that went behind the wall, by >= 15 points on 100 report episodes. The full recipes are the
+# per-scenario ones.
 name: quickstart
-env: memdrive/OccludedCrossing-v0
+env: memdrive/OccludedCrossing-v1
 variant: compact
 model:
   d_model: 32
   n_heads: 2
   n_layers: 1
-  history: 24                        # 6 s: long enough for most seen-then-hidden cars (docs/training.md)
-  levels: [[2, 4], [4, 2], [18, 1]]  # 68 memory tokens
-  ego_history: 4
+  history: 40
+  levels: [[8, 2], [8, 2], [24, 1]]   # 10 s / 40 frames; 112 memory tokens
+  lambda_kl: 0.1
+  lambda_commit: 0.25
   horizon: 8
 dataset:
   policy: expert
-  episodes: 60
+  episodes: 2000     # ~1.5 minutes on 2 workers
   seed: 0
   workers: 2
 bc:
-  steps: 220
+  steps: 500         # the full recipe: 1,100
   batch: 16
   lr: 1.0e-3
-  warmup: 20
-  T: 24
+  weight_decay: 0.01
+  warmup: 50
+  T: 40
+  grad_clip: 1.0
   eval_every: 0
   eval_episodes: 0
-  log_every: 10
   action_weight: 1.0
   change_weight: 3.0
   start_frac: 0.5
-dagger:            # one round driven by the student alone: it is what gets the policy to leave the line
+dagger:              # one round driven by the student alone: it is what gets the policy to leave the line
   rounds: 1
+  episodes: 30
   beta: 0.0
-  episodes: 12
-  steps: 80
+  beta_decay: 0.5
+  steps: 150
   seed: 50000
 ppo:
-  frames: 512
-  frames_per_batch: 256
-  epochs: 2
-  minibatch: 64
-  slice_len: 16
-  critic_warmup_iters: 1
-  kl_to_bc: 0.1
-  lr: 5.0e-5
+  frames: 0
 eval:
-  episodes: 20
-  seed: 100000
-  workers: 2
+  episodes: 100
+  seed: 300000       # the report range: no choice was made on it (the settings were chosen on test seeds)
+  workers: 1
+  batch: 32
   baselines: [rule-memoryless]
 seed: 0
-checkpoint_every: 100
-# One torch thread: the other core runs the collection/evaluation workers, and on a busy machine two
-# threads per process spin-wait (measured: ~6x the CPU time per BC step under load).
+checkpoint_every: 250
+# One torch thread per process: the two variants train at once on the two cores.
 threads: 1

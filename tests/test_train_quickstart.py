@@ -39,3 +39,20 @@ def test_pretrained_table_evaluates_the_shipped_policies(capsys: pytest.CaptureF
     assert set(tables[env_id]) == names | {"rule-memoryless"}
     assert "shipped pretrained policies" in capsys.readouterr().out
     assert quickstart._pretrained_tables([env_id], 0, 100_000, progress=False) == {}
+
+
+def test_a_tiny_quickstart_trains_both_variants_at_once_and_prints_the_margins(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tiny = ["model.history=8", "model.levels=[[2,16],[2,4],[4,1]]", "dataset.episodes=2", "dataset.workers=1",
+            "bc.steps=2", "bc.batch=2", "bc.T=8", "bc.warmup=1", "dagger.rounds=1", "dagger.episodes=1",
+            "dagger.steps=1", "eval.episodes=2", "eval.batch=2"]
+    res = quickstart.quickstart("quickstart", tmp_path, tiny, gif=False, progress=False, pretrained_episodes=0)
+    out = capsys.readouterr().out
+    table = res["tables"]["memdrive/OccludedCrossing-v1"]
+    assert set(table) == {"compact BC+DAgger", "short BC+DAgger", "rule-memoryless"}
+    assert "compact BC+DAgger beats short BC+DAgger by" in out and "rule-memoryless by" in out
+    assert all((tmp_path / f"{v}.log").is_file() and (tmp_path / v / "summary.json").is_file()
+               for v in quickstart.VARIANTS)
+    # Run again: the finished runs are reused, nothing trains.
+    quickstart.quickstart("quickstart", tmp_path, tiny, gif=False, progress=False, pretrained_episodes=0)
+    assert "compact: reusing the finished run" in capsys.readouterr().out

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -134,7 +135,8 @@ def _user_stacklevel() -> int:
     import gymnasium
 
     inside = (os.path.dirname(__file__), os.path.dirname(gymnasium.__file__))
-    frame, level = sys._getframe(1), 1  # the frame that calls warnings.warn is stacklevel 1
+    frame: FrameType | None = sys._getframe(1)  # the frame that calls warnings.warn is stacklevel 1
+    level = 1
     while frame is not None and frame.f_code.co_filename.startswith(inside):
         frame, level = frame.f_back, level + 1
     return level
