@@ -97,7 +97,7 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
     The dataset is collected once; the two variants then train at once, one process each (one torch thread
     apiece: the machine's two cores), each logging to `OUT/<variant>.log`."""
     from compact_agent.evaluate import evaluate
-    from compact_agent.train.pipeline import collect_datasets
+    from compact_agent.train.pipeline import collect_datasets, dataset_root
     from compact_agent.train.recipe import load_recipe
     from compact_agent.train.shipped import resolve_recipe
 
@@ -106,8 +106,8 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
     base_overrides = [f"dataset.root={out / 'data'}", *overrides]
     recipe = load_recipe(recipe_path, base_overrides)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"collecting {recipe.dataset.episodes} {recipe.dataset.policy} episodes per env into {out / 'data'}",
-          flush=True)
+    print(f"{recipe.dataset.episodes} {recipe.dataset.policy} episodes per env in {dataset_root(recipe, out)} "
+          "(collected if missing)", flush=True)
     collect_datasets(recipe, out, progress=progress)
     collect_s = time.perf_counter() - t_start
     runs = {v: out / v for v in VARIANTS}

@@ -90,10 +90,9 @@ HEADLINE = [  # (policy label, source): the best shipped policy of each scenario
     ("pretrained:aws-compact-s0", ("pretrained", "aws-compact-s0")),
     ("rule-history", ("cell", "ladder-aws", "baseline-rule-history")),
     ("rule-memoryless", ("cell", "ladder-aws", "baseline-rule-memoryless")),
-    ("pretrained:ul-rh-compact-ppo-s0", ("pretrained", "ul-rh-compact-ppo-s0")),
-    ("pretrained:ul-rh-compact-s0", ("pretrained", "ul-rh-compact-s0")),
-    ("rule-history", ("cell", "ladder-ul", "baseline-rule-history")),
-    ("rule-memoryless", ("cell", "ladder-ul", "baseline-rule-memoryless")),
+    ("pretrained:unprotected-left", ("pretrained", "unprotected-left")),
+    ("rule-history", ("file", f"{V1}/unprotected_left/s0/rule-history.json")),
+    ("rule-memoryless", ("file", f"{V1}/unprotected_left/s0/rule-memoryless.json")),
 ]
 
 
