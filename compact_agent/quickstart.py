@@ -123,7 +123,7 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
     policies = {f"{v} {trained}": f"checkpoint:{runs[v] / 'checkpoints' / 'final'}" for v in VARIANTS}
     policies.update({name: name for name in ev.baselines})
     t_eval = time.perf_counter()
-    tables = {}
+    tables, margins = {}, {}
     for env_id in recipe.env:
         rows = {label: evaluate(env_id, pol, episodes=ev.episodes, seed=ev.seed, workers=ev.workers, expert=None,
                                 batch=ev.batch if pol.startswith("checkpoint:") else 1, progress=progress)
@@ -131,7 +131,8 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
         tables[env_id] = rows
         print(format_table(rows, f"\n{env_id}  ({ev.episodes} held-out episodes, seeds {ev.seed}.."
                                  f"{ev.seed + ev.episodes - 1}; rates in % [95% CI])"))
-        print(margin_line(rows, f"compact {trained}", [f"short {trained}", *ev.baselines]))
+        margins[env_id] = paired_margins(rows, f"compact {trained}", [f"short {trained}", *ev.baselines])
+        print(margin_line(f"compact {trained}", margins[env_id]))
     eval_s = time.perf_counter() - t_eval
     pretrained_rows = _pretrained_tables(recipe.env, pretrained_episodes, ev.seed, progress)
     times = {"collect": collect_s, "train (both variants at once)": train_s, "evaluation": eval_s}
@@ -145,7 +146,7 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
                          for e, rows in tables.items()},
               "pretrained": {e: {k: {"metrics": r["metrics"], "ci95": r.get("ci95")} for k, r in rows.items()}
                              for e, rows in pretrained_rows.items()},
-              "phase_wall_s": {v: _phase_times(p) for v, p in runs.items()}, "wall_s": times,
+              "margins": margins, "phase_wall_s": {v: _phase_times(p) for v, p in runs.items()}, "wall_s": times,
               "total_wall_s": time.perf_counter() - t_start}
     from compact_agent.io import atomic_write_text
 
@@ -181,16 +182,26 @@ def _train_variants(recipe_path: Any, runs: dict[str, Path], overrides: list[str
         raise ValueError("training failed: " + "; ".join(failed))
 
 
-def margin_line(rows: dict[str, dict[str, Any]], label: str, others: list[str]) -> str:
-    """One line: how far the trained compact policy's success is above each other row, paired by episode seed."""
+def paired_margins(rows: dict[str, dict[str, Any]], label: str, others: list[str]) -> dict[str, dict[str, Any]]:
+    """The trained compact policy's success minus each other row's, paired by episode seed (with a 95% interval)."""
     from memdrive.metrics import paired_difference
 
-    parts = []
-    for other in others:
-        d = paired_difference(rows[label]["records"], rows[other]["records"], "success_rate")
-        lo, hi = d["ci95"]
-        parts.append(f"{other} by {100 * d['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]")
-    return f"{label} beats " + ", ".join(parts) + " (success, paired by episode; the target is >= 15 each)"
+    return {other: paired_difference(rows[label]["records"], rows[other]["records"], "success_rate")
+            for other in others}
+
+
+def margin_line(label: str, margins: dict[str, dict[str, Any]], target: float = 0.15) -> str:
+    """One line under the table: compact's margin over each other policy and whether it meets the target."""
+    def cell(d: dict[str, Any]) -> str:
+        if d["diff"] is None:
+            return "- (no pairs)"
+        ci = "" if d["ci95"] is None else f" [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]"
+        return f"{100 * d['diff']:+.1f} points{ci}"
+
+    parts = [f"{other} by {cell(d)}" for other, d in margins.items()]
+    met = all(d["diff"] is not None and d["diff"] >= target for d in margins.values())
+    return (f"{label} beats " + ", ".join(parts) + f" (success, paired by episode; target >= {100 * target:.0f} "
+            f"points each: {'met' if met else 'not met'})")
 
 
 def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool) -> dict[str, dict[str, Any]]:

@@ -51,8 +51,17 @@ def test_a_tiny_quickstart_trains_both_variants_at_once_and_prints_the_margins(
     table = res["tables"]["memdrive/OccludedCrossing-v1"]
     assert set(table) == {"compact BC+DAgger", "short BC+DAgger", "rule-memoryless"}
     assert "compact BC+DAgger beats short BC+DAgger by" in out and "rule-memoryless by" in out
+    assert set(res["margins"]["memdrive/OccludedCrossing-v1"]) == {"short BC+DAgger", "rule-memoryless"}
     assert all((tmp_path / f"{v}.log").is_file() and (tmp_path / v / "summary.json").is_file()
                for v in quickstart.VARIANTS)
     # Run again: the finished runs are reused, nothing trains.
     quickstart.quickstart("quickstart", tmp_path, tiny, gif=False, progress=False, pretrained_episodes=0)
     assert "compact: reusing the finished run" in capsys.readouterr().out
+
+
+def test_the_margin_line_says_whether_the_target_is_met() -> None:
+    d = {"short": {"diff": 0.23, "ci95": [0.12, 0.33]}, "rule-memoryless": {"diff": 0.11, "ci95": [-0.02, 0.23]}}
+    line = quickstart.margin_line("compact", d)
+    assert "short by +23.0 points [+12.0, +33.0]" in line and line.endswith("not met)")
+    d["rule-memoryless"]["diff"] = 0.16
+    assert quickstart.margin_line("compact", d).endswith(": met)")
