@@ -593,6 +593,25 @@ def efficiency_policies() -> str:
                    "compact b32 ms", "dense / compact b32"], rows) + f"\nSource: `{rel}`.\n"
 
 
+def quickstart_run() -> str:
+    """docs/training.md: the measured `make quickstart` run: each policy's success and compact's paired margins."""
+    rel = "docs/results/quickstart/quickstart.json"
+    d = _read(rel)
+    rows = []
+    for env_id, table in d["tables"].items():
+        compact = next(k for k in table if k.startswith("compact"))
+        for label, res in table.items():
+            m = d["margins"][env_id].get(label)
+            rows.append([f"`{env_id}`", label, pct_ci(res["metrics"], res["ci95"], "success_rate"),
+                         pct(res["metrics"].get("go_sr")), "-" if label == compact else diff_ci(m)])
+    w = d["wall_s"]
+    note = (f"\nWall time: collect {w['collect'] / 60:.1f} min, both variants' training at once "
+            f"{w['train (both variants at once)'] / 60:.1f} min, evaluation {w['evaluation'] / 60:.1f} min; all of `make quickstart` "
+            f"with its venv made (the shipped policies' table and the GIF too) {d['total_wall_s'] / 60:.1f} min. "
+            f"Source: `{rel}`.\n")
+    return _table(["env", "policy", "success % [95% CI]", "Go SR %", "compact - policy, points [95% CI]"], rows) + note
+
+
 def efficiency_ops() -> str:
     """Aten ops per decision (batch 1) and the allocator peak of one decision, per shipped policy and path."""
     rel = "docs/results/efficiency-v1/policies.json"
@@ -643,6 +662,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "v1": v1,
     "v1-ul-first": lambda: v1(V1_UL_FIRST),
     "efficiency-ops": efficiency_ops,
+    "quickstart": quickstart_run,
     "ladder-oc": lambda: _ladder("ladder-oc"),
     "ladder-oc-l1x8": lambda: _ladder("ladder-oc-l1x8"),
     "ladder-aws": lambda: _ladder("ladder-aws"),
