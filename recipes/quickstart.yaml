@@ -1,6 +1,6 @@
 # The README's `make quickstart`: the occluded_crossing recipe cut to minutes: 800 BC steps, one DAgger round, no
-# PPO; `compact` and `short` train at once, one core each (about 10 minutes on 2 cores, docs/training.md). Its
-# compact policy is far from the full recipe's (96-98% success) but beats `short` and rule-memoryless, which
+# PPO; `compact` and `short` train at once, one core each (under 10 minutes on 2 cores, docs/training.md). Its
+# compact policy is below the full recipe's (96-98% success) but beats `short` and rule-memoryless, which
 # forget the car that went behind the wall, by >= 15 points on 100 report episodes. The full recipes are the
 # per-scenario ones.
 name: quickstart
