@@ -11,10 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
-from safetensors.torch import load_file
 
 sys.path.insert(0, str(Path(__file__).parent))
+from golden import assert_same_weights, rerecord, weight_fingerprint  # noqa: E402
 from test_train_e2e import tiny_recipe  # noqa: E402
 
 GOLDEN = Path(__file__).parent / "data" / "bc_golden.json"
@@ -33,10 +32,8 @@ def _run(tmp: Path) -> dict:
                       ppo={"frames": 0}, eval={"episodes": 0})
     train(parse_recipe(rec), tmp / "run", progress=False)
     rows = [r for r in read_metrics(tmp / "run") if r.get("phase") in ("bc", "dagger") and "loss" in r]
-    weights = load_file(str(tmp / "run" / "checkpoints" / "final" / "model.safetensors"))
     return {"steps": [{k: v for k, v in r.items() if k not in SKIP and isinstance(v, float)} for r in rows],
-            "weight_sum": float(sum(v.double().sum() for v in weights.values())),
-            "weight_abs": float(sum(v.double().abs().sum() for v in weights.values()))}
+            **weight_fingerprint(tmp / "run")}
 
 
 def test_tiny_bc_and_dagger_run_reproduces_the_recorded_losses(tmp_path: Path) -> None:
@@ -46,14 +43,8 @@ def test_tiny_bc_and_dagger_run_reproduces_the_recorded_losses(tmp_path: Path) -
         assert set(g) == set(w)
         for k in w:
             assert g[k] == pytest.approx(w[k], rel=1e-4, abs=1e-5), k  # another CPU's float order: ~1e-6
-    assert got["weight_sum"] == pytest.approx(want["weight_sum"], rel=1e-4)
-    assert got["weight_abs"] == pytest.approx(want["weight_abs"], rel=1e-5)
+    assert_same_weights(got, want, rel=1e-4)
 
 
 if __name__ == "__main__":  # re-record the golden numbers (only when BC is meant to compute something else)
-    import tempfile
-
-    torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as d:
-        GOLDEN.write_text(json.dumps(_run(Path(d)), indent=1) + "\n")
-    print(f"wrote {GOLDEN}")
+    rerecord(GOLDEN, _run)

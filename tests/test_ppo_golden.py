@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from safetensors.torch import load_file
 
 sys.path.insert(0, str(Path(__file__).parent))
+from golden import assert_same_weights, rerecord, weight_fingerprint  # noqa: E402
 from test_train_e2e import TINY_MODEL, tiny_recipe  # noqa: E402
 
 GOLDEN = Path(__file__).parent / "data" / "ppo_golden.json"
@@ -39,10 +39,8 @@ def _run(tmp: Path) -> dict:
     train(parse_recipe(rec), tmp / "run", progress=False)
     rows = read_metrics(tmp / "run", "ppo")
     rows = [r for r in rows if "frames" in r]
-    weights = load_file(str(tmp / "run" / "checkpoints" / "final" / "model.safetensors"))
     return {"iters": [{k: r.get(k) for k in KEYS} for r in rows],
-            "weight_sum": float(sum(v.double().sum() for v in weights.values())),
-            "weight_abs": float(sum(v.double().abs().sum() for v in weights.values()))}
+            **weight_fingerprint(tmp / "run")}
 
 
 def test_tiny_ppo_run_reproduces_the_recorded_losses(tmp_path: Path) -> None:
@@ -54,14 +52,8 @@ def test_tiny_ppo_run_reproduces_the_recorded_losses(tmp_path: Path) -> None:
                 assert g[k] is None, k
             else:
                 assert g[k] == pytest.approx(w[k], rel=1e-5, abs=1e-6), k
-    assert got["weight_sum"] == pytest.approx(want["weight_sum"], rel=1e-6)
-    assert got["weight_abs"] == pytest.approx(want["weight_abs"], rel=1e-6)
+    assert_same_weights(got, want, rel=1e-6)
 
 
 if __name__ == "__main__":  # re-record the golden numbers (only when PPO is meant to compute something else)
-    import tempfile
-
-    torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as d:
-        GOLDEN.write_text(json.dumps(_run(Path(d)), indent=1) + "\n")
-    print(f"wrote {GOLDEN}")
+    rerecord(GOLDEN, _run)
