@@ -77,7 +77,7 @@ def test_recipes_command_lists_and_prints(capsys: pytest.CaptureFixture[str]) ->
     for name in shipped_recipes():
         line = next(ln for ln in listing.splitlines() if ln.startswith(name + " "))
         assert describe((RECIPES / f"{name}.yaml").read_text()) in line
-    assert "small expert dataset" in listing  # quickstart's first comment line
+    assert "the occluded_crossing recipe cut to minutes" in listing  # quickstart's first comment line
     assert cli_main(["recipes", "occluded_crossing"]) == 0
     assert capsys.readouterr().out == (RECIPES / "occluded_crossing.yaml").read_text()
 
