@@ -176,15 +176,13 @@ def _check_ppo_env_kwargs(env_ids: list[str], kwargs: dict[str, Any]) -> None:
         raise ValueError(f"ppo.env_kwargs: expected a mapping of scenario config keys, got {kwargs!r}")
     if "reward" in kwargs:
         raise ValueError("ppo.env_kwargs.reward: reward terms go in ppo.reward")
-    from memdrive.config import merge_config
-
     for env_id in env_ids:  # registered memdrive ids (checked before)
-        given = dict(kwargs)  # as gym.make passes them: the id's kwargs, then these; `config=` merged as the env does
+        given = dict(kwargs)  # as gym.make passes them to the constructor: the id's kwargs, then these
         try:
             if "render_mode" in given:
                 raise ValueError("render_mode is not a scenario config key (training envs do not render)")
-            config = merge_config(given.pop("config", None), {**gymnasium.spec(env_id).kwargs, **given})
-            _scenario_class(env_id).validate_config(config)
+            _scenario_class(env_id).validate_config(given.pop("config", None),
+                                                    **{**gymnasium.spec(env_id).kwargs, **given})
         except (ValueError, TypeError) as exc:
             raise ValueError(f"ppo.env_kwargs: {env_id} refuses {kwargs!r}: {exc}") from None
 

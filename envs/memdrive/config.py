@@ -174,10 +174,11 @@ class ConfigurableScenario:
         self._pending_config = self._validate({**base, **update})
 
     @classmethod
-    def validate_config(cls, config: Mapping[str, Any]) -> dict[str, Any]:
-        """The full config these keys give (defaults filled in), checked as the constructor checks it, without
-        building an env; raises ValueError (UnknownConfigKeyError for a key the scenario does not have)."""
-        return cls._validate(dict(config))
+    def validate_config(cls, config: Mapping[str, Any] | None = None, **kwargs: Any) -> dict[str, Any]:
+        """The full config that the constructor's `config` and keyword arguments give (defaults filled in),
+        checked as the constructor checks it, without building an env; raises ValueError
+        (UnknownConfigKeyError for a key the scenario does not have)."""
+        return cls._validate(merge_config(config, kwargs))
 
     @classmethod
     def _validate(cls, config: dict[str, Any]) -> dict[str, Any]:

@@ -13,7 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 import memdrive.perception as P
-from memdrive.config import LATE_AFTER_S, REWARDS, ConfigurableScenario, merge_config, step_reward
+from memdrive.config import LATE_AFTER_S, REWARDS, ConfigurableScenario, step_reward
 from memdrive.vehicles import (
     B_MAX,
     LANE_WIDTH,
@@ -59,7 +59,7 @@ class MemDriveEnv(ConfigurableScenario, gym.Env, abc.ABC):
         self.episode_seed = 0
         self._episode_ready = False
         self._pending_config: dict[str, Any] | None = None
-        self._apply_config(self._validate(merge_config(config, kwargs)))
+        self._apply_config(self.validate_config(config, **kwargs))
 
     @property
     def reward_terms(self) -> dict[str, float]:
