@@ -8,22 +8,22 @@ __version__ = "0.1.0"
 
 # Public API, imported lazily so `import compact_agent` (and the CLI's --help) does not pay for torch.
 _EXPORTS = {
-    "CompactVAConfig": "compact_agent.config",
-    "VARIANTS": "compact_agent.config",
+    "CompactVAConfig": "compact_agent.model.config",
+    "VARIANTS": "compact_agent.model.config",
     "CompactVA": "compact_agent.model.backbone",
     "compute_bc_loss": "compact_agent.model.backbone",
-    "make_actor": "compact_agent.policy",
-    "CompactVAActor": "compact_agent.policy",
-    "make_critic": "compact_agent.policy",
-    "get_model": "compact_agent.policy",
-    "make_env_transforms": "compact_agent.policy",
-    "wrap_env": "compact_agent.policy",
-    "save": "compact_agent.saving",
-    "load": "compact_agent.saving",
-    "load_stepper": "compact_agent.stepper",
-    "load_pretrained": "compact_agent.saving",
-    "load_policy": "compact_agent.gym_policy",
-    "GymPolicy": "compact_agent.gym_policy",
+    "make_actor": "compact_agent.policy.actor",
+    "CompactVAActor": "compact_agent.policy.actor",
+    "make_critic": "compact_agent.policy.actor",
+    "get_model": "compact_agent.policy.actor",
+    "make_env_transforms": "compact_agent.policy.actor",
+    "wrap_env": "compact_agent.policy.actor",
+    "save": "compact_agent.policy.saving",
+    "load": "compact_agent.policy.saving",
+    "load_stepper": "compact_agent.policy.stepper",
+    "load_pretrained": "compact_agent.policy.saving",
+    "load_policy": "compact_agent.policy.gym",
+    "GymPolicy": "compact_agent.policy.gym",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -95,7 +95,7 @@ def verify_checksums(directory: Path, expected: Mapping[str, str] | None = None)
     """Raise ValueError naming the first file whose sha256 differs from `checksums.json` (or `expected`).
 
     A directory without a manifest passes here (there is nothing to compare): the loaders that must refuse
-    unverified files check for the manifest themselves (`compact_agent.saving.load_model`).
+    unverified files check for the manifest themselves (`compact_agent.policy.saving.load_model`).
     """
     if expected is None:
         f = directory / CHECKSUMS

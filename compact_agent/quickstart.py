@@ -67,7 +67,7 @@ def _phase_times(out: Path) -> dict[str, float]:
 
 
 def _gif(env_id: str, policy: str, seed: int, path: Path) -> Path:
-    from compact_agent.render import render_episodes, write_gif
+    from compact_agent.runners.render import render_episodes, write_gif
 
     frames, fps = render_episodes(env_id, policy, seed=seed, episodes=1)
     return write_gif(path, frames, fps)
@@ -77,7 +77,7 @@ def reference(out: Path, episodes: int, seed: int, gif: bool, workers: int) -> i
     """Evaluate the reference policies on every scenario and write one GIF per scenario."""
     import memdrive
 
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     out.mkdir(parents=True, exist_ok=True)
     for env_id in memdrive.ENV_IDS:
@@ -96,7 +96,7 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
 
     The dataset is collected once; the two variants then train at once, one process each (one torch thread
     apiece: the machine's two cores), each logging to `OUT/<variant>.log`."""
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
     from compact_agent.train.pipeline import collect_datasets, dataset_root
     from compact_agent.train.recipe import load_recipe
     from compact_agent.train.shipped import resolve_recipe
@@ -206,8 +206,8 @@ def margin_line(label: str, margins: dict[str, dict[str, Any]], target: float = 
 
 def _pretrained_tables(envs: list[str], episodes: int, seed: int, progress: bool) -> dict[str, dict[str, Any]]:
     """The shipped pretrained policies of each env (trained with the full recipes) on held-out seeds."""
-    from compact_agent.evaluate import evaluate, reference_records
     from compact_agent.pretrained import index
+    from compact_agent.runners.evaluate import evaluate, reference_records
 
     tables: dict[str, dict[str, Any]] = {}
     if not episodes:

@@ -26,7 +26,7 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import ClipPPOLoss
 
 from compact_agent.model.backbone import compute_bc_loss
-from compact_agent.policy import get_model, make_actor, make_critic
+from compact_agent.policy.actor import get_model, make_actor, make_critic
 from compact_agent.train.bc import make_optimizer
 from compact_agent.train.ppo import slices as _slices
 from compact_agent.train.ppo_envs import make_train_env

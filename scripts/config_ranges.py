@@ -50,7 +50,7 @@ def _config_for(cls: Any, key: str, value: Any) -> dict[str, Any]:
 
 
 def _success(env_id: str, policy: str, cfg: dict[str, Any], episodes: int) -> tuple[int, int]:
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     batch = 32 if policy.startswith(("pretrained:", "checkpoint:")) else 1  # the same results, faster
     res = evaluate(env_id, policy, episodes=episodes, seed=SEED, env_kwargs=cfg, expert=None, progress=False,

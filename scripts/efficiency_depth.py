@@ -32,9 +32,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from compact_agent.bench.measure import load_average, machine_loaded
     from compact_agent.bench.policy_latency import Feed, record_observations
-    from compact_agent.config import CompactVAConfig
     from compact_agent.io import write_json
     from compact_agent.model.backbone import CompactVA
+    from compact_agent.model.config import CompactVAConfig
     from compact_agent.pretrained import index, pretrained_dir
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -13,9 +13,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from compact_agent.evaluate import compare, evaluate
 from compact_agent.io import atomic_write_text, read_json
 from compact_agent.pretrained import index
+from compact_agent.runners.evaluate import compare, evaluate
 
 # scenario prefix of the pretrained names -> (env id, the env options that switch the memory event off)
 NOMINAL: dict[str, tuple[str, dict[str, Any]]] = {

@@ -24,9 +24,9 @@ import memdrive  # noqa: F401  (registers the memdrive/* ids)
 import numpy as np
 import torch
 
+from compact_agent.policy.saving import load_model
+from compact_agent.policy.stepper import BatchStepper
 from compact_agent.pretrained import index
-from compact_agent.saving import load_model
-from compact_agent.stepper import BatchStepper
 
 ENV = "memdrive/OccludedCrossing-v0"
 

@@ -35,8 +35,8 @@ def main() -> None:
 
     import ray
 
-    from compact_agent.evaluate import evaluate
-    from compact_agent.workers import run_tasks
+    from compact_agent.runners.evaluate import evaluate
+    from compact_agent.runners.workers import run_tasks
 
     env = "memdrive/OccludedCrossing-v0"
     t0 = time.perf_counter()

@@ -20,7 +20,7 @@ import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from compact_agent.bench.train_speed import bc_update_step, synthetic_batch
-from compact_agent.policy import get_model
+from compact_agent.policy.actor import get_model
 from compact_agent.train.pipeline import build_actor
 from compact_agent.train.recipe import load_recipe, model_config
 from compact_agent.train.shipped import resolve_recipe

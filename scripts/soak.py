@@ -2,7 +2,7 @@
 
     python scripts/soak.py --episodes 10000 --every 100 --json soak.json
 
-Each episode goes through `compact_agent.rollout.run_episode` (the `eval` code path) and
+Each episode goes through `compact_agent.runners.rollout.run_episode` (the `eval` code path) and
 `memdrive.metrics.episode_record`; the envs and the policy live for the whole run, one per scenario, so a
 leak in reset/step, the policy or the metrics shows as growing RSS. Only counters are kept between episodes
 (keeping every record would itself grow memory). The JSON holds the (episode, rss_mb) samples, the growth
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from memdrive.metrics import episode_record
 
-    from compact_agent.rollout import make_env, resolve_policy, run_episode
+    from compact_agent.runners.rollout import make_env, resolve_policy, run_episode
 
     envs = {e: make_env(e) for e in args.envs}
     policies = {e: resolve_policy(args.policy, env) for e, env in envs.items()}

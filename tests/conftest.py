@@ -15,7 +15,7 @@ TINY: dict[str, Any] = dict(d_model=32, n_heads=2, n_layers=1, history=8, levels
 @pytest.fixture
 def tiny_config() -> Callable[..., Any]:
     """Factory: tiny_config(variant="compact", **overrides) -> CompactVAConfig of the TINY size."""
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     def make(variant: str = "compact", **overrides: Any) -> CompactVAConfig:
         return CompactVAConfig.small(variant, **{**TINY, **overrides})

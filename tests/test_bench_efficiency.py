@@ -68,7 +68,7 @@ def _tiny_checkpoints(tmp_path: Any, tiny_config: Any) -> list[str]:
     import memdrive  # noqa: F401  (registers the env ids)
 
     import compact_agent as cp
-    from compact_agent.policy import actor_from_model, config_for_env
+    from compact_agent.policy.actor import actor_from_model, config_for_env
 
     env = gym.make("memdrive/OccludedCrossing-v0")
     names = []

@@ -102,7 +102,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
 
 
 def test_sb3_ppo_baseline_trains_saves_and_runs_in_suite(tmp_path: Path) -> None:
-    from compact_agent.sb3 import sb3_algorithm
+    from compact_agent.runners.sb3 import sb3_algorithm
 
     model = tmp_path / "ppo.zip"
     meta = train_baseline(ENVS[0], "ppo", timesteps=256, seed=0, out=model, n_envs=1, verbose=0)
@@ -151,8 +151,8 @@ def test_bad_names_exit_2_before_any_work(
 
 @pytest.mark.parametrize("algo, expected, steps", [("dqn", "DQN", 300), ("recurrent-ppo", "RecurrentPPO", 128)])
 def test_sb3_dqn_and_recurrent_ppo_save_and_load_as_policies(tmp_path: Path, algo: str, expected: str, steps: int) -> None:
-    from compact_agent.rollout import make_env, resolve_policy, run_episode
-    from compact_agent.sb3 import sb3_algorithm
+    from compact_agent.runners.rollout import make_env, resolve_policy, run_episode
+    from compact_agent.runners.sb3 import sb3_algorithm
 
     model = tmp_path / f"{algo}.zip"
     meta = train_baseline(ENVS[1], algo, timesteps=steps, seed=1, out=model, n_envs=1, verbose=0)

@@ -119,8 +119,8 @@ def test_cli_reports_an_os_error_in_one_line(tmp_path: Path, monkeypatch: pytest
 
 def test_dataset_files_hashed_and_verified(tmp_path: Path) -> None:
     """collect records the sha256 of the data files; a changed byte fails `data check` and the training load."""
-    from compact_agent.collect import collect
-    from compact_agent.data import dataset_to_tensordict, verify_dataset_files
+    from compact_agent.data.collect import collect
+    from compact_agent.data.loading import dataset_to_tensordict, verify_dataset_files
 
     path = collect(memdrive.ENV_IDS[1], "rule-memoryless", 2, 0, tmp_path, dataset_id="integ-v0", progress=False)
     assert verify_dataset_files(path) == ["data/main_data.hdf5", "data/metadata.json"]

@@ -19,8 +19,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from compact_agent.collect import collect
-from compact_agent.dataset_ids import default_dataset_id, namespace_levels, parse_dataset_id, scenario_name
+from compact_agent.data.collect import collect
+from compact_agent.data.ids import default_dataset_id, namespace_levels, parse_dataset_id, scenario_name
 
 ACCEL_BINS = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
 FAKE_ID = "test_collect:FakeDrive-v0"
@@ -260,7 +260,7 @@ def test_nested_id_bad_input(tmp_path) -> None:
 def test_dataset_round_trip_through_minari(tmp_path) -> None:
     import minari
 
-    from compact_agent.data import episode_metadata  # not at module level: workers import this module
+    from compact_agent.data.loading import episode_metadata  # not at module level: workers import this module
 
     out = tmp_path / "data"
     path = collect(FAKE_ID, POLICY, 3, 10, out, dataset_id="fake-expert-v0", progress=False)
@@ -315,7 +315,7 @@ def test_relative_output_path(tmp_path, monkeypatch) -> None:
     """`--out runs/data` (relative, as `make quickstart` uses) must not double the path inside Minari."""
     import minari
 
-    from compact_agent.data import dataset_to_tensordict
+    from compact_agent.data.loading import dataset_to_tensordict
 
     monkeypatch.chdir(tmp_path)
     path = collect(FAKE_ID, POLICY, 2, 0, Path("runs") / "data", dataset_id="rel-v0", progress=False)
@@ -396,8 +396,8 @@ def test_a_second_collection_of_a_dataset_is_refused_and_live_builds_are_kept(tm
     build directory of another live collection survives a collection, a dead one's is removed."""
     import fcntl
 
-    from compact_agent.collect import LOCK_PREFIX
-    from compact_agent.dataset_build import BUILD_PREFIX
+    from compact_agent.data.build import BUILD_PREFIX
+    from compact_agent.data.collect import LOCK_PREFIX
 
     out = tmp_path / "root"
     out.mkdir()
@@ -468,7 +468,7 @@ def test_real_env_through_the_cli(tmp_path, capsys) -> None:
     cmd = np.asarray(CONTRACT_ACCEL_BINS)[ep.actions]
     assert np.mean(np.abs(dv - cmd) < 1e-6) > 0.9
     assert list(ds.storage.get_episode_metadata([2]))[0]["seed"] == 902
-    from compact_agent.data import episode_metadata
+    from compact_agent.data.loading import episode_metadata
 
     params = episode_metadata(path)[2]["scenario_params"]  # memdrive's scenario_params(), per episode
     env = gym.make("memdrive/OccludedCrossing-v0")

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from compact_agent.collect import collect
-from compact_agent.data import BCData, compute_tokens, dataset_to_tensordict, future_pose_windows
+from compact_agent.data.collect import collect
+from compact_agent.data.loading import BCData, compute_tokens, dataset_to_tensordict, future_pose_windows
 from compact_agent.model.trajectory import TrajectoryTokenizer, ade_fde
 
 FAKE_ID = "test_collect:FakeDrive-v0"

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from memdrive.metrics import METRICS, aggregate, episode_record
 
-from compact_agent import evaluate as ev
-from compact_agent import render as rd
-from compact_agent import rollout
+from compact_agent.runners import evaluate as ev
+from compact_agent.runners import render as rd
+from compact_agent.runners import rollout
 
 ACCEL = (-6.0, -3.0, -1.5, 0.0, 1.0, 2.0, 3.0)
 DT = 0.25

@@ -12,8 +12,8 @@ import pytest
 import torch
 from conftest import TINY
 
-from compact_agent import evaluate as ev
 from compact_agent.cli import main as cli_main
+from compact_agent.runners import evaluate as ev
 
 ENV = memdrive.ENV_IDS[1]
 

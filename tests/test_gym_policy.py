@@ -15,7 +15,7 @@ import torch
 
 import compact_agent as ca
 from compact_agent.cli import main as cli_main
-from compact_agent.rollout import resolve_policy
+from compact_agent.runners.rollout import resolve_policy
 
 OC = "pretrained:oc-compact-s0"  # trained on memdrive/OccludedCrossing-v0
 
@@ -155,7 +155,7 @@ def test_training_checkpoints_always_carry_checksums(tmp_path: Path, tiny_config
 
 def test_running_a_checkpoint_inside_the_package_leaves_torch_threads_alone(restore_threads: Any) -> None:
     """Only the public loaders choose threads: evaluation, training init and the ladder keep the recipe's."""
-    from compact_agent.rollout import resolve_policy
+    from compact_agent.runners.rollout import resolve_policy
 
     torch.set_num_threads(2)
     resolve_policy(OC, gym.make("memdrive/OccludedCrossing-v0"))

@@ -16,7 +16,7 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
     assert mutual_pairs() == [] and cycles() == []
     # Lower floors (model, policy, running policies, data, io) never import train/, bench/ or a CLI.
     assert arrows_up() == []
-    assert module_imports()["compact_agent.sb3"] >= {"compact_agent.rollout"}  # the check sees lazy imports
+    assert module_imports()["compact_agent.runners.sb3"] >= {"compact_agent.runners.rollout"}  # the check sees lazy imports
 
 
 def test_memdrive_never_imports_torch_or_compact_agent() -> None:

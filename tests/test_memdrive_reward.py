@@ -97,7 +97,7 @@ def test_late_fires_once_when_and_only_when_the_wait_outlasts_the_go_tolerance(e
 
 def test_v0_is_unchanged() -> None:
     """Returns of the -v0 ids recorded before reward versions existed (expert and rule-memoryless, seeds 4242+)."""
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     published = {
         "memdrive/AllWayStop-v0": ([0.48, 0.55, 0.57], [0.46, 0.55, 0.57]),

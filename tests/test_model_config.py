@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from compact_agent.config import VARIANTS, CompactVAConfig
+from compact_agent.model.config import VARIANTS, CompactVAConfig
 
 
 def test_paper_config_token_counts() -> None:

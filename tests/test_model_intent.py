@@ -7,8 +7,8 @@ import pytest
 import torch
 from test_model_latent import TINY
 
-from compact_agent.config import CompactVAConfig
 from compact_agent.model.backbone import CompactVA
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.latent import INTERVENTIONS
 
 

@@ -7,8 +7,8 @@ import torch
 from conftest import TINY  # the shared test-sized model
 from tensordict import TensorDict
 
-from compact_agent.config import CompactVAConfig
 from compact_agent.model.backbone import CompactVA, compute_bc_loss, update_codebook
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.latent import VectorQuantizer, gaussian_kl
 
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.

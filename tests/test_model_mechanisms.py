@@ -8,8 +8,8 @@ from __future__ import annotations
 import torch
 from test_model_latent import TINY, _batch
 
-from compact_agent.config import CompactVAConfig
 from compact_agent.model.backbone import CompactVA, compute_bc_loss
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.memory import compressed_positions, rope_rotation
 
 torch.set_num_threads(1)

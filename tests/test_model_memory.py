@@ -6,8 +6,8 @@ import pytest
 import torch
 from conftest import TINY  # the shared test-sized model
 
-from compact_agent.config import CompactVAConfig
 from compact_agent.model.backbone import CompactVA
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.memory import (
     apply_rope,
     compressed_positions,

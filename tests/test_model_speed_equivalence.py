@@ -14,12 +14,12 @@ import torch
 import torch.nn.functional as F
 from test_model_latent import TINY, _batch
 
-from compact_agent.config import VARIANTS, CompactVAConfig
 from compact_agent.model import backbone as bb
 from compact_agent.model import frames as fr
 from compact_agent.model import latent as lt
 from compact_agent.model import memory as mm
 from compact_agent.model.backbone import CompactVA, compute_bc_loss
+from compact_agent.model.config import VARIANTS, CompactVAConfig
 
 torch.set_num_threads(1)
 

@@ -10,8 +10,8 @@ from test_policy_torchrl import FakeMemdriveEnv, tiny_config
 from torchrl.envs import ExplorationType, GymWrapper, set_exploration_type
 
 import compact_agent as ca
-from compact_agent.config import VARIANTS
-from compact_agent.policy import get_model
+from compact_agent.model.config import VARIANTS
+from compact_agent.policy.actor import get_model
 
 torch.set_num_threads(1)
 
@@ -122,7 +122,7 @@ def test_corrupt_checkpoints_are_value_errors_naming_the_file(corruption: str, t
 
 
 def test_overwrite_is_one_atomic_exchange(tmp_path, monkeypatch) -> None:
-    from compact_agent import saving as cp
+    from compact_agent.policy import saving as cp
 
     ca.save(ca.make_actor(_env(), "dense", tiny_config("dense")), tmp_path / "ck")
     calls = []

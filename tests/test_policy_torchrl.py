@@ -17,8 +17,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 import compact_agent as ca
-from compact_agent.policy import get_model, get_module
-from compact_agent.stepper import Stepper
+from compact_agent.policy.actor import get_model, get_module
+from compact_agent.policy.stepper import Stepper
 
 # Tiny models on a shared 2-core machine: extra intra-op threads only add contention.
 torch.set_num_threads(1)

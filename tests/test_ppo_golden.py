@@ -21,7 +21,7 @@ KEYS = ("loss_objective", "loss_critic", "loss_entropy", "kl_to_bc", "grad_norm"
 
 
 def _run(tmp: Path) -> dict:
-    from compact_agent.saving import save
+    from compact_agent.policy.saving import save
     from compact_agent.train.logging import read_metrics
     from compact_agent.train.pipeline import build_actor, train
     from compact_agent.train.recipe import parse_recipe

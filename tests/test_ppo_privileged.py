@@ -16,7 +16,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
 import compact_agent
-from compact_agent.policy import make_critic
+from compact_agent.policy.actor import make_critic
 from compact_agent.train.checkpoint import load_training_state
 from compact_agent.train.logging import read_metrics
 from compact_agent.train.pipeline import train

@@ -8,9 +8,9 @@ import json
 import pytest
 
 import compact_agent as ca
-from compact_agent import evaluate as ev
 from compact_agent.cli import main as cli_main
 from compact_agent.pretrained import WHEEL, index, pretrained_dir
+from compact_agent.runners import evaluate as ev
 from compact_agent.train.checkpoint import verify_checkpoint
 
 NAMES = sorted(index())

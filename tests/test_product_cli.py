@@ -133,7 +133,7 @@ def test_seal_refuses_a_directory_that_does_not_load(tmp_path: Path, no_allow_en
 
 
 def test_render_frames_are_512_px_and_two_policies_double_the_width(tmp_path: Path) -> None:
-    from compact_agent import render as rd
+    from compact_agent.runners import render as rd
 
     env = "memdrive/UnprotectedLeft-v0"  # its episodes are the shortest to draw at 512 px
     two, fps = rd.render_side_by_side(env, ["expert", "rule-memoryless"], seed=0)
@@ -153,7 +153,7 @@ def test_render_frames_are_512_px_and_two_policies_double_the_width(tmp_path: Pa
 def test_render_draws_hidden_vehicles_where_they_are() -> None:
     from memdrive.render import HALF_EXTENT
 
-    from compact_agent import render as rd
+    from compact_agent.runners import render as rd
 
     env = gym.make("memdrive/OccludedCrossing-v0", render_mode="rgb_array", render_size=512)
     obs, _ = env.reset(seed=1)
@@ -179,7 +179,7 @@ def test_render_draws_hidden_vehicles_where_they_are() -> None:
 
 
 def test_step_events_name_what_rose() -> None:
-    from compact_agent.render import step_events
+    from compact_agent.runners.render import step_events
 
     before = {"stopped": False, "ego_entered": False, "violation": False}
     assert step_events(before, {**before, "stopped": True}) == ["full stop at the line"]

@@ -1,4 +1,4 @@
-"""The Ray backend (`--backend ray`, compact_agent.ray_backend): one local Ray with 2 CPUs for the module.
+"""The Ray backend (`--backend ray`, compact_agent.runners.ray_backend): one local Ray with 2 CPUs for the module.
 
 Covered: the pool contract on Ray (a killed worker's task is retried, nothing lost or doubled; repeated
 deaths stop with a one-line error; fn's own errors keep their type), eval / collect / a two-cell suite equal
@@ -22,7 +22,7 @@ pytestmark = pytest.mark.ray  # `make test-ray` (Ray's workers start slowly: kep
 from test_train_e2e import data_root, tiny_recipe  # noqa: E402,F401  (data_root: the module-scoped fixture)
 from test_workers import _always_die, _raise, _square_or_die, _threads  # noqa: E402
 
-from compact_agent.workers import WorkerDied, run_tasks  # noqa: E402
+from compact_agent.runners.workers import WorkerDied, run_tasks  # noqa: E402
 
 ENV = memdrive.ENV_IDS[1]
 TESTS = Path(__file__).resolve().parent
@@ -67,7 +67,7 @@ def test_ray_repeated_deaths_and_task_errors() -> None:
 
 
 def test_bad_backend_and_address_without_ray_are_one_line_errors() -> None:
-    from compact_agent.ray_backend import check_backend
+    from compact_agent.runners.ray_backend import check_backend
 
     with pytest.raises(ValueError, match="'dask'.*expected one of"):
         check_backend("dask")
@@ -76,7 +76,7 @@ def test_bad_backend_and_address_without_ray_are_one_line_errors() -> None:
 
 
 def test_eval_on_ray_equals_local_per_seed() -> None:
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     local = evaluate(ENV, "rule-history", 6, 11, workers=2, progress=False)
     on_ray = evaluate(ENV, "rule-history", 6, 11, workers=2, progress=False, backend="ray")
@@ -84,7 +84,7 @@ def test_eval_on_ray_equals_local_per_seed() -> None:
 
 
 def test_batched_eval_grouped_over_ray_tasks_equals_one_env(tmp_path: Path) -> None:
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     policy = "pretrained:oc-compact-s0"
     env = "memdrive/OccludedCrossing-v0"
@@ -94,8 +94,8 @@ def test_batched_eval_grouped_over_ray_tasks_equals_one_env(tmp_path: Path) -> N
 
 
 def test_collect_on_ray_gives_the_same_dataset(tmp_path: Path) -> None:
-    from compact_agent.collect import collect
-    from compact_agent.data import dataset_to_tensordict
+    from compact_agent.data.collect import collect
+    from compact_agent.data.loading import dataset_to_tensordict
 
     local = collect(ENV, "expert", 3, 5, tmp_path / "a", workers=1, dataset_id="tt/local-v0", progress=False)
     on_ray = collect(ENV, "expert", 3, 5, tmp_path / "b", workers=2, dataset_id="tt/ray-v0", progress=False,
@@ -170,7 +170,7 @@ def test_ray_collectors_act_with_the_weights_of_the_last_update(tiny_config) -> 
     from torchrl.envs import ExplorationType
 
     import compact_agent as ca
-    from compact_agent.rollout import make_env
+    from compact_agent.runners.rollout import make_env
     from compact_agent.train.ppo_envs import make_ray_collector
     from compact_agent.train.recipe import PPOSpec
 

@@ -110,14 +110,14 @@ def test_occluders_reject_bad_values(value: Any) -> None:
     ({"levels": ((20, 16.0),)}, "level 0"),
 ])
 def test_model_config_rejects(changes: dict, match: str) -> None:
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     with pytest.raises(ValueError, match=match):
         CompactVAConfig.small(**changes)
 
 
 def _tiny() -> Any:
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     return CompactVAConfig.small("compact", **TINY)
 
@@ -197,7 +197,7 @@ def test_stepper_rejects_bad_observations_and_keeps_its_memory(key: str, value: 
     import torch
 
     from compact_agent.model.backbone import CompactVA
-    from compact_agent.stepper import Stepper
+    from compact_agent.policy.stepper import Stepper
 
     torch.manual_seed(0)
     stepper = Stepper(CompactVA(_tiny()))
@@ -218,7 +218,7 @@ def test_torchrl_module_rejects_bad_observations(key: str, value: np.ndarray, ma
     from tensordict import TensorDict
 
     from compact_agent.model.backbone import CompactVA
-    from compact_agent.policy import CompactVAModule
+    from compact_agent.policy.actor import CompactVAModule
 
     model = CompactVA(_tiny())
     module = CompactVAModule(model)
@@ -237,7 +237,7 @@ def test_torchrl_module_rejects_bad_observations(key: str, value: np.ndarray, ma
 
 def test_stepper_rejects_non_dict_observation() -> None:
     from compact_agent.model.backbone import CompactVA
-    from compact_agent.stepper import Stepper
+    from compact_agent.policy.stepper import Stepper
 
     with pytest.raises(ValueError, match="dict"):
         Stepper(CompactVA(_tiny())).act(np.zeros(6, np.float32))
@@ -404,7 +404,7 @@ def test_corrupted_checkpoint_cli_exit_2(name: str, corrupt: Any, checkpoint: Pa
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from compact_agent.collect import collect
+    from compact_agent.data.collect import collect
 
     root = tmp_path_factory.mktemp("datasets")
     return collect(memdrive.ENV_IDS[1], "rule-history", 2, 0, root, dataset_id="rel-data-v0", progress=False)
@@ -417,7 +417,7 @@ def _truncate_h5(ds: Path) -> Path:
 
 
 def test_truncated_dataset_loader_refuses_and_leaves_files_untouched(dataset: Path, tmp_path: Path) -> None:
-    from compact_agent.data import dataset_to_tensordict
+    from compact_agent.data.loading import dataset_to_tensordict
 
     ds = tmp_path / dataset.name
     shutil.copytree(dataset, ds)
@@ -431,7 +431,7 @@ def test_truncated_dataset_loader_refuses_and_leaves_files_untouched(dataset: Pa
 
 
 def test_truncated_dataset_loader_error_names_the_file(dataset: Path, tmp_path: Path) -> None:
-    from compact_agent.data import dataset_to_tensordict
+    from compact_agent.data.loading import dataset_to_tensordict
 
     ds = tmp_path / dataset.name
     shutil.copytree(dataset, ds)

@@ -80,7 +80,7 @@ def _assert_same_dataset(a: Path, b: Path) -> None:
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from compact_agent.collect import collect
+    from compact_agent.data.collect import collect
 
     return collect(ENV, "rule-history", 40, 5, tmp_path_factory.mktemp("ref"), dataset_id="crash-v0",
                    progress=False)
@@ -148,7 +148,7 @@ def test_sigkill_collect_while_building_the_dataset_then_resume(tmp_path: Path, 
 
 
 def test_sigkill_eval_mid_run_leaves_no_results_and_rerun_completes(tmp_path: Path) -> None:
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     js, trace = tmp_path / "r.json", tmp_path / "t.jsonl"
     cmd = [sys.executable, "-m", "compact_agent.cli", "eval", "--env", ENV, "--policy", "rule-history",
@@ -183,8 +183,8 @@ _RENAMES = ("replace", "rename")  # os functions that publish a file system chan
 
 def _sigkill_after(kill_after: int, os_functions: tuple[str, ...]) -> None:
     """In a forked child: SIGKILL this process right after the `kill_after`-th call of the named os functions
-    or of compact_agent.saving's atomic exchange."""
-    from compact_agent import saving as cp
+    or of compact_agent.policy.saving's atomic exchange."""
+    from compact_agent.policy import saving as cp
 
     calls = [0]
 
@@ -204,7 +204,7 @@ def _sigkill_after(kill_after: int, os_functions: tuple[str, ...]) -> None:
 
 def _inject(mode: str, dest: Path, kill_after: int) -> int:
     """Save once, then save again over it in a forked child that SIGKILLs itself right after its
-    `kill_after`-th rename (os.replace, os.rename or compact_agent.saving's atomic exchange); return the
+    `kill_after`-th rename (os.replace, os.rename or compact_agent.policy.saving's atomic exchange); return the
     negative signal number if it was killed, else its exit code (3: it finished before that rename).
 
     A fork, not a fresh interpreter: the same kill, without paying torch's import for every kill point.
@@ -214,8 +214,8 @@ def _inject(mode: str, dest: Path, kill_after: int) -> int:
 
     import compact_agent as ca
     import compact_agent.train.checkpoint as ck
-    from compact_agent import saving as cp
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
+    from compact_agent.policy import saving as cp
 
     cfg = CompactVAConfig.small("compact", **TINY)
     torch.manual_seed(0)
@@ -258,14 +258,14 @@ def _every_kill_point(mode: str, tmp_path: Path, check: object) -> list[str]:
 
 
 def test_policy_save_killed_after_any_rename_leaves_a_loadable_checkpoint(tmp_path: Path) -> None:
-    from compact_agent import saving as cp
+    from compact_agent.policy import saving as cp
 
     assert _every_kill_point("policy", tmp_path, cp.load) == []
 
 
 def test_train_checkpoint_resave_killed_after_any_rename_is_resumable(tmp_path: Path) -> None:
-    from compact_agent import saving as cp
-    from compact_agent.saving import latest_checkpoint
+    from compact_agent.policy import saving as cp
+    from compact_agent.policy.saving import latest_checkpoint
     from compact_agent.train.checkpoint import read_metadata
 
     def check(out: Path) -> None:
@@ -346,8 +346,8 @@ def test_training_killed_at_random_points_resumes_to_the_uninterrupted_result(tm
     from safetensors.torch import load_file
     from test_train_e2e import _check_all_checkpoints_load, _spawn, tiny_recipe
 
-    from compact_agent.collect import collect
-    from compact_agent.dataset_ids import default_dataset_id
+    from compact_agent.data.collect import collect
+    from compact_agent.data.ids import default_dataset_id
     from compact_agent.train.pipeline import train
     from compact_agent.train.recipe import load_recipe
 

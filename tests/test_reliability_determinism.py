@@ -114,7 +114,7 @@ def one_thread() -> Any:
 def test_checkpoint_evaluation_is_deterministic_given_the_seed(tmp_path: Path, one_thread: None) -> None:
     import compact_agent as cp
     from compact_agent.cli import main
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     env = gym.make("memdrive/UnprotectedLeft-v0")
     ckpt = cp.save(cp.make_actor(env, "compact", CompactVAConfig.small("compact", **TINY)), tmp_path / "ck")

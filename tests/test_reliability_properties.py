@@ -124,7 +124,7 @@ LEVEL = st.tuples(st.integers(-2, 25), st.sampled_from([-1, 0, 1, 2, 3, 4, 5, 8,
 @settings(max_examples=150, deadline=None)
 @given(levels=st.lists(LEVEL, min_size=0, max_size=5), history=st.integers(1, 30))
 def test_model_config_levels_parse_or_raise_value_error(levels: list[tuple[int, int]], history: int) -> None:
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     short = min(4, history)
     try:

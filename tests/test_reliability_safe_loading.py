@@ -3,7 +3,7 @@ marker file its `__reduce__` would create proves it never ran.
 
 Loaders under test: `compact_agent.load` / `load_stepper` / `compact-agent eval --policy checkpoint:DIR`, the
 training checkpoint loaders used by `train --resume` (`load_training_state`, `load_actor_weights`), the token
-cache of `compact_agent.data.compute_tokens` and the staged episodes `collect --resume` reads.
+cache of `compact_agent.data.loading.compute_tokens` and the staged episodes `collect --resume` reads.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def test_payloads_really_execute_when_unpickled(tmp_path: Path) -> None:
 
 
 def _tiny() -> Any:
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     return CompactVAConfig.small("compact", **TINY)
 
@@ -193,14 +193,14 @@ def test_torch_file_saved_weights_only_loads_but_pickle_inside_does_not(tmp_path
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from compact_agent.collect import collect
+    from compact_agent.data.collect import collect
 
     root = tmp_path_factory.mktemp("datasets")
     return collect(memdrive.ENV_IDS[0], "rule-history", 2, 0, root, dataset_id="safe-data-v0", progress=False)
 
 
 def test_token_cache_with_pickled_arrays_never_runs(dataset: Path, tmp_path: Path) -> None:
-    from compact_agent.data import TOKENS_FILE, compute_tokens
+    from compact_agent.data.loading import TOKENS_FILE, compute_tokens
 
     ds = tmp_path / dataset.name
     shutil.copytree(dataset, ds)
@@ -215,7 +215,7 @@ def test_token_cache_with_pickled_arrays_never_runs(dataset: Path, tmp_path: Pat
 
 
 def test_collect_resume_with_a_pickled_staged_episode_never_runs(tmp_path: Path) -> None:
-    from compact_agent.collect import collect
+    from compact_agent.data.collect import collect
 
     out = tmp_path / "out"
     collect(memdrive.ENV_IDS[1], "rule-history", 1, 0, out, dataset_id="a-v0", progress=False)
@@ -224,12 +224,12 @@ def test_collect_resume_with_a_pickled_staged_episode_never_runs(tmp_path: Path)
     staging.mkdir()
     import json
 
-    from compact_agent.dataset_build import RunConfig
+    from compact_agent.data.build import RunConfig
 
     (staging / "run.json").write_text(json.dumps(RunConfig(memdrive.ENV_IDS[1], "rule-history", 2, 0,
                                                            "b-v0").to_dict(), indent=2))
     marker = tmp_path / "PWNED"
-    from compact_agent.collect import _episode_path
+    from compact_agent.data.collect import _episode_path
 
     with open(_episode_path(staging, 0), "wb") as f:
         np.savez(f, obs_ego=np.array([Payload(marker)], dtype=object))

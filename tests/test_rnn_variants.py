@@ -16,12 +16,12 @@ import torch
 from tensordict import TensorDict
 
 import compact_agent as ca
-from compact_agent.config import VARIANTS, CompactVAConfig
-from compact_agent.data import BCData
+from compact_agent.data.loading import BCData
 from compact_agent.model.backbone import CompactVA, compute_bc_loss
-from compact_agent.policy import actor_from_model, config_for_env, get_model
-from compact_agent.stepper import BatchStepper, Stepper
-from compact_agent.streaming import StreamingDecider
+from compact_agent.model.config import VARIANTS, CompactVAConfig
+from compact_agent.policy.actor import actor_from_model, config_for_env, get_model
+from compact_agent.policy.stepper import BatchStepper, Stepper
+from compact_agent.policy.streaming import StreamingDecider
 from compact_agent.train.bc import make_optimizer
 
 RNNS = ("lstm", "gru")
@@ -369,7 +369,7 @@ def test_tiny_ppo_run_moves_the_recurrent_weights(variant: str, tmp_path: Any) -
     # and the LSTM / GRU weights moved.
     from test_train_e2e import tiny_recipe
 
-    from compact_agent.saving import save
+    from compact_agent.policy.saving import save
     from compact_agent.train.logging import read_metrics
     from compact_agent.train.pipeline import build_actor, train
     from compact_agent.train.recipe import parse_recipe
@@ -394,8 +394,8 @@ def test_tiny_recipe_bc_dagger_ppo_eval_runs_an_lstm(tmp_path: Any) -> None:
     # The whole pipeline a v1 recipe runs (expert data, BC, a DAgger round, PPO, evaluation) on `lstm`.
     from test_train_e2e import tiny_recipe
 
-    from compact_agent.collect import collect
-    from compact_agent.dataset_ids import default_dataset_id
+    from compact_agent.data.collect import collect
+    from compact_agent.data.ids import default_dataset_id
     from compact_agent.train.pipeline import train
     from compact_agent.train.recipe import parse_recipe
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from test_evaluate import FAKE_ID, fake_expert, fake_roller
 
-from compact_agent import evaluate as ev
-from compact_agent.sb3 import PolicyPredictor, SB3Policy, load_sb3_policy, sb3_algorithm
+from compact_agent.runners import evaluate as ev
+from compact_agent.runners.sb3 import PolicyPredictor, SB3Policy, load_sb3_policy, sb3_algorithm
 
 sb3 = pytest.importorskip("stable_baselines3")
 sb3_contrib = pytest.importorskip("sb3_contrib")
@@ -174,7 +174,7 @@ def test_memdrive_ppo_trains_saves_and_evaluates(tmp_path: Path) -> None:
 def test_memdrive_extractor_shapes_and_row_order() -> None:
     import torch
 
-    from compact_agent.sb3 import MemDriveExtractor
+    from compact_agent.runners.sb3 import MemDriveExtractor
 
     space = gym.make(FAKE_ID).observation_space
     ext = MemDriveExtractor(space, features_dim=24)
@@ -195,7 +195,7 @@ def test_memdrive_extractor_shapes_and_row_order() -> None:
 def test_memdrive_extractor_trains_with_ppo(tmp_path: Path) -> None:
     from stable_baselines3 import PPO
 
-    from compact_agent.sb3 import MemDriveExtractor
+    from compact_agent.runners.sb3 import MemDriveExtractor
 
     kwargs = {"features_extractor_class": MemDriveExtractor, "features_extractor_kwargs": {"features_dim": 32}}
     model = PPO("MultiInputPolicy", gym.make(FAKE_ID), n_steps=32, batch_size=32, n_epochs=1, policy_kwargs=kwargs)
@@ -217,7 +217,7 @@ def test_sb3_policy_without_sb3_installed_names_the_extra(saved_models: dict[str
 
     for mod in [m for m in sys.modules if m.split(".")[0] == "stable_baselines3"]:
         monkeypatch.setitem(sys.modules, mod, None)  # what a missing package looks like to import
-    monkeypatch.delitem(sys.modules, "compact_agent.sb3")
+    monkeypatch.delitem(sys.modules, "compact_agent.runners.sb3")
     with pytest.raises(ValueError, match=r"compact-agent\[sb3\]") as info:
         ev.resolve_policy(f"sb3:{saved_models['PPO']}", gym.make(FAKE_ID))
     assert "\n" not in str(info.value)

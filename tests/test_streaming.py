@@ -1,4 +1,4 @@
-"""The fast streaming path (compact_agent.streaming) equals the reference path (`CompactVA.steps`, the
+"""The fast streaming path (compact_agent.policy.streaming) equals the reference path (`CompactVA.steps`, the
 steppers with fast=False) at every step of whole episodes, for every scenario and variant; batch rows equal
 batch-1 decisions."""
 
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from compact_agent.config import VARIANTS
 from compact_agent.model.backbone import CompactVA
-from compact_agent.policy import config_for_env, get_model
-from compact_agent.stepper import BatchStepper, Stepper
-from compact_agent.streaming import StreamingDecider
+from compact_agent.model.config import VARIANTS
+from compact_agent.policy.actor import config_for_env, get_model
+from compact_agent.policy.stepper import BatchStepper, Stepper
+from compact_agent.policy.streaming import StreamingDecider
 
 ENVS = ("memdrive/AllWayStop-v0", "memdrive/OccludedCrossing-v0", "memdrive/UnprotectedLeft-v0")
 ATOL = 1e-5

@@ -8,9 +8,9 @@ import torch
 from tensordict import TensorDict
 from test_model_latent import TINY, _batch  # the latent tests' tiny model and random batch
 
-from compact_agent.config import CompactVAConfig
-from compact_agent.data import BCData
+from compact_agent.data.loading import BCData
 from compact_agent.model.backbone import CompactVA, compute_bc_loss
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.train.recipe import parse_recipe
 
 torch.set_num_threads(1)

@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from compact_agent.saving import latest_checkpoint
+from compact_agent.policy.saving import latest_checkpoint
 from compact_agent.train.checkpoint import (
     RunState,
     list_checkpoints,
@@ -45,7 +45,7 @@ def test_round_trip_restores_weights_optimizer_rng(tmp_path: Path) -> None:
     path = save_checkpoint(tmp_path, "bc-0000007", actor, {"counters": state.to_dict(), "phase": "bc"},
                            optimizers={"main": opt}, np_rng=gen, save_actor=_save_plain)
     expect = (torch.rand(3), np.random.rand(2), random.random(), gen.random(2))
-    # exactly the files compact_agent.saving.load accepts
+    # exactly the files compact_agent.policy.saving.load accepts
     assert {p.name for p in path.iterdir()} == {"model.safetensors", "config.json", "optimizer.safetensors",
                                                "metadata.json"}
     actor2, critic2, opt2 = _setup()

@@ -20,7 +20,7 @@ from safetensors.torch import load_file
 
 import compact_agent
 from compact_agent.cli import main as cli_main
-from compact_agent.saving import latest_checkpoint
+from compact_agent.policy.saving import latest_checkpoint
 from compact_agent.train.checkpoint import (
     list_checkpoints,
     load_training_state,
@@ -65,8 +65,8 @@ def tiny_recipe(root: Path, **sections: dict) -> dict:
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One tiny expert dataset shared by the tests of this file (collected through the first run)."""
-    from compact_agent.collect import collect
-    from compact_agent.dataset_ids import default_dataset_id
+    from compact_agent.data.collect import collect
+    from compact_agent.data.ids import default_dataset_id
 
     root = tmp_path_factory.mktemp("data")
     collect(ENV, "expert", 2, 0, root, workers=1, dataset_id=default_dataset_id(ENV, "expert"), progress=False)
@@ -89,7 +89,7 @@ def _check_all_checkpoints_load(out: Path) -> None:
 
 def test_tiny_recipe_bc_dagger_ppo_end_to_end(tmp_path: Path, data_root: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    import compact_agent.evaluate as evaluate_mod
+    import compact_agent.runners.evaluate as evaluate_mod
 
     recipe = parse_recipe(tiny_recipe(data_root, dagger={"rounds": 1, "episodes": 1, "steps": 2, "seed": 50_000}))
     out = tmp_path / "run"
@@ -200,7 +200,7 @@ def test_ppo_runs_its_policy_at_ppo_temperature(tmp_path: Path, data_root: Path,
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     """`ppo.temperature`: every actor forward of the PPO phase (collection, loss, the BC reference of the KL)
     runs at it, and the run's actor is back at 1 when the phase ends."""
-    from compact_agent.policy import CompactVAModule, get_module
+    from compact_agent.policy.actor import CompactVAModule, get_module
     from compact_agent.train import ppo
 
     seen: list[float] = []
@@ -318,7 +318,7 @@ def test_ppo_model_selection_on_validation_seeds(tmp_path: Path, data_root: Path
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     """ppo-best is the best of BC and each validated PPO iteration on seeds disjoint from the test seeds;
     the evaluation reports it beside the last iterate, running each distinct set of weights once."""
-    import compact_agent.evaluate as evaluate_mod
+    import compact_agent.runners.evaluate as evaluate_mod
     from compact_agent.io import sha256_file
 
     rec = tiny_recipe(data_root, bc={"steps": 2}, ppo={"frames": 32, "val_episodes": 2, "val_seed": 200_000},
@@ -383,7 +383,7 @@ def test_ppo_model_selection_by_success_and_go_sr(tmp_path: Path, data_root: Pat
 def test_ppo_from_init_weights_needs_no_dataset(tmp_path: Path) -> None:
     """init=checkpoint:PATH with bc.steps 0 and no DAgger: PPO starts from those weights, no data collected;
     a checkpoint of another model is refused before the run directory is written."""
-    from compact_agent.saving import save
+    from compact_agent.policy.saving import save
     from compact_agent.train.pipeline import build_actor
 
     base = parse_recipe(tiny_recipe(tmp_path / "no-data", eval={"episodes": 0}))

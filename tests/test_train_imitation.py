@@ -11,9 +11,9 @@ import torch
 from test_train_e2e import tiny_recipe
 
 import compact_agent as ca
-from compact_agent.collect import collect
-from compact_agent.data import dataset_to_tensordict
-from compact_agent.policy import get_model
+from compact_agent.data.collect import collect
+from compact_agent.data.loading import dataset_to_tensordict
+from compact_agent.policy.actor import get_model
 from compact_agent.train.pipeline import train
 from compact_agent.train.recipe import parse_recipe
 

@@ -149,7 +149,7 @@ def test_moved_loss_keys_are_refused_by_name_and_converted_in_stored_recipes(old
 
 def test_shipped_ppo_recipes_start_from_a_matching_pretrained_policy() -> None:
     """The *_ppo recipes fine-tune a shipped policy on the -v1 reward: their init loads into their model."""
-    from compact_agent.policy import get_model
+    from compact_agent.policy.actor import get_model
     from compact_agent.train.pipeline import build_actor, load_init_weights
 
     files = sorted(RECIPES.glob("*_ppo.yaml"))
@@ -171,7 +171,7 @@ def test_ppo_temperature_must_be_a_finite_positive_number(value: object) -> None
 def test_ppo_env_kwargs_are_validated_and_reach_only_the_training_envs() -> None:
     """ppo.env_kwargs overrides the scenario config of PPO's training envs (beside ppo.reward); keys the
     scenario refuses, values out of its range and reward terms are refused at parse time, naming the value."""
-    from compact_agent.policy import make_actor
+    from compact_agent.policy.actor import make_actor
     from compact_agent.train.ppo_envs import gym_train_env, make_train_env, train_env_kwargs
 
     r = parse_recipe({"env": "memdrive/UnprotectedLeft-v1",

@@ -9,7 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from compact_agent.data import BCData
+from compact_agent.data.loading import BCData
 from compact_agent.train.bc import lr_at
 from compact_agent.train.ppo_loss import kl_categorical as _kl_categorical
 

@@ -115,7 +115,7 @@ def test_the_shipped_recipes_equal_the_ones_their_published_cells_ran(cell: Path
 def test_eval_cli_defaults_to_the_test_range() -> None:
     import argparse
 
-    from compact_agent.evaluate import add_arguments
+    from compact_agent.runners.evaluate import add_arguments
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)

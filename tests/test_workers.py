@@ -1,4 +1,4 @@
-"""The worker pool (compact_agent.workers): a dead worker's tasks run again, results equal a clean run's,
+"""The worker pool (compact_agent.runners.workers): a dead worker's tasks run again, results equal a clean run's,
 repeated deaths stop with a one-line error, workers use one torch thread; `eval --workers 2` survives a
 SIGKILLed worker."""
 
@@ -16,7 +16,7 @@ import memdrive
 import pytest
 from test_reliability_crash import CHILD_ENV, _children
 
-from compact_agent.workers import WorkerDied, run_tasks
+from compact_agent.runners.workers import WorkerDied, run_tasks
 
 ENV = memdrive.ENV_IDS[1]
 
@@ -66,7 +66,7 @@ def test_workers_run_torch_with_one_thread_and_task_errors_propagate() -> None:
 
 
 def test_eval_with_two_workers_survives_a_sigkilled_worker(tmp_path: Path) -> None:
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     js = tmp_path / "r.json"
     cmd = [sys.executable, "-m", "compact_agent.cli", "eval", "--env", ENV, "--policy", "rule-history",
@@ -106,7 +106,7 @@ def test_backend_ray_without_ray_is_a_one_line_error_naming_the_extra(monkeypatc
 
 def test_cli_reports_dead_workers_in_one_line(monkeypatch: pytest.MonkeyPatch,
                                               capsys: pytest.CaptureFixture[str]) -> None:
-    import compact_agent.evaluate as ev
+    import compact_agent.runners.evaluate as ev
     from compact_agent.cli import main
 
     def dead(*args: object, **kwargs: object) -> None:

@@ -2,7 +2,7 @@
 
 Two modes. Without `--policies`: the paper configuration, untrained (below). With `--policies pretrained:A
 pretrained:B ...`: the given trained policies on recorded observations of their scenarios, each through the
-reference path (`CompactVA.steps`) and the fast streaming path (`compact_agent.streaming`, eager and traced),
+reference path (`CompactVA.steps`) and the fast streaming path (`compact_agent.policy.streaming`, eager and traced),
 at batch 1 and 32, in alternated rounds in one process, at one thread and at all cores; plus aten ops per
 decision, the allocator peak of a decision and the RSS of a fresh process; dense / other ratios per scenario.
 Both modes record the load average at the start and the end and refuse to write `--json` from a loaded
@@ -78,7 +78,7 @@ class BenchCase:
 
 def case_config(case: BenchCase, d_model: int = 256, n_layers: int = 4, n_heads: int = 8) -> Any:
     """The paper configuration for a case; extra frames beyond 20 join the most compressed level."""
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     extra = case.history - 20
     levels = ((4, 160), (5, 10), (11 + extra, 2))

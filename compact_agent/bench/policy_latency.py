@@ -24,7 +24,7 @@ POLICY_BATCHES = (1, 32)
 
 def resolve_named_model(name: str, env_id: str | None = None) -> tuple[Any, str]:
     """(CompactVA, env id) for `pretrained:NAME` or `checkpoint:PATH` (then `env_id` names the scenario)."""
-    from compact_agent.saving import load_model
+    from compact_agent.policy.saving import load_model
 
     if name.startswith("pretrained:"):
         from compact_agent.pretrained import index, pretrained_dir
@@ -64,7 +64,7 @@ def record_observations(env_id: str, n: int, seed: int = 0) -> list[dict[str, An
 
 
 def _stepper(model: Any, path: str, batch: int) -> Any:
-    from compact_agent.stepper import BatchStepper, Stepper
+    from compact_agent.policy.stepper import BatchStepper, Stepper
 
     if path not in (*PATHS, COMPILE_PATH):
         raise ValueError(f"path={path!r}: expected one of {(*PATHS, COMPILE_PATH)}")

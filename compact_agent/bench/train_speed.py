@@ -168,7 +168,7 @@ def ppo_figures(actor: Any, recipe: Recipe, frames: int, threads: int, envs: int
     from torchrl.modules import set_recurrent_mode
     from torchrl.objectives import ClipPPOLoss
 
-    from compact_agent.policy import make_critic
+    from compact_agent.policy.actor import make_critic
     from compact_agent.train.ppo import slices as _slices
     from compact_agent.train.ppo_envs import make_train_env
 
@@ -202,7 +202,7 @@ def ppo_figures(actor: Any, recipe: Recipe, frames: int, threads: int, envs: int
 def eval_figures(checkpoint: str, env_id: str, episodes: int, batch: int, workers: int = 1) -> dict[str, float]:
     """Closed-loop episodes/s of a checkpoint policy: the one-env path, `batch` envs in lockstep, and (with
     `workers > 1`) `workers` processes each running batches of `batch` envs (one torch thread each)."""
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     out = {}
     for b, w in [(1, 1), (batch, 1)] + ([(batch, workers)] if workers > 1 else []):
@@ -236,7 +236,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Print BC step time, GFLOP/s and the ratio to matmul GFLOP/s for each thread count."""
     from compact_agent.checks import require_int
-    from compact_agent.policy import get_model
+    from compact_agent.policy.actor import get_model
     from compact_agent.train.pipeline import build_actor
     from compact_agent.train.recipe import load_recipe, model_config
     from compact_agent.train.shipped import resolve_recipe
@@ -273,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
               f"x{rows[0]['step_s'] / rows[-1]['step_s']:.2f}")
     result: dict[str, Any] = {"recipe": recipe.name, "variant": recipe.variant, "parameters": n_params,
                               "batch": [recipe.bc.batch, 2 * recipe.bc.T], "rows": rows, "torch": torch.__version__}
-    from compact_agent.policy import actor_from_model
+    from compact_agent.policy.actor import actor_from_model
 
     actor = actor_from_model(model)
     if args.ppo_frames:

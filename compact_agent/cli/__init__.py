@@ -11,15 +11,15 @@ from collections.abc import Callable, Sequence
 # (subcommand, module, help). Each module defines `add_arguments(parser)` and `run(args) -> int`,
 # imported lazily so `compact-agent eval --help` does not pay for importing torch.
 _COMMANDS: list[tuple[str, str, str]] = [
-    ("collect", "compact_agent.collect", "roll out a policy and write a Minari dataset"),
+    ("collect", "compact_agent.data.collect", "roll out a policy and write a Minari dataset"),
     ("data", "compact_agent.cli.data", "inspect and check datasets (`data check PATH`)"),
     ("train", "compact_agent.cli.train", "run a YAML training recipe (BC, DAgger, PPO)"),
     ("recipes", "compact_agent.cli.recipes", "list the shipped training recipes, or print one (`recipes NAME`)"),
     ("checkpoint", "compact_agent.cli.checkpoint", "verify checkpoints by sha256 without loading (`checkpoint check DIR`)"),
     ("pretrained", "compact_agent.cli.pretrained", "list the shipped pretrained policies (`pretrained NAME` shows one)"),
-    ("eval", "compact_agent.evaluate", "closed-loop evaluation of a policy on a memdrive env"),
+    ("eval", "compact_agent.runners.evaluate", "closed-loop evaluation of a policy on a memdrive env"),
     ("bench", "compact_agent.cli.bench", "benchmarks: `bench env | efficiency | suite | ladder | reward | train-speed`"),
-    ("render", "compact_agent.render", "render episodes of one or two policies to an annotated GIF"),
+    ("render", "compact_agent.runners.render", "render episodes of one or two policies to an annotated GIF"),
     ("train-sb3", "compact_agent.cli", "train a stable-baselines3 baseline (PPO, RecurrentPPO, DQN) on a memdrive env"),
 ]
 # Commands that load checkpoints by name get `--allow-unverified` (checkpoints without checksums.json).
@@ -128,8 +128,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     except (ImportError, RuntimeError) as exc:
         # A missing extra and a worker pool that lost its workers are reported in one line; other errors
         # of these types are bugs and keep their traceback.
-        from compact_agent.ray_backend import MissingExtraError
-        from compact_agent.workers import WorkerDied
+        from compact_agent.runners.ray_backend import MissingExtraError
+        from compact_agent.runners.workers import WorkerDied
 
         if isinstance(exc, (MissingExtraError, WorkerDied)):
             print(f"compact-agent {args.command}: error: {exc}", file=sys.stderr)

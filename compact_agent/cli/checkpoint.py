@@ -21,10 +21,10 @@ def run(args: argparse.Namespace) -> int:
     """Print one line per checkpoint: OK with the files verified (or sealed), or the first problem; exit 1 on any."""
     from pathlib import Path
 
-    from compact_agent.saving import checkpoint_dir
+    from compact_agent.policy.saving import checkpoint_dir
 
     if args.action == "seal":
-        from compact_agent.saving import seal
+        from compact_agent.policy.saving import seal
 
         for raw in args.paths:  # every path checked before anything is written
             if not Path(raw).is_dir():

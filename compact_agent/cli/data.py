@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from compact_agent.collect import POSE_INFO_KEYS
-from compact_agent.dataset_build import COLLECTION_FILE
+from compact_agent.data.build import COLLECTION_FILE
+from compact_agent.data.collect import POSE_INFO_KEYS
 
 MAX_PROBLEMS = 10
 
@@ -114,7 +114,7 @@ def check_dataset(path: str) -> dict:
     import gymnasium as gym
     import minari
 
-    from compact_agent.data import resolve_dataset_dir
+    from compact_agent.data.loading import resolve_dataset_dir
 
     ddir = resolve_dataset_dir(path)
     meta_file = ddir / "data" / "metadata.json"
@@ -129,7 +129,7 @@ def check_dataset(path: str) -> dict:
     except (OSError, KeyError, ValueError, AssertionError) as exc:
         raise ValueError(f"{ddir}: cannot open the dataset ({type(exc).__name__}: {exc})") from exc
     problems: list[str] = []
-    from compact_agent.data import verify_dataset_files
+    from compact_agent.data.loading import verify_dataset_files
 
     try:
         verified = verify_dataset_files(ddir)

@@ -45,8 +45,8 @@ def _size(directory: Path) -> int:
 
 def model_card(name: str) -> str:
     """A short model card: scenario, variant, recipe, commit, recorded results with counts, size, how to reproduce."""
+    from compact_agent.policy.scenarios import scenario_of_id
     from compact_agent.pretrained import index, pretrained_dir
-    from compact_agent.scenarios import scenario_of_id
 
     directory = Path(str(pretrained_dir(name)))  # the one-line error for an unknown name
     e = index()[name]

@@ -30,10 +30,10 @@ from memdrive import RULE_BASELINES
 from memdrive.metrics import aggregate, paired_difference, seed_level_difference
 
 from compact_agent.checks import require_int
-from compact_agent.evaluate import evaluate
 from compact_agent.experiments.suite import PAIRED_METRICS, diff_cell, load_cell, pct, slug
 from compact_agent.io import atomic_path, write_json
-from compact_agent.rollout import EXPERT
+from compact_agent.runners.evaluate import evaluate
+from compact_agent.runners.rollout import EXPERT
 
 LADDER_VERSION = 1
 # Table I columns: metric key, header (rates in %, errors in m / s).
@@ -119,7 +119,7 @@ def decision_latency_ms(model: Any, reps: int = 30) -> float:
 
 
 def _cost(run_dir: Path, wall: float, cpu: float) -> dict[str, Any]:
-    from compact_agent.saving import load_model
+    from compact_agent.policy.saving import load_model
     from compact_agent.train.bc import codebook_stats
 
     model = load_model(run_dir / "checkpoints" / "final")
@@ -141,14 +141,14 @@ def _check_arguments(variants: Sequence[str], train_seeds: Sequence[int], episod
                      reference: str | None, interventions: Sequence[str], backend: str, address: str | None) -> str:
     """run_ladder's argument checks, each a one-line error before anything runs; return the reference variant."""
     from compact_agent.model.latent import INTERVENTIONS
-    from compact_agent.ray_backend import check_backend
+    from compact_agent.runners.ray_backend import check_backend
 
     check_backend(backend, address)
 
     for mode in interventions:
         if mode not in INTERVENTIONS or mode == "none":
             raise ValueError(f"--interventions: {mode!r} is not one of {[m for m in INTERVENTIONS if m != 'none']}")
-    from compact_agent.config import VARIANTS
+    from compact_agent.model.config import VARIANTS
 
     require_int("episodes", episodes, 1)
     require_int("seed", seed, 0)
@@ -191,7 +191,7 @@ def _train_on_ray(recipe_data: Mapping[str, Any], variants: Sequence[str], train
 
         collect_datasets(cell_recipe(recipe_data, *todo[0], out), out, progress=False, backend="ray",
                          address=address)
-        from compact_agent.workers import run_tasks
+        from compact_agent.runners.workers import run_tasks
 
         jobs = [(recipe_data, v, s, str(out), device, False) for v, s in todo]
         for _, (name, wall, cpu) in run_tasks(_train_cell, jobs, workers, what="ladder cell", backend="ray",
@@ -438,7 +438,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `compact-agent bench ladder`."""
-    from compact_agent.config import VARIANTS
+    from compact_agent.model.config import VARIANTS
 
     parser.add_argument("recipe", help="training recipe (YAML file or shipped name); only variant and seed change "
                                        "between cells")
@@ -465,7 +465,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-train", action="store_true",
                         help="train nothing: summarise the complete cells (with --resume), evaluating only "
                              "the interventions of complete compact cells")
-    from compact_agent.ray_backend import add_backend_arguments
+    from compact_agent.runners.ray_backend import add_backend_arguments
 
     add_backend_arguments(parser)
 

@@ -64,7 +64,7 @@ def run_reward_bench(episodes: int, seed: int, versions: list[int], progress: bo
     """The table for every scenario and version; returns {env_id: {policy: figures}, ...}."""
     import memdrive
 
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     policies: dict[str, Any] = {p: p for p in REFERENCE_POLICIES}
     policies.update({name: constant(b) for name, b in CONSTANT_BINS.items()})

@@ -158,7 +158,7 @@ def _check_arguments(env_id: str, algo: str, timesteps: int, seed: int, out: str
     `threads`; return `out` as a Path."""
     import torch
 
-    from compact_agent.rollout import make_env
+    from compact_agent.runners.rollout import make_env
 
     if algo not in ALGOS:
         raise ValueError(f"algo {algo!r}: expected one of {list(ALGOS)}")
@@ -251,8 +251,8 @@ def train_baseline(
     from stable_baselines3.common.env_util import make_vec_env
 
     from compact_agent.io import atomic_path, write_json
-    from compact_agent.rollout import make_env
-    from compact_agent.sb3 import MemDriveExtractor, algo_class
+    from compact_agent.runners.rollout import make_env
+    from compact_agent.runners.sb3 import MemDriveExtractor, algo_class
 
     out = _check_arguments(env_id, algo, timesteps, seed, out, n_envs, extractor, tensorboard_log, threads,
                            checkpoint_every, resume)
@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=4, help="DummyVecEnv sub-envs (default 4)")
     p.add_argument("--gamma", type=float, default=None, help="discount (default 0.99; highway-env uses 0.8)")
     p.add_argument("--extractor", choices=EXTRACTORS, default="flatten",
-                   help="flatten: SB3's CombinedExtractor; memdrive: compact_agent.sb3.MemDriveExtractor")
+                   help="flatten: SB3's CombinedExtractor; memdrive: compact_agent.runners.sb3.MemDriveExtractor")
     p.add_argument("--tensorboard-log", default=None, help="TensorBoard dir (needs tensorboard installed)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no SB3 training log")

@@ -1,6 +1,6 @@
 """`compact-agent bench suite`: every policy on every scenario, on the same seeds, paired by seed.
 
-Each (env, policy) cell is one `compact_agent.evaluate.evaluate` call over seeds seed..seed+N-1, written
+Each (env, policy) cell is one `compact_agent.runners.evaluate.evaluate` call over seeds seed..seed+N-1, written
 atomically to `OUT/cells/<env>__<policy>.json`. Cell files are the unit of resume: `--resume` keeps every cell
 whose JSON is complete and was computed with the same settings, and recomputes the rest (a killed run leaves
 at most a temporary file, never a half cell). The summary (`OUT/summary.json`, `OUT/summary.md`, `--json`)
@@ -27,9 +27,9 @@ from typing import Any
 from memdrive.metrics import RATE_METRICS, aggregate, paired_difference
 
 from compact_agent.checks import require_int
-from compact_agent.evaluate import evaluate
 from compact_agent.io import atomic_path, write_json
-from compact_agent.rollout import EXPERT, make_env, resolve_policy
+from compact_agent.runners.evaluate import evaluate
+from compact_agent.runners.rollout import EXPERT, make_env, resolve_policy
 
 CELL_VERSION = 1
 # Table columns, in order: metric key, header.
@@ -144,7 +144,7 @@ def run_suite(
     """Evaluate every (env, policy) cell on seeds seed..seed+episodes-1, then summarise; return the summary.
 
     `backend="ray"` runs each cell's episodes as Ray tasks (`address`: the cluster; default a local Ray)."""
-    from compact_agent.ray_backend import check_backend
+    from compact_agent.runners.ray_backend import check_backend
 
     check_backend(backend, address)
     require_int("episodes", episodes, 1)
@@ -292,7 +292,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="keep complete cells already in DIR")
     parser.add_argument("--reference", default=None, help="policy the others are paired against (default first)")
     parser.add_argument("--no-progress", action="store_true", help="no progress output")
-    from compact_agent.ray_backend import add_backend_arguments
+    from compact_agent.runners.ray_backend import add_backend_arguments
 
     add_backend_arguments(parser)
 

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torch import nn
 
-from compact_agent.config import CompactVAConfig
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.frames import EgoHistoryEncoder, FrameTokenizer, mlp
 from compact_agent.model.latent import IntentLatent, gaussian_kl
 from compact_agent.model.memory import (

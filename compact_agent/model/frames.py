@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from compact_agent.config import CompactVAConfig
+from compact_agent.model.config import CompactVAConfig
 
 SENSORS: tuple[str, ...] = ("objects", "grid")  # the two "cameras" of a memdrive frame, in token order
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from compact_agent.config import CompactVAConfig
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.frames import mlp
 
 

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from compact_agent.config import CompactVAConfig
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.frames import TimeEmbedding, mlp
 
 

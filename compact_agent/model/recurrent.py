@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.modules import GRUModule, LSTMModule, set_recurrent_mode
 
-from compact_agent.config import CompactVAConfig
+from compact_agent.model.config import CompactVAConfig
 from compact_agent.model.latent import AttentionPool
 
 

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from compact_agent.data import ROW_KEYS, BCData, load_rows
-from compact_agent.policy import get_model
+from compact_agent.data.loading import ROW_KEYS, BCData, load_rows
+from compact_agent.policy.actor import get_model
 
 if TYPE_CHECKING:
     from compact_agent.model.backbone import CompactVA
@@ -87,7 +87,7 @@ def read_rows(path: Path) -> TensorDict:
 
 def make_model(env: Any, recipe: Recipe) -> CompactVA:
     """A fresh actor for `env` with the recipe's variant and model configuration."""
-    from compact_agent.policy import make_actor
+    from compact_agent.policy.actor import make_actor
     from compact_agent.train.recipe import model_config
 
     return make_actor(env, recipe.variant, model_config(recipe))
@@ -120,7 +120,7 @@ def codebook_stats(model: CompactVA) -> dict[str, float]:
 
 def closed_loop_eval(run: Run, ckpt: Path, episodes: int, label: str, step: int) -> dict[str, Any]:
     """Evaluate a checkpoint on every env of the run (held-out seeds); log and return the metrics."""
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     res = {}
     for env_id in run.recipe.env:
@@ -225,10 +225,10 @@ def dagger_rollouts(run: Run, round_: int) -> tuple[TensorDict, dict[str, float]
     (`dagger.teacher`: the privileged expert by default)."""
     import memdrive
 
-    from compact_agent.data import future_pose_windows
+    from compact_agent.data.loading import future_pose_windows
     from compact_agent.model.trajectory import poses_to_controls
-    from compact_agent.rollout import make_env
-    from compact_agent.stepper import Stepper
+    from compact_agent.policy.stepper import Stepper
+    from compact_agent.runners.rollout import make_env
 
     g = run.recipe.dagger
     tok = run.cache["tokenizer"]

@@ -7,7 +7,7 @@ Layout of `<out>/checkpoints/<phase>-<counter>/`:
   actor's network, and the frozen BC reference is the run's `bc` checkpoint, so nothing else holds weights);
 - `optimizer.safetensors`: every optimizer's tensors and the torch RNG state; the non-tensor part of the
   state dicts (param groups, hyper-parameters) is JSON in the safetensors header. Plain tensors only, so
-  nothing is unpickled (`compact_agent.saving.load` accepts exactly these file names);
+  nothing is unpickled (`compact_agent.policy.saving.load` accepts exactly these file names);
 - `metadata.json`: recipe, data, git commit, metrics at save, step counters, numpy and Python RNG states.
 
 `<out>/latest` is a relative symlink to the newest complete checkpoint, replaced atomically.
@@ -32,7 +32,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from compact_agent.io import CHECKSUMS, plain, sha256_file, verify_checksums
-from compact_agent.saving import LATEST, METADATA, replace_dir
+from compact_agent.policy.saving import LATEST, METADATA, replace_dir
 
 CHECKPOINTS = "checkpoints"
 OPTIMIZER = "optimizer.safetensors"

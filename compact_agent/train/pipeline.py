@@ -39,7 +39,7 @@ def dataset_root(recipe: Recipe, out: Path) -> Path:
 
 def dataset_path(recipe: Recipe, out: Path, env_id: str) -> Path:
     """Where the dataset of `env_id` lives: `<dataset root>/<env namespace>/<scenario>/<policy>-v0`."""
-    from compact_agent.dataset_ids import default_dataset_id
+    from compact_agent.data.ids import default_dataset_id
 
     return dataset_root(recipe, out) / default_dataset_id(env_id, recipe.dataset.policy)
 
@@ -48,7 +48,7 @@ def collect_datasets(recipe: Recipe, out: Path, progress: bool = True, backend: 
                      address: str | None = None) -> tuple[dict[str, str], dict[str, float]]:
     """Collect each env's expert dataset unless it already exists (resuming an interrupted collection);
     return every env's dataset path and the wall seconds of those collected now."""
-    from compact_agent.collect import collect, staging_dir
+    from compact_agent.data.collect import collect, staging_dir
 
     d = recipe.dataset
     root = dataset_root(recipe, out)
@@ -77,7 +77,7 @@ def ensure_datasets(run: Run) -> dict[str, str]:
 
 def build_actor(recipe: Recipe) -> Any:
     """A fresh actor for the recipe's first env, variant and model overrides (seeded by the caller)."""
-    from compact_agent.rollout import make_env
+    from compact_agent.runners.rollout import make_env
     from compact_agent.train.bc import make_model
 
     env = make_env(recipe.env[0])
@@ -105,7 +105,7 @@ def train(recipe: Recipe, out: str | Path, resume: bool = False, progress: bool 
     latest = _checked_out_dir(recipe, out, resume)
     np_rng = _seed_and_threads(recipe)
     # The model is built right after seeding, as before datasets existed in the run, so inits are unchanged.
-    from compact_agent.policy import get_model
+    from compact_agent.policy.actor import get_model
     from compact_agent.train.checkpoint import load_actor_weights
 
     actor = build_actor(recipe)
@@ -164,7 +164,7 @@ def train(recipe: Recipe, out: str | Path, resume: bool = False, progress: bool 
 def _checked_out_dir(recipe: Recipe, out: Path, resume: bool) -> Path | None:
     """The latest checkpoint of the run in `out` (None if new); refuses a resume with another recipe and a new
     run over an existing one."""
-    from compact_agent.saving import latest_checkpoint
+    from compact_agent.policy.saving import latest_checkpoint
 
     recipe_file = out / "recipe.json"
     latest = latest_checkpoint(out) if out.exists() else None
@@ -220,8 +220,8 @@ def _phase(phases: dict[str, Any], name: str, logger: Any) -> Iterator[None]:
 
 def load_init_weights(model: CompactVA, init: str) -> None:
     """Load the weights of `init` ("pretrained:NAME" or "checkpoint:PATH") into `model`, whose config must match."""
-    from compact_agent.policy import get_model
-    from compact_agent.saving import load_model, load_pretrained
+    from compact_agent.policy.actor import get_model
+    from compact_agent.policy.saving import load_model, load_pretrained
 
     kind, ref = init.split(":", 1)
     # The package's loaders: checksums verified, safetensors only; pretrained_dir names the valid names.
@@ -237,7 +237,7 @@ def load_init_weights(model: CompactVA, init: str) -> None:
 
 def evaluate_run(run_: Run) -> dict[str, Any]:
     """Closed-loop evaluation of BC, BC+PPO and the recipe's baselines on held-out seeds, per env."""
-    from compact_agent.evaluate import compare, evaluate, reference_records
+    from compact_agent.runners.evaluate import compare, evaluate, reference_records
 
     r = run_.recipe
     if r.eval.episodes == 0:

@@ -68,7 +68,7 @@ def slices(data: TensorDictBase, slice_len: int) -> TensorDictBase:
 def validation_score(run: Run, ckpt: Path) -> dict[str, float | None]:
     """`ckpt` on the validation seeds (`ppo.val_seed`, disjoint from eval's): success, Go SR and the
     `ppo.val_metric` score, each averaged over the run's envs."""
-    from compact_agent.evaluate import evaluate
+    from compact_agent.runners.evaluate import evaluate
 
     p = run.recipe.ppo
     succ, go = [], []
@@ -102,7 +102,7 @@ class Learner:
 
     def __init__(self, run: Run) -> None:
         import compact_agent
-        from compact_agent.policy import get_model, get_module, make_critic
+        from compact_agent.policy.actor import get_model, get_module, make_critic
 
         p, actor = run.recipe.ppo, run.actor
         if actor is None:
@@ -184,7 +184,7 @@ def make_collector(run: Run, seed: int, total_frames: int) -> tuple[Any, Any]:
     kwargs = dict(auto_register_policy_transforms=False, exploration_type=ExplorationType.RANDOM)
     if p.backend == "ray":
         return make_ray_collector(run.recipe.env, actor, seed, p, total_frames, kwargs), None
-    from compact_agent.policy import get_model
+    from compact_agent.policy.actor import get_model
 
     dev = get_model(actor).bos.device  # envs step on the CPU; the policy and the stored batch live with the model
     env = make_train_env(run.recipe.env, actor, seed=seed, max_steps=p.max_episode_steps,
@@ -197,7 +197,7 @@ def make_collector(run: Run, seed: int, total_frames: int) -> tuple[Any, Any]:
 
 def train_ppo(run: Run) -> None:
     """The PPO phase: `ppo.frames` environment steps of fine-tuning, started from the BC checkpoint."""
-    from compact_agent.policy import get_module
+    from compact_agent.policy.actor import get_module
 
     p: PPOSpec = run.recipe.ppo
     actor = run.actor

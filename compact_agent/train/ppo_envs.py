@@ -32,7 +32,7 @@ def gym_train_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, priv
     from torchrl.envs import GymWrapper
     from torchrl.envs.gym_like import default_info_dict_reader
 
-    from compact_agent.rollout import make_env
+    from compact_agent.runners.rollout import make_env
 
     class _OutcomeReader(default_info_dict_reader):
         """The outcome info keys, as arrays (torchrl's reader expects numpy values, memdrive gives bools)."""
@@ -63,7 +63,7 @@ def make_train_env(env_ids: list[str], actor: Any, seed: int, max_steps: int = 0
 
     from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from compact_agent.policy import make_env_transforms
+    from compact_agent.policy.actor import make_env_transforms
 
     fns = [partial(gym_train_env, e, env_kwargs, privileged) for e in env_ids for _ in range(envs)]
     if len(fns) == 1:
@@ -89,7 +89,7 @@ def make_ray_collector(env_ids: list[str], actor: Any, seed: int, p: PPOSpec, to
     starts a local one."""
     from functools import partial
 
-    from compact_agent.ray_backend import require_ray
+    from compact_agent.runners.ray_backend import require_ray
 
     ray = require_ray()
     from torchrl.collectors import Collector

@@ -30,7 +30,7 @@ class PrivilegedValue(TensorDictModuleBase):
     features; the embedding starts at zero, so at first the value is the shared critic's."""
 
     def __init__(self, actor: Any) -> None:
-        from compact_agent.policy import get_model, make_critic
+        from compact_agent.policy.actor import get_model, make_critic
 
         super().__init__()
         self.critic = make_critic(actor, features=True)

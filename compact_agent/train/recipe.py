@@ -13,14 +13,14 @@ from typing import TYPE_CHECKING, Any
 import gymnasium
 import yaml
 
-from compact_agent.config import VARIANTS
+from compact_agent.model.config import VARIANTS
 from compact_agent.seeds import check_seeds
 from compact_agent.train.schema import build, check_bounds, coerce, field_types, nonneg, one_of, pos, unit
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
 DATA_POLICIES: tuple[str, ...] = ("expert", "rule-history")
 # PPO model selection scores (`ppo.val_metric`): success rate; Go SR (a stop-required episode counts only if the
@@ -214,7 +214,7 @@ MOVED_KEYS: dict[str, str] = {"bc.lambda_kl": "model.lambda_kl", "bc.lambda_comm
 
 def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
     """Check `model:` keys against CompactVAConfig and coerce their values; LOSS_KEYS are always filled in."""
-    from compact_agent.config import CompactVAConfig  # the model package owns the config schema
+    from compact_agent.model.config import CompactVAConfig  # the model package owns the config schema
 
     types_ = field_types(CompactVAConfig)
     out = {}
@@ -233,7 +233,7 @@ def _check_model_overrides(model: dict[str, Any]) -> dict[str, Any]:
 
 def model_config(recipe: Recipe) -> CompactVAConfig:
     """The CompactVAConfig a recipe describes: `CompactVAConfig.small(variant)` + `model:`."""
-    from compact_agent.config import CompactVAConfig
+    from compact_agent.model.config import CompactVAConfig
 
     try:
         cfg = CompactVAConfig.small(recipe.variant, **recipe.model)

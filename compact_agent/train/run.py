@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:  # typing only: `compact-agent train --help` must not import torch
     import numpy as np
 
-    from compact_agent.policy import CompactVAActor
+    from compact_agent.policy.actor import CompactVAActor
     from compact_agent.train.checkpoint import RunState
     from compact_agent.train.logging import RunLogger
     from compact_agent.train.recipe import Recipe

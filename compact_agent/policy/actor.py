@@ -1,6 +1,6 @@
 """torchrl recurrent contract for COMPACT-VA: actor/critic modules, the state primer and env transforms.
 
-Checkpoints (save/load) live in `compact_agent.saving`, the numpy steppers in `compact_agent.stepper`.
+Checkpoints (save/load) live in `compact_agent.policy.saving`, the numpy steppers in `compact_agent.policy.stepper`.
 
 Recurrent state (per env, bounded): `mem_l{k}` the compressed FIFO of level k [C_k, tokens, d], `mem_ego` the
 raw past ego states [ego_history, ego_dim], `mem_step` frames seen this episode [1] (int64); the recurrent
@@ -23,8 +23,8 @@ from torchrl.data import Categorical, Unbounded
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 from torchrl.modules import ProbabilisticActor, recurrent_mode
 
-from compact_agent.config import VARIANTS, CompactVAConfig
 from compact_agent.model.backbone import OBS_KEYS, CompactVA
+from compact_agent.model.config import VARIANTS, CompactVAConfig
 
 
 def _under_vmap(x: torch.Tensor) -> bool:

@@ -20,7 +20,7 @@ import numpy as np
 
 from compact_agent.checks import require_int
 from compact_agent.io import atomic_path
-from compact_agent.rollout import PolicySpec, make_env, policy_label, resolve_policy, to_env_action
+from compact_agent.runners.rollout import PolicySpec, make_env, policy_label, resolve_policy, to_env_action
 
 PANEL_H = 76  # px of text under each top view
 GHOST = (230, 60, 200)

@@ -16,7 +16,6 @@ from typing import Any
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from compact_agent.config import CompactVAConfig
 from compact_agent.io import (
     ALLOW_UNVERIFIED_ENV,
     CHECKSUMS,
@@ -26,7 +25,8 @@ from compact_agent.io import (
     write_checksums,
 )
 from compact_agent.model.backbone import CompactVA
-from compact_agent.policy import CompactVAActor, actor_from_model, get_model
+from compact_agent.model.config import CompactVAConfig
+from compact_agent.policy.actor import CompactVAActor, actor_from_model, get_model
 
 # A training run's directory: `latest` links to its newest complete checkpoint, each of which holds metadata.json.
 LATEST = "latest"

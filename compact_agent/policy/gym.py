@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from compact_agent.checks import check_threads, set_torch_threads
-from compact_agent.rollout import EXPERT, Policy, resolve_policy, to_env_action
+from compact_agent.runners.rollout import EXPERT, Policy, resolve_policy, to_env_action
 
 _TORCH_PREFIXES = ("pretrained:", "checkpoint:", "sb3:")
 
@@ -63,7 +63,7 @@ class GymPolicy:
     def _make_rows(self, n: int) -> None:
         self._batch, self._rows = None, []
         if self.model is not None and self.deterministic:
-            from compact_agent.stepper import BatchStepper
+            from compact_agent.policy.stepper import BatchStepper
 
             self._batch = BatchStepper(self.model, n)  # one batched forward per step for all rows
             return
@@ -148,9 +148,9 @@ def load_policy(spec: str, env: Any, *, threads: int | None = 1, device: str = "
         set_torch_threads(threads)
     if spec.startswith(("pretrained:", "checkpoint:")):
         from compact_agent.checks import resolve_device
-        from compact_agent.saving import load_model
-        from compact_agent.scenarios import check_fits, checkpoint_path
-        from compact_agent.stepper import Stepper
+        from compact_agent.policy.saving import load_model
+        from compact_agent.policy.scenarios import check_fits, checkpoint_path
+        from compact_agent.policy.stepper import Stepper
 
         directory = checkpoint_path(spec)
         model = load_model(directory, allow_unverified=allow_unverified).to(str(resolve_device(device)))

@@ -1,6 +1,6 @@
 """Batched closed-loop evaluation of a `checkpoint:` policy: `batch` envs in lockstep, one forward per step.
 
-`compact_agent.evaluate.evaluate(..., batch=N)` runs the policy's episodes here; every per-seed record equals
+`compact_agent.runners.evaluate.evaluate(..., batch=N)` runs the policy's episodes here; every per-seed record equals
 the one-env path's.
 """
 
@@ -11,7 +11,13 @@ from typing import Any
 
 from memdrive.metrics import MetricsConfig, episode_record
 
-from compact_agent.rollout import jsonable, make_env, resolve_policy, set_intent_intervention, to_env_action
+from compact_agent.runners.rollout import (
+    jsonable,
+    make_env,
+    resolve_policy,
+    set_intent_intervention,
+    to_env_action,
+)
 
 Result = tuple[str, int, dict[str, Any], Any]  # (role, episode index, record, infos or None)
 
@@ -34,7 +40,7 @@ def run_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkpoint: s
     Each env runs its episodes exactly as `run_episode` does (reset with the episode's seed, the action
     space seeded, the memory emptied), so every per-seed record equals the one-env path's.
     """
-    from compact_agent.stepper import BatchStepper
+    from compact_agent.policy.stepper import BatchStepper
 
     envs = [make_env(env_id, env_kwargs) for _ in range(min(batch, len(tasks)))]
     try:
@@ -94,7 +100,7 @@ def run_policy_batched(env_id: str, env_kwargs: Mapping[str, Any] | None, checkp
     groups = 1 if intent in _SEQUENTIAL_INTENTS else min(workers, len(policy_tasks))
     args = (env_id, dict(env_kwargs or {}), checkpoint, batch, config, keep_infos, intent, device)
     chunks = [(args, policy_tasks[g::groups]) for g in range(groups)]
-    from compact_agent.workers import run_tasks
+    from compact_agent.runners.workers import run_tasks
 
     results: list[Result] = []
     for _, res in run_tasks(_run_batched_chunk, chunks, workers, what="evaluation worker", backend=backend,

@@ -29,14 +29,14 @@ import gymnasium as gym
 import numpy as np
 
 from compact_agent.checks import require_int
-from compact_agent.dataset_build import BUILD_PREFIX, RunConfig, build_dataset, load_staged_episode
-from compact_agent.dataset_ids import (
+from compact_agent.data.build import BUILD_PREFIX, RunConfig, build_dataset, load_staged_episode
+from compact_agent.data.ids import (
     default_dataset_id,
     namespace_levels,
     parse_dataset_id,
 )
 from compact_agent.io import atomic_write_text
-from compact_agent.rollout import make_env, resolve_policy
+from compact_agent.runners.rollout import make_env, resolve_policy
 
 # Pose keys the trajectory tokenizer needs at every step (docs/contracts.md).
 POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
@@ -66,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--resume", action="store_true", help="continue an interrupted run from its staging dir"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from compact_agent.ray_backend import add_backend_arguments
+    from compact_agent.runners.ray_backend import add_backend_arguments
 
     add_backend_arguments(parser)
 
@@ -199,7 +199,7 @@ def _scenario_params(env: gym.Env, reset_info: dict) -> dict:
 def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) -> dict[str, np.ndarray]:
     """Play one episode (`rollout.play`); return flat arrays: obs.* [T+1], action [T],
     reward/terminated/truncated [T], info.* [T+1]."""
-    from compact_agent.rollout import play
+    from compact_agent.runners.rollout import play
 
     steps = play(env, policy, seed, max_steps)
     _, obs, _, _, _, info = next(steps)
@@ -293,7 +293,7 @@ def collect(
 
     `backend="ray"` collects the episodes as Ray tasks (`address`: the cluster; default a local Ray); the
     dataset holds the same episodes either way (episode i is seeded `seed + i`)."""
-    from compact_agent.ray_backend import check_backend
+    from compact_agent.runners.ray_backend import check_backend
 
     check_backend(backend, address)
     require_int("episodes", episodes, 1)
@@ -374,7 +374,7 @@ def _run_tasks(
         # The package's one worker pool: a worker that dies (SIGKILL, out of memory) costs only the
         # episodes it held, which run again on a fresh worker; staged episodes are seeded and written
         # atomically, so the dataset equals an uninterrupted run's.
-        from compact_agent.workers import run_tasks
+        from compact_agent.runners.workers import run_tasks
 
         for _, (index, arrays) in run_tasks(_worker_episode, todo, workers, init=_worker_init,
                                             initargs=(cfg.env_id, cfg.policy), what="collection worker",

@@ -9,17 +9,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from compact_agent.config import CompactVAConfig
 from compact_agent.model.backbone import OBS_KEYS, CompactVA
-from compact_agent.policy import CompactVAModule, config_for_env
-from compact_agent.saving import load_model
-from compact_agent.streaming import StreamingDecider
+from compact_agent.model.config import CompactVAConfig
+from compact_agent.policy.actor import CompactVAModule, config_for_env
+from compact_agent.policy.saving import load_model
+from compact_agent.policy.streaming import StreamingDecider
 
 
 class Stepper:
     """Gymnasium-side policy: `reset()` then `act(obs) -> int` per step, carrying the memory itself.
 
-    `fast=True` (default) decides through `compact_agent.streaming.StreamingDecider` (the same logits as
+    `fast=True` (default) decides through `compact_agent.policy.streaming.StreamingDecider` (the same logits as
     `CompactVA.steps` up to float rounding, several times fewer torch ops); `fast=False` calls
     `CompactVA.steps` (the reference path). `trace=True` also runs the fast decision through `torch.jit.trace`
     graphs (one per batch size and memory phase, ~0.1 s to trace; fewer Python calls per decision);
@@ -177,7 +177,7 @@ def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: b
     `env`, checks that it was trained for the env's scenario and observation/action layout. `threads`: torch's
     intra-op threads for the process, as in `load_policy` (None leaves them)."""
     from compact_agent.checks import set_torch_threads
-    from compact_agent.scenarios import check_fits, checkpoint_path
+    from compact_agent.policy.scenarios import check_fits, checkpoint_path
 
     set_torch_threads(threads)
 

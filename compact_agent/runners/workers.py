@@ -72,10 +72,10 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Iterable[Any], workers: int,
     `fn`, `init` and the tasks must be picklable (module-level functions). A worker that dies costs the
     tasks it held, which run again on a new pool; after `restarts` such deaths `WorkerDied` is raised. An
     exception raised by `fn` itself is not retried: it propagates (remaining tasks are cancelled).
-    `backend="ray"` runs the same tasks as Ray tasks (`compact_agent.ray_backend`), on the Ray at `address`
+    `backend="ray"` runs the same tasks as Ray tasks (`compact_agent.runners.ray_backend`), on the Ray at `address`
     or a local one with `workers` CPUs.
     """
-    from compact_agent.ray_backend import check_backend, run_tasks_ray
+    from compact_agent.runners.ray_backend import check_backend, run_tasks_ray
 
     check_backend(backend, address)
     if backend == "ray":

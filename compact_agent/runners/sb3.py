@@ -44,7 +44,7 @@ class PolicyPredictor:
         """One policy per sub-env of a DummyVecEnv (privileged policies read their own env's state)."""
         from stable_baselines3.common.vec_env import DummyVecEnv
 
-        from compact_agent.rollout import resolve_policy
+        from compact_agent.runners.rollout import resolve_policy
 
         if not isinstance(vec_env, DummyVecEnv):
             raise ValueError(

@@ -1,6 +1,6 @@
 """Staged episodes -> a Minari dataset: episode buffers, the HDF5 compression, collection.json, the final rename.
 
-`compact_agent.collect` rolls the episodes out and stages them; `build_dataset` turns a complete staging
+`compact_agent.data.collect` rolls the episodes out and stages them; `build_dataset` turns a complete staging
 directory into `DIR/<dataset-id>/` in one rename (docs/data.md).
 """
 
@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from compact_agent.dataset_ids import namespace_levels
+from compact_agent.data.ids import namespace_levels
 from compact_agent.io import sha256_file
-from compact_agent.rollout import make_env
+from compact_agent.runners.rollout import make_env
 
 BUILD_PREFIX = ".build-"
 COLLECTION_FILE = "collection.json"

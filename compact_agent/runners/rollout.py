@@ -1,7 +1,7 @@
 """Env and policy plumbing shared by collect, evaluate, render, bench and train.
 
 `make_env`, `resolve_policy` (names, `checkpoint:`, `sb3:`, `pretrained:`, `module:factory`), `run_episode`
-(one seeded episode's infos). The process pool that runs many episodes is `compact_agent.workers`.
+(one seeded episode's infos). The process pool that runs many episodes is `compact_agent.runners.workers`.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ class Policy(Protocol):
 PolicySpec = str | Callable[[gym.Env], Policy]
 
 EXPERT = "expert"
-SB3_LOADER = ("compact_agent.sb3", "load_sb3_policy")  # module, function: loads `sb3:PATH` policies
+SB3_LOADER = ("compact_agent.runners.sb3", "load_sb3_policy")  # module, function: loads `sb3:PATH` policies
 
 
 def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Policy:
@@ -36,7 +36,7 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
 
     `device` is where a `checkpoint:` model runs (`cpu`, `cuda`, `auto`). A checkpoint trained for another
     scenario or observation layout than `env`'s is a one-line ValueError naming what differs
-    (`compact_agent.scenarios.check_fits`)."""
+    (`compact_agent.policy.scenarios.check_fits`)."""
     if callable(name):
         return name(env)
     if not isinstance(name, str) or not name:
@@ -62,9 +62,9 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
             if prefix == "checkpoint:":
                 # Imported here so that evaluating rule policies never pays for importing torch.
                 from compact_agent.checks import resolve_device
-                from compact_agent.saving import checkpoint_dir
-                from compact_agent.scenarios import check_fits
-                from compact_agent.stepper import load_stepper
+                from compact_agent.policy.saving import checkpoint_dir
+                from compact_agent.policy.scenarios import check_fits
+                from compact_agent.policy.stepper import load_stepper
 
                 directory = checkpoint_dir(path)
                 check_fits(directory, env, label=label)  # another scenario or layout: one line naming it
@@ -72,7 +72,7 @@ def resolve_policy(name: PolicySpec, env: gym.Env, device: str = "cpu") -> Polic
             try:
                 import importlib
 
-                # Named, not imported: compact_agent.sb3 builds on this module, so it must not be imported back.
+                # Named, not imported: compact_agent.runners.sb3 builds on this module, so it must not be imported back.
                 module, attr = SB3_LOADER
                 return getattr(importlib.import_module(module), attr)(path, env)
             except ModuleNotFoundError as exc:  # sb3-contrib is imported only for a RecurrentPPO zip

@@ -33,11 +33,11 @@ from memdrive.metrics import (
 )
 from tqdm import tqdm
 
-from compact_agent.batched_eval import Result, run_policy_batched
 from compact_agent.checks import require_int
 from compact_agent.io import atomic_path, write_json
-from compact_agent.ray_backend import add_backend_arguments, check_backend
-from compact_agent.rollout import (
+from compact_agent.runners.batched_eval import Result, run_policy_batched
+from compact_agent.runners.ray_backend import add_backend_arguments, check_backend
+from compact_agent.runners.rollout import (
     EXPERT,
     PolicySpec,
     make_env,
@@ -45,8 +45,8 @@ from compact_agent.rollout import (
     run_episode,
     set_intent_intervention,
 )
-from compact_agent.rollout import policy_label as _policy_label
-from compact_agent.workers import torch_threads
+from compact_agent.runners.rollout import policy_label as _policy_label
+from compact_agent.runners.workers import torch_threads
 
 
 class _Runner:
@@ -160,7 +160,7 @@ def _run_unbatched(runner: _Runner, tasks: list[tuple[str, int, int]], init_args
             pickle.dumps(spec)
         except (pickle.PicklingError, AttributeError, TypeError) as exc:
             raise ValueError(f"{role} policy {spec!r} cannot be sent to worker processes: {exc}") from None
-    from compact_agent.workers import run_tasks
+    from compact_agent.runners.workers import run_tasks
 
     for _, res in run_tasks(_run_task, [(init_args, task) for task in tasks], workers,
                             what="evaluation worker", backend=backend, address=address):

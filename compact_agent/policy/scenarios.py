@@ -20,10 +20,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from compact_agent.config import CompactVAConfig
 from compact_agent.io import verify_checksums
+from compact_agent.model.config import CompactVAConfig
 
-CONFIG_FILE = "config.json"  # as compact_agent.saving writes it (not imported: that module imports torch)
+CONFIG_FILE = "config.json"  # as compact_agent.policy.saving writes it (not imported: that module imports torch)
 METADATA_FILE = "metadata.json"
 
 
@@ -169,6 +169,6 @@ def checkpoint_path(spec: str | os.PathLike[str]) -> Path:
     path = Path(s)
     if not path.exists():
         raise FileNotFoundError(f"{path}: checkpoint directory not found")
-    from compact_agent.saving import checkpoint_dir
+    from compact_agent.policy.saving import checkpoint_dir
 
     return checkpoint_dir(path)
