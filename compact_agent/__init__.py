@@ -22,8 +22,8 @@ _EXPORTS = {
     "load": "compact_agent.policy.saving",
     "load_stepper": "compact_agent.policy.stepper",
     "load_pretrained": "compact_agent.policy.saving",
-    "load_policy": "compact_agent.policy.gym",
-    "GymPolicy": "compact_agent.policy.gym",
+    "load_policy": "compact_agent.runners.gym_policy",
+    "GymPolicy": "compact_agent.runners.gym_policy",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -1,4 +1,4 @@
-"""The import graph's house rules: no cycles, and no arrow up from a lower floor to train/, bench/ or a CLI.
+"""The import graph's house rules: no cycles, and no arrow up: model < policy < runners < data < train/bench/CLI.
 
 Every import counts, at any level (lazy and TYPE_CHECKING imports too).
 
@@ -73,17 +73,30 @@ def cycles() -> list[list[str]]:
     return sorted(out)
 
 
-def _upper(module: str) -> bool:
-    """Top floors: the training pipeline, benchmarks, experiment runners and every command-line module."""
-    return (module.startswith(("compact_agent.train", "compact_agent.bench", "compact_agent.experiments",
-                               "compact_agent.cli"))
-            or module in ("compact_agent.__main__", "compact_agent.quickstart"))
+# Floors, bottom to top: a module may import its own floor and the floors below, never one above.
+FLOORS = ("compact_agent.model", "compact_agent.policy", "compact_agent.runners", "compact_agent.data")
+TOP = ("compact_agent.train", "compact_agent.bench", "compact_agent.experiments", "compact_agent.cli",
+       "compact_agent.__main__", "compact_agent.quickstart")
+
+
+def floor(module: str) -> int:
+    """0: plumbing (io, seeds, checks, pretrained, memdrive); 1-4: model, policy, runners, data; 5: the top floor."""
+    def within(prefixes: tuple[str, ...]) -> bool:
+        return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+    if within(TOP):
+        return len(FLOORS) + 1
+    for i, prefix in enumerate(FLOORS):
+        if within((prefix,)):
+            return i + 1
+    return 0
 
 
 def arrows_up() -> list[tuple[str, str]]:
-    """(a, b): a module of a lower floor (model, policy, running, data, io) importing an upper one."""
+    """(a, b): a module importing one on a higher floor (e.g. the model importing a policy face, or a runner
+    importing the training pipeline)."""
     edges = module_imports()
-    return sorted((a, b) for a in edges for b in edges[a] if not _upper(a) and _upper(b))
+    return sorted((a, b) for a in edges for b in edges[a] if floor(a) < floor(b))
 
 
 def main() -> int:

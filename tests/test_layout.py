@@ -9,13 +9,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from import_cycles import arrows_up, cycles, module_imports, mutual_pairs  # noqa: E402
+from import_cycles import arrows_up, cycles, floor, module_imports, mutual_pairs  # noqa: E402
 
 
 def test_no_module_imports_one_that_imports_it_back() -> None:
     assert mutual_pairs() == [] and cycles() == []
-    # Lower floors (model, policy, running policies, data, io) never import train/, bench/ or a CLI.
+    # The folders are floors: model < policy < runners < data < train/bench/experiments/CLI.
     assert arrows_up() == []
+    assert floor("compact_agent.model.backbone") < floor("compact_agent.policy.actor") < floor(
+        "compact_agent.runners.rollout") < floor("compact_agent.data.collect") < floor("compact_agent.train.bc")
+    assert floor("compact_agent.io") == floor("memdrive.scenario") == 0
     assert module_imports()["compact_agent.runners.sb3"] >= {"compact_agent.runners.rollout"}  # the check sees lazy imports
 
 

@@ -1,2 +1,2 @@
-"""The network as a policy: torchrl actor/critic modules (`actor`), gymnasium steppers (`stepper`, `streaming`,
-`gym`), checkpoints (`saving`) and which envs a checkpoint runs on (`scenarios`)."""
+"""The network as a policy: torchrl actor/critic modules (`actor`), gymnasium steppers (`stepper`, `streaming`),
+checkpoints (`saving`) and which envs a checkpoint runs on (`scenarios`)."""
