@@ -20,9 +20,12 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from memdrive import REFERENCE_POLICIES
+
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
 
 VARIANTS = ("compact", "short")  # what the quickstart trains: the method, and the same model with 1 s of memory
 
@@ -154,7 +157,7 @@ def quickstart(recipe_name: str | Path, out: Path, overrides: list[str], gif: bo
     return result
 
 
-def _train_variants(recipe_path: Any, runs: dict[str, Path], overrides: list[str]) -> None:
+def _train_variants(recipe_path: Path | Traversable, runs: dict[str, Path], overrides: list[str]) -> None:
     """Train every variant at once, one `compact-agent train` process each (resumed where one was started,
     skipped where one finished); a failed run stops the quickstart with its log's last lines."""
     import subprocess

@@ -39,7 +39,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from compact_agent.bench.measure import alloc_peak_mb, load_average, machine_loaded, peak_rss_kb
 from compact_agent.bench.policy_latency import (
@@ -51,6 +51,9 @@ from compact_agent.bench.policy_latency import (
     print_policy_table,
 )
 from compact_agent.io import write_json
+
+if TYPE_CHECKING:  # typing only: this module imports torch lazily
+    from compact_agent.model.config import CompactVAConfig
 
 PAPER = {"latency_ratio": 3.3, "memory_ratio": 2.7, "dense_ms": 1253.0, "compact_ms": 377.0,
          "dense_gb": 10.51, "compact_gb": 3.95, "device": "A100"}
@@ -87,7 +90,7 @@ def case_config(case: BenchCase, d_model: int = 256, n_layers: int = 4, n_heads:
                                  d_model=d_model, n_layers=n_layers, n_heads=n_heads)
 
 
-def _random_obs(cfg: Any, length: int, seed: int = 0) -> dict[str, Any]:
+def _random_obs(cfg: CompactVAConfig, length: int, seed: int = 0) -> dict[str, Any]:
     import torch
 
     g = torch.Generator().manual_seed(seed)

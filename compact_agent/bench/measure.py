@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import os
 import resource
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 
 def peak_rss_kb() -> int:
@@ -23,7 +23,7 @@ def peak_rss_kb() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
-def alloc_peak_mb(fn: Any) -> float:
+def alloc_peak_mb(fn: Callable[[], object]) -> float:
     """Peak of the bytes allocated and still live during one call of `fn`, from torch.profiler's memory
     timeline (CPU allocator events): tensors that existed before the call (weights, the stored state) are
     not counted, only what the decision itself allocates."""

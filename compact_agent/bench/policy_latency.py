@@ -13,9 +13,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from compact_agent.bench.measure import alloc_peak_mb, peak_rss_kb
+
+if TYPE_CHECKING:  # typing only: this module imports torch lazily
+    from collections.abc import Callable
+
+    from compact_agent.model.backbone import CompactVA
 
 PATHS = ("reference", "fast", "fast-trace")  # CompactVA.steps; StreamingDecider eager; StreamingDecider traced
 COMPILE_PATH = "fast-compile"  # StreamingDecider with torch.compile (opt-in: --compile; minutes to compile)
@@ -63,7 +68,7 @@ def record_observations(env_id: str, n: int, seed: int = 0) -> list[dict[str, An
     return out
 
 
-def _stepper(model: Any, path: str, batch: int) -> Any:
+def _stepper(model: CompactVA, path: str, batch: int) -> Any:
     from compact_agent.policy.stepper import BatchStepper, Stepper
 
     if path not in (*PATHS, COMPILE_PATH):
@@ -75,7 +80,7 @@ def _stepper(model: Any, path: str, batch: int) -> Any:
 class Feed:
     """A stepper and the recorded observations it decides on (row i of a batch reads a shifted stream)."""
 
-    def __init__(self, model: Any, path: str, batch: int, obs: list[dict[str, Any]]) -> None:
+    def __init__(self, model: CompactVA, path: str, batch: int, obs: list[dict[str, Any]]) -> None:
         self.stepper = _stepper(model, path, batch)
         self.batch, self.obs, self.t = batch, obs, 0
         self.slots = list(range(batch))
@@ -91,7 +96,7 @@ class Feed:
         return self.stepper.logits(self.slots, [self.obs[(t + 13 * i) % n] for i in range(self.batch)])
 
 
-def count_aten_ops(fn: Any, calls: int = 10) -> float:
+def count_aten_ops(fn: Callable[[], object], calls: int = 10) -> float:
     """aten ops dispatched per call of `fn` (a TorchDispatchMode counter over `calls` calls)."""
     from torch.utils._python_dispatch import TorchDispatchMode
 

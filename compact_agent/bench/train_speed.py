@@ -21,6 +21,11 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 if TYPE_CHECKING:
+    from tensordict import TensorDictBase
+
+    from compact_agent.model.backbone import CompactVA
+    from compact_agent.model.config import CompactVAConfig
+    from compact_agent.policy.actor import CompactVAActor
     from compact_agent.train.recipe import Recipe
 
 DEFAULT_RECIPE = "occluded_crossing"
@@ -39,7 +44,7 @@ def matmul_gflops(threads: int, n: int = 2048, reps: int = 5) -> float:
     return 2 * n**3 / statistics.median(times) / 1e9
 
 
-def synthetic_batch(cfg: Any, batch: int, length: int, seed: int = 0) -> Any:
+def synthetic_batch(cfg: CompactVAConfig, batch: int, length: int, seed: int = 0) -> Any:
     """A BC batch of the recipe's shape with random observations and valid trajectory tokens."""
     from tensordict import TensorDict
 
@@ -74,7 +79,7 @@ def _attention_flops() -> dict[Any, Any]:
             aten._scaled_dot_product_flash_attention_for_cpu_backward: bwd}
 
 
-def gemm_shapes(fn: Any) -> dict[tuple[int, int, int, int], int]:
+def gemm_shapes(fn: Callable[[], object]) -> dict[tuple[int, int, int, int], int]:
     """Every matrix product `fn()` runs (forward and backward), as (batch, m, k, n) -> count."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
@@ -117,7 +122,7 @@ def gemm_ceiling(shapes: dict[tuple[int, int, int, int], int], threads: int, rep
     return {"gemm_gflop": flops / 1e9, "gemm_alone_s": seconds, "gemm_ceiling_gflops": flops / seconds / 1e9}
 
 
-def bc_update_step(model: Any, batch: Any, action_weight: float = 1.0) -> Callable[[], None]:
+def bc_update_step(model: CompactVA, batch: TensorDictBase, action_weight: float = 1.0) -> Callable[[], None]:
     """A closure doing one full BC update (loss, backward, clip, AdamW, codebook) of `model` on `batch`."""
     from compact_agent.model.backbone import compute_bc_loss, update_codebook
     from compact_agent.train.bc import make_optimizer
@@ -137,7 +142,7 @@ def bc_update_step(model: Any, batch: Any, action_weight: float = 1.0) -> Callab
     return step
 
 
-def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: int = 2,
+def bc_step_figures(model: CompactVA, batch: TensorDictBase, threads: int, steps: int, warmup: int = 2,
                     action_weight: float = 1.0) -> dict[str, float]:
     """Median wall time of one BC update, its FLOPs (counted once) and the GEMM ceiling of its shapes."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -159,7 +164,7 @@ def bc_step_figures(model: Any, batch: Any, threads: int, steps: int, warmup: in
     return {"step_s": sec, "gflop": flops / 1e9, "gflops": flops / sec / 1e9, **ceiling}
 
 
-def ppo_figures(actor: Any, recipe: Recipe, frames: int, threads: int, envs: int = 1) -> dict[str, float]:
+def ppo_figures(actor: CompactVAActor, recipe: Recipe, frames: int, threads: int, envs: int = 1) -> dict[str, float]:
     """PPO throughput of the recipe's model: Collector frames/s over `envs` env copies (streaming: one new frame
     compressed per step), frames/s of one ClipPPOLoss epoch in recurrent mode over that batch (slices of
     `ppo.slice_len`), and frames/s of an iteration as the recipe runs it (collection + `ppo.epochs` epochs)."""

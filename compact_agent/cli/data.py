@@ -11,12 +11,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compact_agent.data.build import COLLECTION_FILE
 from compact_agent.data.collect import POSE_INFO_KEYS
+
+if TYPE_CHECKING:  # typing only: the CLI imports gymnasium and minari lazily
+    import gymnasium as gym
+    from minari import EpisodeData
 
 MAX_PROBLEMS = 10
 
@@ -46,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_array(name: str, arr: np.ndarray, shape: tuple, dtype: Any, problems: list[str]) -> None:
+def _check_array(name: str, arr: np.ndarray, shape: tuple, dtype: np.dtype | None, problems: list[str]) -> None:
     if arr.shape != shape:
         problems.append(f"{name}: shape {arr.shape}, expected {shape}")
     if dtype is not None and arr.dtype != dtype:
@@ -55,7 +59,7 @@ def _check_array(name: str, arr: np.ndarray, shape: tuple, dtype: Any, problems:
         problems.append(f"{name}: {int((~np.isfinite(arr)).sum())} NaN/inf values")
 
 
-def _check_episode(i: int, ep: Any, obs_space: Any, act_space: Any, episode_meta: list[dict], collection: dict | None,
+def _check_episode(i: int, ep: EpisodeData, obs_space: gym.Space, act_space: Any, episode_meta: list[dict], collection: dict | None,
                    info_keys: list[str] | None, problems: list[str]) -> list[str] | None:
     """Append episode i's problems (shapes, dtypes, actions, ends, info keys, seed) to `problems`; return its
     sorted info keys, or None if it has no steps."""

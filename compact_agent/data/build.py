@@ -157,7 +157,7 @@ def compress_hdf5(path: Path, level: int = 4) -> None:
 
     from compact_agent.io import atomic_path
 
-    def copy(src: Any, dst: Any) -> None:
+    def copy(src: h5py.Group, dst: h5py.Group) -> None:
         for k, v in src.attrs.items():
             dst.attrs[k] = v
         for name, obj in src.items():

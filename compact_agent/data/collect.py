@@ -36,7 +36,7 @@ from compact_agent.data.ids import (
     parse_dataset_id,
 )
 from compact_agent.io import atomic_write_text
-from compact_agent.runners.rollout import make_env, resolve_policy
+from compact_agent.runners.rollout import Policy, make_env, resolve_policy
 
 # Pose keys the trajectory tokenizer needs at every step (docs/contracts.md).
 POSE_INFO_KEYS = ("ego_x", "ego_y", "ego_heading", "ego_speed")
@@ -196,7 +196,7 @@ def _scenario_params(env: gym.Env, reset_info: dict) -> dict:
     return {k: _jsonable(v) for k, v in reset_info.items() if np.ndim(v) != 0 or isinstance(v, str)}
 
 
-def run_episode(env: gym.Env, policy: Any, seed: int, max_steps: int = 100_000) -> dict[str, np.ndarray]:
+def run_episode(env: gym.Env, policy: Policy, seed: int, max_steps: int = 100_000) -> dict[str, np.ndarray]:
     """Play one episode (`rollout.play`); return flat arrays: obs.* [T+1], action [T],
     reward/terminated/truncated [T], info.* [T+1]."""
     from compact_agent.runners.rollout import play

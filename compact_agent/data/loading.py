@@ -28,13 +28,16 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from compact_agent.model.trajectory import TrajectoryTokenizer, poses_to_controls
+
+if TYPE_CHECKING:  # typing only: minari is imported lazily
+    from minari import EpisodeData
 
 TOKENS_FILE = "tokens.npz"
 TOKENIZER_FILE = "tokenizer.json"
@@ -103,7 +106,7 @@ def _fingerprint(dataset_dir: Path, tokenizer: TrajectoryTokenizer) -> str:
     return h.hexdigest()
 
 
-def _episode_poses(ep: Any) -> np.ndarray:
+def _episode_poses(ep: EpisodeData) -> np.ndarray:
     missing = [k for k in POSE_KEYS if k not in ep.infos]
     if missing:
         raise ValueError(f"episode {ep.id} lacks the pose info keys {missing}")

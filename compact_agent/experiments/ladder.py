@@ -24,7 +24,7 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from memdrive import RULE_BASELINES
 from memdrive.metrics import aggregate, paired_difference, seed_level_difference
@@ -34,6 +34,9 @@ from compact_agent.experiments.suite import PAIRED_METRICS, diff_cell, load_cell
 from compact_agent.io import atomic_path, write_json
 from compact_agent.runners.evaluate import evaluate
 from compact_agent.runners.rollout import EXPERT
+
+if TYPE_CHECKING:  # typing only: this module imports torch lazily
+    from compact_agent.model.backbone import CompactVA
 
 LADDER_VERSION = 1
 # Table I columns: metric key, header (rates in %, errors in m / s).
@@ -100,7 +103,7 @@ def check_settings(out: Path, settings: Mapping[str, Any], resume: bool) -> None
     write_json(path, dict(settings))
 
 
-def decision_latency_ms(model: Any, reps: int = 30) -> float:
+def decision_latency_ms(model: CompactVA, reps: int = 30) -> float:
     """Median wall time of one streaming decision (batch 1, full memory) of `model`, in ms."""
     import torch
 

@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from memdrive import REFERENCE_POLICIES
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 CONSTANT_BINS = {"always +3 m/s2": 6, "always +1 m/s2": 4}
 
@@ -27,7 +30,7 @@ class ConstantPolicy:
     def reset(self) -> None:
         """Nothing to forget."""
 
-    def act(self, obs: Any) -> int:
+    def act(self, obs: dict[str, np.ndarray]) -> int:
         """The same bin every step."""
         return self.action
 
@@ -39,7 +42,7 @@ def constant(action: int) -> Any:
     return functools.partial(_make_constant, action)
 
 
-def _make_constant(action: int, env: Any) -> ConstantPolicy:
+def _make_constant(action: int, env: gym.Env) -> ConstantPolicy:
     return ConstantPolicy(action)
 
 

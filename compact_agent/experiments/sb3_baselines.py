@@ -35,11 +35,14 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compact_agent.checks import require_int
+
+if TYPE_CHECKING:  # typing only: stable-baselines3 is an optional extra, imported lazily
+    from stable_baselines3.common.base_class import BaseAlgorithm
 
 ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "dqn")
 EXTRACTORS: tuple[str, ...] = ("flatten", "memdrive")
@@ -107,7 +110,7 @@ def _settings(env_id: str, algo: str, seed: int, n_envs: int, extractor: str, pa
                               for k, v in params["policy_kwargs"].items()}}
 
 
-def _save_checkpoint(path: Path, model: Any, state: dict[str, Any]) -> None:
+def _save_checkpoint(path: Path, model: BaseAlgorithm, state: dict[str, Any]) -> None:
     from safetensors.torch import save_file
 
     from compact_agent.io import atomic_path
@@ -137,7 +140,7 @@ def _load_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return json.loads(meta["state"]), tensors
 
 
-def _restore(model: Any, state: dict[str, Any], tensors: dict[str, Any]) -> None:
+def _restore(model: BaseAlgorithm, state: dict[str, Any], tensors: dict[str, Any]) -> None:
     from collections import deque
 
     from compact_agent.train.checkpoint import unflatten_optimizer

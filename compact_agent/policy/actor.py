@@ -13,7 +13,7 @@ step (and at step 0), so SliceSampler slices starting mid-episode get their real
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -25,6 +25,10 @@ from torchrl.modules import ProbabilisticActor, recurrent_mode
 
 from compact_agent.model.backbone import OBS_KEYS, CompactVA
 from compact_agent.model.config import VARIANTS, CompactVAConfig
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    from torchrl.envs import EnvBase
 
 
 def _under_vmap(x: torch.Tensor) -> bool:
@@ -160,7 +164,7 @@ def _obs_shapes(env: Any) -> tuple[dict[str, tuple[int, ...]], int]:
     return shapes, int(n)
 
 
-def config_for_env(env: Any, variant: str | None = None, config: CompactVAConfig | None = None) -> CompactVAConfig:
+def config_for_env(env: EnvBase | gym.Env, variant: str | None = None, config: CompactVAConfig | None = None) -> CompactVAConfig:
     """The config with the observation layout read from the env (and the variant set)."""
     cfg = config if config is not None else CompactVAConfig.small()
     if variant is not None:
@@ -192,12 +196,12 @@ def actor_from_model(model: CompactVA) -> CompactVAActor:
                           spec=Categorical(model.cfg.n_accel_bins))
 
 
-def make_actor(env: Any, variant: str | None = None, config: CompactVAConfig | None = None) -> CompactVAActor:
+def make_actor(env: EnvBase | gym.Env, variant: str | None = None, config: CompactVAConfig | None = None) -> CompactVAActor:
     """A COMPACT-VA actor for `env` (variant default: config's, or 'compact'); obs shapes from the env."""
     return actor_from_model(CompactVA(config_for_env(env, variant, config)))
 
 
-def get_model(obj: Any) -> CompactVA:
+def get_model(obj: torch.nn.Module | None) -> CompactVA:
     """The CompactVA network inside an actor, critic or module."""
     if isinstance(obj, CompactVA):
         return obj
@@ -227,6 +231,6 @@ def make_env_transforms(actor: torch.nn.Module) -> Compose:
     return Compose(InitTracker(), get_module(actor).make_tensordict_primer())
 
 
-def wrap_env(env: Any, actor: torch.nn.Module) -> TransformedEnv:
+def wrap_env(env: EnvBase, actor: torch.nn.Module) -> TransformedEnv:
     """A torchrl env with the transforms the recurrent actor needs."""
     return TransformedEnv(env, make_env_transforms(actor))

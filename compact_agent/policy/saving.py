@@ -11,7 +11,7 @@ import shutil
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -27,6 +27,9 @@ from compact_agent.io import (
 from compact_agent.model.backbone import CompactVA
 from compact_agent.model.config import CompactVAConfig
 from compact_agent.policy.actor import CompactVAActor, actor_from_model, get_model
+
+if TYPE_CHECKING:
+    from torch import nn
 
 # A training run's directory: `latest` links to its newest complete checkpoint, each of which holds metadata.json.
 LATEST = "latest"
@@ -72,7 +75,7 @@ def replace_dir(tmp: Path, dest: Path) -> None:
         shutil.rmtree(old)
 
 
-def save(actor: Any, path: str | os.PathLike[str]) -> Path:
+def save(actor: nn.Module, path: str | os.PathLike[str]) -> Path:
     """Write `config.json` + `model.safetensors` (+ their sha256 in `checksums.json`) to `path` atomically.
 
     The files go to a temporary sibling directory first; a new `path` is then created by one rename, an

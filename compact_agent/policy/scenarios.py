@@ -18,10 +18,14 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from compact_agent.io import verify_checksums
 from compact_agent.model.config import CompactVAConfig
+
+if TYPE_CHECKING:  # typing only: this module stays torch- and gymnasium-free
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import VecEnv
 
 CONFIG_FILE = "config.json"  # as compact_agent.policy.saving writes it (not imported: that module imports torch)
 METADATA_FILE = "metadata.json"
@@ -32,7 +36,7 @@ def scenario_of_id(env_id: str) -> str:
     return env_id.rsplit("/", 1)[-1].rsplit("-v", 1)[0]
 
 
-def scenario_of_env(env: Any) -> str | None:
+def scenario_of_env(env: gym.Env | VecEnv) -> str | None:
     """The memdrive scenario an env (or a wrapper, or an SB3 DummyVecEnv of them) runs; None if not memdrive."""
     envs = getattr(env, "envs", None)  # a DummyVecEnv: its first sub-env
     if envs:
@@ -47,7 +51,7 @@ def scenario_of_env(env: Any) -> str | None:
     return None
 
 
-def _env_label(env: Any) -> str:
+def _env_label(env: gym.Env | VecEnv) -> str:
     envs = getattr(env, "envs", None)
     spec = getattr(envs[0] if envs else env, "spec", None)
     return str(getattr(spec, "id", None) or type(getattr(env, "unwrapped", env)).__name__)
@@ -84,7 +88,7 @@ def trained_envs(directory: str | os.PathLike[str]) -> list[str]:
     return [str(e) for e in envs] if isinstance(envs, list) else []
 
 
-def env_layout(env: Any) -> dict[str, Any]:
+def env_layout(env: gym.Env | VecEnv) -> dict[str, Any]:
     """An env's observation layout: {ego, n_objects, object_dim, grid, actions} from its spaces."""
     space = getattr(env, "observation_space", None)
     spaces = getattr(space, "spaces", None)
@@ -99,7 +103,7 @@ def env_layout(env: Any) -> dict[str, Any]:
             "grid": tuple(int(s) for s in spaces["grid"].shape), "actions": None if actions is None else int(actions)}
 
 
-def layout_differences(cfg: CompactVAConfig, env: Any) -> list[str]:
+def layout_differences(cfg: CompactVAConfig, env: gym.Env | VecEnv) -> list[str]:
     """What differs between the layout a policy was built for and the env's, one phrase per difference."""
     lay = env_layout(env)
     out = []
@@ -133,7 +137,7 @@ def read_config(directory: str | os.PathLike[str]) -> CompactVAConfig:
         raise ValueError(f"{f}: {exc}") from None
 
 
-def check_fits(directory: str | os.PathLike[str], env: Any, label: str | None = None,
+def check_fits(directory: str | os.PathLike[str], env: gym.Env | VecEnv, label: str | None = None,
                cfg: CompactVAConfig | None = None, check_scenario: bool = True) -> None:
     """Raise a one-line ValueError naming what differs when the checkpoint does not fit `env`.
 

@@ -4,7 +4,7 @@ lockstep, one batched forward per step), each carrying the memory itself."""
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -14,6 +14,9 @@ from compact_agent.model.config import CompactVAConfig
 from compact_agent.policy.actor import CompactVAModule, config_for_env
 from compact_agent.policy.saving import load_model
 from compact_agent.policy.streaming import StreamingDecider
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 
 class Stepper:
@@ -71,7 +74,7 @@ class Stepper:
         return int(torch.multinomial(torch.softmax(logits.cpu(), -1), 1, generator=self.gen))
 
 
-def _check_obs_layout(obs: Any, cfg: CompactVAConfig) -> dict[str, np.ndarray]:
+def _check_obs_layout(obs: dict[str, np.ndarray], cfg: CompactVAConfig) -> dict[str, np.ndarray]:
     """Keys, shapes and float dtypes of one numpy observation dict (finiteness is checked by the callers)."""
     if not isinstance(obs, dict):
         raise ValueError(f"obs: expected a dict with keys {OBS_KEYS}, got {type(obs).__name__}")
@@ -89,7 +92,7 @@ def _check_obs_layout(obs: Any, cfg: CompactVAConfig) -> dict[str, np.ndarray]:
     return x
 
 
-def obs_tensors(obs: Any, cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
+def obs_tensors(obs: dict[str, np.ndarray], cfg: CompactVAConfig) -> dict[str, torch.Tensor]:
     """Check a numpy observation dict against the config's layout; return float32 tensors (no batch dims)."""
     x = _check_obs_layout(obs, cfg)
     for k, a in x.items():
@@ -171,7 +174,7 @@ class BatchStepper:
         return [int(a) for a in self.logits(slots, obs).argmax(-1).cpu()]
 
 
-def load_stepper(path: str | os.PathLike[str], env: Any = None, deterministic: bool = True,
+def load_stepper(path: str | os.PathLike[str], env: gym.Env | None = None, deterministic: bool = True,
                  device: str = "cpu", threads: int | None = 1) -> Stepper:
     """A Stepper from a checkpoint directory, `checkpoint:PATH` or `pretrained:NAME` (on `device`); with
     `env`, checks that it was trained for the env's scenario and observation/action layout. `threads`: torch's

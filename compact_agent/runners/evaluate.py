@@ -16,7 +16,7 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 from memdrive.metrics import (
@@ -99,7 +99,7 @@ def _run_task(
     return _WORKER[1].run(task)
 
 
-def _write_atomic(path: Path, write: Callable[[Any], None]) -> None:
+def _write_atomic(path: Path, write: Callable[[TextIO], None]) -> None:
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         write(f)
 
@@ -172,7 +172,7 @@ def _run_unbatched(runner: _Runner, tasks: list[tuple[str, int, int]], init_args
 def _write_trace(path: Path, results: Sequence[Result]) -> None:
     """The policy's per-step infos as JSON lines {"episode", "step", **info} (the `--trace` file)."""
 
-    def write(f: Any) -> None:
+    def write(f: TextIO) -> None:
         for _, index, _, infos in results:
             for step, info in enumerate(infos or []):
                 if "episode" in info or "step" in info:

@@ -17,12 +17,18 @@ a VecEnv observation, so `stable_baselines3.common.evaluation.evaluate_policy(po
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compact_agent.checks import check_threads, set_torch_threads
 from compact_agent.runners.rollout import EXPERT, Policy, resolve_policy, to_env_action
+
+if TYPE_CHECKING:  # typing only: rule policies never import torch
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from compact_agent.model.backbone import CompactVA
 
 _TORCH_PREFIXES = ("pretrained:", "checkpoint:", "sb3:")
 
@@ -35,7 +41,8 @@ class GymPolicy:
     first call); the state it returns is a tuple holding each row's step count in its episode.
     """
 
-    def __init__(self, name: str, make: Callable[[Any], Policy], env: Any, model: Any = None,
+    def __init__(self, name: str, make: Callable[[Any], Policy], env: gym.Env | VecEnv,
+                 model: CompactVA | None = None,
                  deterministic: bool = True) -> None:
         self.name = name
         self.model = model  # the CompactVA network of a checkpoint policy (None for the others)
@@ -56,7 +63,7 @@ class GymPolicy:
         """Start a new episode for `act` (empty memory)."""
         self._single.reset()
 
-    def act(self, obs: Any) -> Any:
+    def act(self, obs: dict[str, np.ndarray]) -> Any:
         """One action for one env's observation, in the form `env.step` accepts."""
         return to_env_action(self._single.act(obs), self.action_space)
 
@@ -76,7 +83,7 @@ class GymPolicy:
                              f"{n} envs: pass the DummyVecEnv to load_policy (it got {len(self._sub_envs)})")
         self._rows = [self._make(e) for e in envs]
 
-    def predict(self, observation: Any, state: tuple[np.ndarray, ...] | None = None,
+    def predict(self, observation: np.ndarray | dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None = None,
                 episode_start: np.ndarray | None = None,
                 deterministic: bool = True) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """SB3's contract: actions for a batch of observations (a VecEnv's), and the state to pass back.
@@ -127,7 +134,7 @@ class GymPolicy:
         return (actions[0] if single else actions), (steps,)
 
 
-def load_policy(spec: str, env: Any, *, threads: int | None = 1, device: str = "cpu", deterministic: bool = True,
+def load_policy(spec: str, env: gym.Env | VecEnv, *, threads: int | None = 1, device: str = "cpu", deterministic: bool = True,
                 allow_unverified: bool = False, check_scenario: bool = True) -> GymPolicy:
     """A policy by name for `env` (a gymnasium env or an SB3 DummyVecEnv of them).
 

@@ -12,7 +12,10 @@ import hashlib
 import pickle
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import argparse
 
 BACKENDS: tuple[str, ...] = ("local", "ray")
 _LAST_JOB: dict[str, str] = {}  # per worker process: the job whose init ran last
@@ -108,7 +111,7 @@ def run_tasks_ray(fn: Callable[[Any], Any], tasks: Iterable[Any], workers: int,
                 ray.cancel(ref, force=True)
 
 
-def add_backend_arguments(parser: Any) -> None:
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     """`--backend {local,ray}` and `--address ADDR` on a command that runs worker tasks."""
     parser.add_argument("--backend", default="local", choices=list(BACKENDS),
                         help="where worker tasks run: local processes (default) or Ray tasks (the ray extra)")

@@ -14,13 +14,16 @@ import argparse
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from compact_agent.checks import require_int
 from compact_agent.io import atomic_path
 from compact_agent.runners.rollout import PolicySpec, make_env, policy_label, resolve_policy, to_env_action
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 PANEL_H = 76  # px of text under each top view
 GHOST = (230, 60, 200)
@@ -42,7 +45,7 @@ def _font(size: int) -> Any:
         return ImageFont.load_default()
 
 
-def _flags(u: Any) -> dict[str, bool]:
+def _flags(u: gym.Env) -> dict[str, bool]:
     flags = {k: bool(getattr(u, k, False)) for k, _ in _FLAG_EVENTS}
     flags["stopped"] = getattr(u, "ego_t_stop", None) is not None
     return flags
@@ -82,7 +85,7 @@ class _Annotator:
         corners = [(length / 2, width / 2), (length / 2, -width / 2), (-length / 2, -width / 2), (-length / 2, width / 2)]
         return [self._px(cx + a * c - b * s, cy + a * s + b * c, size) for a, b in corners]
 
-    def frame(self, image: np.ndarray, speed: float, action: Any, events: list[str], t: float) -> np.ndarray:
+    def frame(self, image: np.ndarray, speed: float, action: int | np.ndarray | None, events: list[str], t: float) -> np.ndarray:
         """The annotated frame: top view with overlays above the text panel."""
         from PIL import Image, ImageDraw
 
@@ -124,7 +127,7 @@ class _Annotator:
         return np.asarray(out, dtype=np.uint8)
 
 
-def _action_text(action: Any) -> str:
+def _action_text(action: int | np.ndarray) -> str:
     from memdrive import ACCEL_BINS
 
     a = np.asarray(action).reshape(-1)
@@ -193,7 +196,8 @@ def _render(env_id: str, policy_name: PolicySpec, seed: int, episodes: int, env_
     return frames, fps, lengths
 
 
-def _annotated(ann: _Annotator | None, image: Any, info: Mapping[str, Any], action: Any, events: list[str]) -> np.ndarray:
+def _annotated(ann: _Annotator | None, image: Any, info: Mapping[str, Any], action: int | np.ndarray | None,
+               events: list[str]) -> np.ndarray:
     frame = _frame(image)
     if ann is None:
         return frame

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 
 from compact_agent.io import plain
+
+if TYPE_CHECKING:
+    from compact_agent.policy.stepper import BatchStepper
 
 
 class Policy(Protocol):
@@ -21,7 +24,7 @@ class Policy(Protocol):
 
     def reset(self) -> None: ...
 
-    def act(self, obs: Any) -> Any: ...
+    def act(self, obs: dict[str, np.ndarray]) -> Any: ...
 
 
 # A policy name (`expert`, `checkpoint:PATH`, `sb3:PATH`, ...) or a picklable factory env -> Policy.
@@ -184,7 +187,7 @@ def run_episode(env: gym.Env, policy: Policy, seed: int) -> tuple[list[dict[str,
     return infos, {"return": total, "terminated": end[0], "truncated": end[1]}
 
 
-def set_intent_intervention(policy: Any, mode: str) -> None:
+def set_intent_intervention(policy: Policy | BatchStepper, mode: str) -> None:
     """Apply an intent intervention (docs/model.md) to a loaded `checkpoint:` policy's model."""
     model = getattr(policy, "model", None)
     latent = getattr(model, "latent", None)

@@ -17,13 +17,19 @@ import os
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from compact_agent.runners.rollout import PolicySpec
 
 SUPPORTED_ALGOS: tuple[str, ...] = ("PPO", "RecurrentPPO", "DQN")
 
@@ -40,7 +46,7 @@ class PolicyPredictor:
         self.policies = list(policies)
 
     @classmethod
-    def for_vec_env(cls, vec_env: Any, policy: Any) -> PolicyPredictor:
+    def for_vec_env(cls, vec_env: VecEnv, policy: PolicySpec) -> PolicyPredictor:
         """One policy per sub-env of a DummyVecEnv (privileged policies read their own env's state)."""
         from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -116,7 +122,7 @@ def algo_class(name: str) -> Any:
 class SB3Policy:
     """A saved SB3 model as a reset()/act(obs) policy; recurrent models carry their (h, c) state."""
 
-    def __init__(self, model: Any, algorithm: str, deterministic: bool = True) -> None:
+    def __init__(self, model: BaseAlgorithm, algorithm: str, deterministic: bool = True) -> None:
         self.model = model
         self.algorithm = algorithm
         self.deterministic = deterministic
@@ -127,7 +133,7 @@ class SB3Policy:
         self.state: tuple[np.ndarray, ...] | None = None
         self.episode_start = True
 
-    def act(self, obs: Any) -> np.ndarray:
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """The model's action for one (unbatched) observation."""
         action, self.state = self.model.predict(
             obs,

@@ -26,7 +26,10 @@ from compact_agent.data.loading import ROW_KEYS, BCData, load_rows
 from compact_agent.policy.actor import get_model
 
 if TYPE_CHECKING:
+    import gymnasium as gym
+
     from compact_agent.model.backbone import CompactVA
+    from compact_agent.policy.actor import CompactVAActor
     from compact_agent.train.recipe import Recipe
     from compact_agent.train.run import Run
 
@@ -85,7 +88,7 @@ def read_rows(path: Path) -> TensorDict:
 # ----------------------------------------------------------------------------------------------- helpers
 
 
-def make_model(env: Any, recipe: Recipe) -> CompactVA:
+def make_model(env: gym.Env, recipe: Recipe) -> CompactVAActor:
     """A fresh actor for `env` with the recipe's variant and model configuration."""
     from compact_agent.policy.actor import make_actor
     from compact_agent.train.recipe import model_config

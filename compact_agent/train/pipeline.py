@@ -16,6 +16,7 @@ from compact_agent.train.run import Run
 
 if TYPE_CHECKING:
     from compact_agent.model.backbone import CompactVA
+    from compact_agent.train.logging import RunLogger
     from compact_agent.train.recipe import Recipe
 
 # How the held-out evaluation is spread over envs and processes, not what it computes (the per-seed records
@@ -204,7 +205,7 @@ def _cpu_seconds() -> float:
 
 
 @contextlib.contextmanager
-def _phase(phases: dict[str, Any], name: str, logger: Any) -> Iterator[None]:
+def _phase(phases: dict[str, Any], name: str, logger: RunLogger) -> Iterator[None]:
     """Time one pipeline phase into `phases[name]` (wall and CPU seconds, added up over resumed parts).
 
     A progress line at its start and end, so that a long run says where it is without a progress bar."""

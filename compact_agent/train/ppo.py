@@ -32,6 +32,7 @@ from compact_agent.train.ppo_envs import make_ray_collector, make_train_env, tra
 from compact_agent.train.ppo_loss import PPOLoss, PrivilegedValue
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
     from pathlib import Path
 
     from tensordict import TensorDictBase
@@ -42,7 +43,7 @@ if TYPE_CHECKING:
 LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx", "ESS")
 
 
-def _episode_stats(data: Any) -> dict[str, float]:
+def _episode_stats(data: TensorDictBase) -> dict[str, float]:
     """Returns and outcomes of the episodes that ended in this batch."""
     done = data["next", "done"].squeeze(-1)
     n = int(done.sum())
@@ -85,7 +86,8 @@ def validation_score(run: Run, ckpt: Path) -> dict[str, float | None]:
     return {"val_success": s, "val_go_sr": g, "val_score": scores[p.val_metric]}
 
 
-def _select(run: Run, ckpt: Path, it: int, optimizers: Any, modules: Any = None) -> None:
+def _select(run: Run, ckpt: Path, it: int, optimizers: Mapping[str, torch.optim.Optimizer],
+            modules: Mapping[str, torch.nn.Module] | None = None) -> None:
     """Validate `ckpt`; if it beats the best so far (BC counts as iteration 0), save it as `ppo-best`."""
     val = validation_score(run, ckpt)
     run.logger.log("ppo_val", it, {"iter": it, **val})

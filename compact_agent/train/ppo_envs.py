@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 if TYPE_CHECKING:
+    from tensordict import TensorDictBase
+
     from compact_agent.train.recipe import PPOSpec
 
 INFO_KEYS = ("arrived", "crashed", "violation")
@@ -37,7 +39,7 @@ def gym_train_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, priv
     class _OutcomeReader(default_info_dict_reader):
         """The outcome info keys, as arrays (torchrl's reader expects numpy values, memdrive gives bools)."""
 
-        def __call__(self, info_dict: dict, tensordict: Any) -> Any:
+        def __call__(self, info_dict: dict, tensordict: TensorDictBase) -> Any:
             # The privileged flags as float32, their spec's dtype: GAE's shifted mode merges root and "next"
             # entries of the critic's inputs and refuses mixed dtypes.
             return super().__call__({k: np.asarray(info_dict[k], dtype=np.float32 if k in PRIVILEGED_KEYS else None)

@@ -8,7 +8,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDictBase
@@ -29,7 +29,7 @@ class PrivilegedValue(TensorDictModuleBase):
     """The shared critic whose value head also reads an embedding of `PRIVILEGED_KEYS`, added to the decision
     features; the embedding starts at zero, so at first the value is the shared critic's."""
 
-    def __init__(self, actor: Any) -> None:
+    def __init__(self, actor: torch.nn.Module) -> None:
         from compact_agent.policy.actor import get_model, make_critic
 
         super().__init__()
@@ -63,7 +63,8 @@ def kl_categorical(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Tens
 class PPOLoss(LossModule):
     """ClipPPOLoss over recurrent slices, plus `kl_to_bc` x KL to the frozen BC policy `ref` (when given)."""
 
-    def __init__(self, actor: Any, critic: Any, p: PPOSpec, ref: Any = None) -> None:
+    def __init__(self, actor: TensorDictModuleBase, critic: TensorDictModuleBase, p: PPOSpec,
+                 ref: TensorDictModuleBase | None = None) -> None:
         super().__init__()
         self.clip_ppo = ClipPPOLoss(actor, critic, clip_epsilon=p.clip, entropy_coeff=p.entropy,
                                     critic_coeff=p.critic_coef, normalize_advantage=True,
