@@ -500,6 +500,61 @@ def long_tier_gap() -> str:
                    "timeouts"], rows)
 
 
+REFERENCE_GAP = "docs/results/reference-gap"  # each scenario's expert and rule policies, 500 test seeds (-v0)
+SCENARIOS = ("AllWayStop", "OccludedCrossing", "UnprotectedLeft")
+REFERENCES = ("expert", "rule-history", "rule-memoryless")
+
+
+def _count_ci(res: Mapping[str, Any], key: str) -> str:
+    """`99.4% (497/500) [98.3, 99.8]`: a rate, its count and its Wilson 95% interval."""
+    if res["metrics"].get(key) is None:
+        return "n/a (no stop-required episodes)"
+    (k, n), (lo, hi) = res["counts"][key], res["ci95"][key]
+    return f"{100 * res['metrics'][key]:.1f}% ({k}/{n}) [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def reference_gap() -> str:
+    """docs/scenarios.md: the expert and the rule policies on each scenario, 500 test seeds each."""
+    keys = ("success_rate", "go_sr", "collision_rate", "violation_rate", "timeout_rate", "background_crash_rate")
+    rows = [[s, p, *(_count_ci(_read(f"{REFERENCE_GAP}/{s}-{p}.json"), k) for k in keys)]
+            for s in SCENARIOS for p in REFERENCES]
+    return _table(["scenario", "policy", "success", "Go SR", "collisions", "violations", "timeouts",
+                   "background crashes"], rows)
+
+
+def reference_bar() -> str:
+    """docs/scenarios.md: each scenario against its three design checks, from the same files as reference_gap."""
+    modes = {"violation_rate": "violations", "timeout_rate": "timeouts", "collision_rate": "collisions"}
+    rows = []
+    for s in SCENARIOS:
+        m = {p: _read(f"{REFERENCE_GAP}/{s}-{p}.json")["metrics"] for p in REFERENCES}
+        ex, rh, rm = (100 * m[p]["success_rate"] for p in REFERENCES)
+        worst = max(modes, key=lambda k: m["rule-memoryless"][k])
+        rows.append([s, f"{ex:.1f}% ({'met' if ex >= 95 else 'not met'})",
+                     f"{rh - ex:+.1f} ({'met' if rh - ex >= -5 else 'not met'})",
+                     f"{rh - rm:+.1f} ({'met' if rh - rm >= 20 else 'not met'})",
+                     f"{modes[worst]} ({100 * m['rule-memoryless'][worst]:.1f}%)"])
+    return _table(["scenario", "expert success (>= 95%)", "rule-history - expert, points (within 5)",
+                   "rule-history - rule-memoryless, points (>= 20)", "rule-memoryless's main failure"], rows)
+
+
+def token_roundtrip() -> str:
+    """docs/data.md: expert trajectories through the unicycle solver and the tokenizer, ADE / FDE in cm."""
+    rel = "docs/results/data/token-roundtrip.json"
+    res = _read(rel)
+    label = {"OccludedCrossing": "OccludedCrossing (straight)"}
+
+    def cm(pair: list[float], digits: int = 1) -> str:
+        return f"{pair[0]:.{digits}f} / {pair[1]:.{digits}f}"
+
+    rows = []
+    for s, r in res["scenarios"].items():
+        rows.append([label.get(s, s), str(r["windows"]), f"{cm(r['continuous_cm'], 2)} cm",
+                     f"**{cm(r['bins_32_cm'])} cm**", *(cm(r[f"bins_{b}_cm"]) for b in (16, 64, 256))])
+    return _table(["scenario", "windows", "continuous ADE / FDE", "32 bins ADE / FDE", "16 bins", "64 bins",
+                   "256 bins"], rows) + f"\nSource: `{rel}`.\n"
+
+
 AWS_TRIALS = "docs/results/v1-aws-trials"
 
 
@@ -679,6 +734,9 @@ TABLES: dict[str, Callable[[], str]] = {
     "aws-trials": aws_trials,
     "ul-trials": ul_trials,
     "long-tier-gap": long_tier_gap,
+    "reference-gap": reference_gap,
+    "reference-bar": reference_bar,
+    "token-roundtrip": token_roundtrip,
     "config-ranges-headline": config_ranges_headline,
     "env-speed": env_speed,
     "train-speed": train_speed,
