@@ -555,6 +555,20 @@ def token_roundtrip() -> str:
                    "256 bins"], rows) + f"\nSource: `{rel}`.\n"
 
 
+def reward_versions() -> str:
+    """docs/scenarios.md: mean return under each reward version beside success, per scenario and policy."""
+    rel = f"{REFERENCE_GAP}/reward.json"
+    res = _read(rel)
+    rows = []
+    for s in SCENARIOS:
+        v0, v1 = res[f"memdrive/{s}-v0"]["rows"], res[f"memdrive/{s}-v1"]["rows"]
+        for policy, r in v0.items():
+            rows.append([s, policy, f"{r['return']:+.3f}", f"{v1[policy]['return']:+.3f}",
+                         *(f"{100 * r[k]:.0f}%" for k in ("success", "violation", "timeout"))])
+    return _table(["scenario", "policy", "v0 return", "v1 return", "success", "violation", "timeout"], rows) + (
+        f"\nSource: `{rel}`.\n")
+
+
 AWS_TRIALS = "docs/results/v1-aws-trials"
 
 
@@ -737,6 +751,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "reference-gap": reference_gap,
     "reference-bar": reference_bar,
     "token-roundtrip": token_roundtrip,
+    "reward-versions": reward_versions,
     "config-ranges-headline": config_ranges_headline,
     "env-speed": env_speed,
     "train-speed": train_speed,
