@@ -460,18 +460,19 @@ def _dense_twin(recipe: str, ev: Mapping[str, Any]) -> str:
     return f"{pct(twin['metrics']['success_rate'])} (`{name}`)"
 
 
-def config_ranges_headline() -> str:
-    """The OccludedCrossing headline policy with each config key at the ends of its range, beside the expert."""
+def config_ranges_headline(name: str = "occluded-crossing") -> str:
+    """A headline policy with each config key at the ends of its range, beside the expert on the same seeds."""
     from memdrive.metrics import wilson_interval
 
-    rel = "docs/results/config-ranges-v1/occluded-crossing.json"
+    rel = f"docs/results/config-ranges-v1/{name}.json"
     rows = []
     for r in _read(rel):
-        e, q = r["expert"], r["pretrained:occluded_crossing"]
+        policy = next(k for k in r if k.startswith("pretrained:"))
+        e, q = r["expert"], r[policy]
         lo, hi = wilson_interval(q[0], q[1]) or (0.0, 0.0)
         rows.append([f"`{r['key']}`", f"{r['value']}", f"{e[0]}/{e[1]}", f"{q[0]}/{q[1]} [{pct(lo)}, {pct(hi)}]",
                      f"{100 * (e[0] / e[1] - q[0] / q[1]):+.0f}", "yes" if r["holds"] else "**no**"])
-    return _table(["key", "value", "expert success", "`occluded-crossing` success [95% CI]",
+    return _table(["key", "value", "expert success", f"`{name}` success [95% CI]",
                    "expert - policy (points)", "within 10 points"], rows) + f"\nSource: `{rel}`.\n"
 
 
@@ -567,6 +568,34 @@ def reward_versions() -> str:
                          *(f"{100 * r[k]:.0f}%" for k in ("success", "violation", "timeout"))])
     return _table(["scenario", "policy", "v0 return", "v1 return", "success", "violation", "timeout"], rows) + (
         f"\nSource: `{rel}`.\n")
+
+
+SOAK = "docs/results/soak"
+SOAK_RUNS = ("soak_2000", "soak_10000", "soak_pretrained_300")
+
+
+def soak() -> str:
+    """docs/reliability.md: process RSS over long closed-loop evaluations (scripts/soak.py)."""
+    rows = []
+    for name in SOAK_RUNS:
+        r = _read(f"{SOAK}/{name}.json")
+        g, counts = r["growth"], r["counts"].values()
+        steps = sum(c["steps"] for c in counts)
+        rows.append([f"`{name}.json`", f"`{r['policy']}`", f"{r['episodes']:,} ({steps:,})",
+                     f"{r['samples'][0]['rss_mb']:.1f} / {g['rss_first_mb']:.1f} / {g['rss_last_mb']:.1f} MiB",
+                     f"{g['growth_mb']:+.2f} MiB", f"{g['slope_mb_per_1000_episodes']:+.3f} MiB per 1000 episodes",
+                     f"{r['elapsed_s']:.0f} s ({r['episodes'] / r['elapsed_s']:.1f} ep/s)"])
+    return _table(["run", "policy", "episodes (steps)", "RSS at start / after warm-up / end",
+                   "growth after warm-up", "slope", "wall time"], rows) + f"\nSource: `{SOAK}`.\n"
+
+
+def soak_outcomes() -> str:
+    """docs/reliability.md: what the rule-history soak's episodes ended in, per scenario."""
+    r = _read(f"{SOAK}/soak_10000.json")
+    lines = [f"- {env.split('/')[1].removesuffix('-v0')}: {c['success']}/{c['episodes']} successes, "
+             f"{c['violation']} violations, {c['collision']} collisions, {c['timeout']} timeouts."
+             for env, c in r["counts"].items()]
+    return "\n".join(lines) + "\n"
 
 
 AWS_TRIALS = "docs/results/v1-aws-trials"
@@ -752,7 +781,10 @@ TABLES: dict[str, Callable[[], str]] = {
     "reference-bar": reference_bar,
     "token-roundtrip": token_roundtrip,
     "reward-versions": reward_versions,
+    "soak": soak,
+    "soak-outcomes": soak_outcomes,
     "config-ranges-headline": config_ranges_headline,
+    "config-ranges-ul": lambda: config_ranges_headline("unprotected-left"),
     "env-speed": env_speed,
     "train-speed": train_speed,
     "finding-memory": finding_memory,
