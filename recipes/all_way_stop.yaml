@@ -1,7 +1,8 @@
 # v1: BC + DAgger on the all-way stop (docs/training.md): collect 2,000 expert episodes -> BC -> 2 DAgger
 # rounds -> 500-episode evaluation on the report seeds (docs/contracts.md). No PPO phase: no PPO setting
-# has been evaluated on this scenario yet. The ego must remember who had stopped before it: it waits several
-# seconds while earlier arrivals cross, so the memory keeps 10 s / 40 frames (116 tokens).
+# has helped on this scenario (docs/findings.md). The ego must remember who had stopped before it: it waits several
+# seconds while earlier arrivals cross, so the memory keeps 10 s / 40 frames, the newest 16 at 2 tokens each (112
+# tokens: the layout of occluded_crossing, +2.5 [+0.5, +5.0] points over [[4,4],[6,2],[30,1]] on 200 test seeds).
 #   compact-agent train all_way_stop --out runs/aws
 name: all_way_stop
 env: memdrive/AllWayStop-v1
@@ -11,7 +12,7 @@ model:
   n_heads: 2
   n_layers: 1
   history: 40
-  levels: [[4, 4], [6, 2], [30, 1]]   # 10 s / 40 frames; 116 memory tokens
+  levels: [[8, 2], [8, 2], [24, 1]]   # 10 s / 40 frames; 112 memory tokens
   lambda_kl: 0.1        # the paper's loss: L_traj + lambda_kl KL(q || p) + lambda_commit L_commit
   lambda_commit: 0.25
   horizon: 8            # future steps the trajectory head predicts (8 = 2 s)

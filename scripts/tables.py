@@ -25,6 +25,7 @@ RESULTS = ROOT / "docs" / "results"
 INDEX = ROOT / "compact_agent" / "pretrained" / "index.json"
 V1 = "docs/results/v1"  # the v1 recipes' cells (scripts/v1_cells.sh), per recipe and training seed
 V1_UL_FIRST = "docs/results/v1-ul-first"  # the first unprotected_left recipe's cells (16-step PPO), since replaced
+V1_AWS_FIRST = "docs/results/v1-aws-first"  # the first all_way_stop recipe's cells (the ladder's layout), since replaced
 # Each v1 recipe's shipped dense twin (an older recipe's policy) on the same report seeds.
 V1_DENSE = "docs/results/v1-dense-twins"
 DENSE_TWIN = {"occluded_crossing": "oc-dense-s0", "all_way_stop": "aws-dense-s0", "unprotected_left": "ul-dense-s0"}
@@ -759,6 +760,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "headline": headline,
     "v1": v1,
     "v1-ul-first": lambda: v1(V1_UL_FIRST),
+    "v1-aws-first": lambda: v1(V1_AWS_FIRST),
     "efficiency-ops": efficiency_ops,
     "quickstart": quickstart_run,
     "ladder-oc": lambda: _ladder("ladder-oc"),

@@ -77,6 +77,7 @@ def test_v1_recipes_run_the_whole_pipeline_and_report_on_the_report_range(name: 
 def test_the_documented_best_settings_are_in_the_recipe_files() -> None:
     oc = load_recipe(shipped_recipe("occluded_crossing"))
     assert oc.model["levels"] == [[8, 2], [8, 2], [24, 1]]
+    assert load_recipe(shipped_recipe("all_way_stop")).model["levels"] == [[8, 2], [8, 2], [24, 1]]  # trial H
     p = oc.ppo
     assert (p.frames // p.frames_per_batch, p.slice_len, p.lr, p.temperature, p.val_metric) == (48, 128, 1e-4, 0.5,
                                                                                               "success_go")
