@@ -2,13 +2,15 @@
 # rule-history policy -> BC -> 2 DAgger rounds labelled by rule-history -> PPO on training envs where three of
 # four oncoming cars keep their speed -> 500-episode evaluation on the report seeds (docs/contracts.md).
 #   compact-agent train unprotected_left --out runs/ul
+# On -v2 (each object row adds the vehicle's velocity; same episodes and reward as -v1): on 200 test seeds the
+# training seed that fails on -v1 reaches 100% (trial V, docs/findings.md).
 # Taught by the privileged expert, the student copies departures timed on what it cannot see (an oncoming car
 # that will yield); rule-history sees only what the student sees, so its labels can be learned. PPO samples at
 # temperature 1 and meets the case BC gets wrong (a car that keeps its speed) four times as often; its update
 # slices span each env copy's whole 128-step segment, as in occluded_crossing, so the gradient reaches the frames
 # that showed that car (docs/findings.md: the first recipe's 16-step slices left seed 1 at 92.2%).
 name: unprotected_left
-env: memdrive/UnprotectedLeft-v1
+env: memdrive/UnprotectedLeft-v2   # object rows with velocities: whether the oncoming car keeps its speed is seen
 variant: compact
 model:
   d_model: 32

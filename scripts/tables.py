@@ -25,6 +25,7 @@ RESULTS = ROOT / "docs" / "results"
 INDEX = ROOT / "compact_agent" / "pretrained" / "index.json"
 V1 = "docs/results/v1"  # the v1 recipes' cells (scripts/v1_cells.sh), per recipe and training seed
 V1_UL_FIRST = "docs/results/v1-ul-first"  # the first unprotected_left recipe's cells (16-step PPO), since replaced
+V1_UL_SECOND = "docs/results/v1-ul-second"  # unprotected_left on -v1 (no object velocities), since replaced
 V1_AWS_FIRST = "docs/results/v1-aws-first"  # the first all_way_stop recipe's cells (the ladder's layout), since replaced
 # Each v1 recipe's shipped dense twin (an older recipe's policy) on the same report seeds.
 V1_DENSE = "docs/results/v1-dense-twins"
@@ -92,8 +93,8 @@ HEADLINE = [  # (policy label, source): the best shipped policy of each scenario
     ("rule-history", ("cell", "ladder-aws", "baseline-rule-history")),
     ("rule-memoryless", ("cell", "ladder-aws", "baseline-rule-memoryless")),
     ("pretrained:unprotected-left", ("pretrained", "unprotected-left")),
-    ("rule-history", ("file", f"{V1}/unprotected_left/s0/rule-history.json")),
-    ("rule-memoryless", ("file", f"{V1}/unprotected_left/s0/rule-memoryless.json")),
+    ("rule-history", ("file", f"{V1_UL_SECOND}/unprotected_left/s0/rule-history.json")),
+    ("rule-memoryless", ("file", f"{V1_UL_SECOND}/unprotected_left/s0/rule-memoryless.json")),
 ]
 
 
@@ -761,6 +762,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "v1": v1,
     "v1-ul-first": lambda: v1(V1_UL_FIRST),
     "v1-aws-first": lambda: v1(V1_AWS_FIRST),
+    "v1-ul-second": lambda: v1(V1_UL_SECOND),
     "efficiency-ops": efficiency_ops,
     "quickstart": quickstart_run,
     "ladder-oc": lambda: _ladder("ladder-oc"),

@@ -66,7 +66,8 @@ def test_contracts_page_lists_the_seed_ranges_of_the_code() -> None:
 @pytest.mark.parametrize("name", list(V1))
 def test_v1_recipes_run_the_whole_pipeline_and_report_on_the_report_range(name: str) -> None:
     r = load_recipe(shipped_recipe(name))
-    assert r.env == [f"memdrive/{V1[name]}-v1"] and r.variant == "compact" and not r.init
+    version = "-v2" if name == "unprotected_left" else "-v1"  # UnprotectedLeft reads object velocities (trial V)
+    assert r.env == [f"memdrive/{V1[name]}{version}"] and r.variant == "compact" and not r.init
     assert r.bc.steps > 0 and r.dagger.rounds == 2 and r.dataset.episodes == 2000
     assert range_of(r.eval.seed) == "report" and r.eval.episodes == 500
     assert r.eval.baselines == ["rule-history", "rule-memoryless"] and r.threads == 1
@@ -94,8 +95,10 @@ def test_the_documented_best_settings_are_in_the_recipe_files() -> None:
 def test_ppo_only_recipes_equal_the_pipelines_ppo_phase(name: str) -> None:
     full, alone = load_recipe(shipped_recipe(name)), load_recipe(shipped_recipe(f"{name}_ppo"))
     assert alone.bc.steps == 0 and alone.dagger.rounds == 0 and alone.init.startswith("pretrained:")
-    assert (alone.model, alone.ppo, alone.eval, alone.env, alone.variant) == (
-        full.model, full.ppo, full.eval, full.env, full.variant)
+    assert (alone.model, alone.ppo, alone.eval, alone.variant) == (full.model, full.ppo, full.eval, full.variant)
+    # The PPO-only recipes fine-tune shipped BC + DAgger policies, which read -v1 observations: the same scenario and
+    # reward, the pipeline's id or its -v1 twin (unprotected_left trains on -v2, whose object rows add velocities).
+    assert alone.env == [e.replace("-v2", "-v1") for e in full.env]
     assert alone.model["lambda_kl"] == 0.1 and alone.model["horizon"] == 8  # the loss settings are model fields
 
 
