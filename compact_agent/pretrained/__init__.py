@@ -21,7 +21,7 @@ INDEX = "index.json"
 # The names the wheel ships (pyproject.toml's package-data lists the same directories; a test checks both).
 WHEEL: tuple[str, ...] = (
     "occluded-crossing", "oc-dense-s0",
-    "aws-compact-s0", "aws-dense-s0",
+    "all-way-stop", "aws-compact-s0", "aws-dense-s0",
     "unprotected-left", "ul-rh-compact-ppo-s0", "ul-rh-compact-s0", "ul-dense-s0",
 )
 
