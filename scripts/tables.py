@@ -654,6 +654,28 @@ def ul_trials() -> str:
     return _table(head, rows)
 
 
+def ul_trial_v() -> str:
+    """UnprotectedLeft seed 1 on the -v2 ids (object velocities): its BC + DAgger start and chosen PPO iterate,
+    against the -v1 cell's seed-1 start (trial P's) and chosen policy on the same 200 test seeds."""
+    from memdrive.metrics import paired_difference
+
+    rel = f"{UL_TRIALS}/V"
+    v1_start, v1_best = _read(f"{UL_TRIALS}/P/bc.json"), _read(f"{rel}/v1-cell-s1.json")
+    rows = []
+    for label, res, ref in (("-v1: BC + DAgger", v1_start, None), ("-v1: the shipped cell (`unprotected-left-s1`)", v1_best, None),
+                            ("-v2: BC + DAgger", _read(f"{rel}/bc.json"), v1_start),
+                            ("-v2: PPO, chosen on validation", _read(f"{rel}/ppo_best.json"), v1_best)):
+        assert res["seed"] == v1_start["seed"] and res["episodes"] == v1_start["episodes"]
+        m, ci = res["metrics"], res["ci95"]
+        d = "-" if ref is None else diff_ci(paired_difference(res["records"], ref["records"], "success_rate"))
+        rows.append([label, f"`{res['env']}`", pct_ci(m, ci, "success_rate"), pct(m["violation_rate"]),
+                     pct(m["collision_rate"]), pct(m["timeout_rate"]), d])
+    seeds = f"{v1_start['seed']}-{v1_start['seed'] + v1_start['episodes'] - 1}"
+    return _table(["training seed 1", "env", "success % [95% CI]", "violation %", "collision %", "timeout %",
+                   "-v2 - -v1 (same stage), points [95% CI]"], rows) + (
+        f"\nEpisode seeds {seeds} (test range). Source: `{rel}`, `{UL_TRIALS}/P/bc.json.gz`.\n")
+
+
 def seed_level() -> str:
     """compact - X over training seeds in every ladder: each method's per-seed success, and the difference with
     an interval that resamples training seeds and episodes (`scripts/seed_level.py`)."""
@@ -780,6 +802,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "seed-level": seed_level,
     "aws-trials": aws_trials,
     "ul-trials": ul_trials,
+    "ul-trial-v": ul_trial_v,
     "long-tier-gap": long_tier_gap,
     "reference-gap": reference_gap,
     "reference-bar": reference_bar,
