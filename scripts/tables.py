@@ -792,6 +792,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "ladder-aws": lambda: _ladder("ladder-aws"),
     "ladder-ul": lambda: _ladder("ladder-ul"),
     "ladder-ul-rh": lambda: _ladder("ladder-ul-rh"),
+    "ladder-v1-oc": lambda: _ladder("ladder-v1-oc"),
     "ppo": ppo,
     "general": general,
     "sb3": sb3,
