@@ -594,8 +594,8 @@ def soak() -> str:
 def soak_outcomes() -> str:
     """docs/reliability.md: what the rule-history soak's episodes ended in, per scenario."""
     r = _read(f"{SOAK}/soak_10000.json")
-    lines = [f"- {env.split('/')[1].removesuffix('-v0')}: {c['success']}/{c['episodes']} successes, "
-             f"{c['violation']} violations, {c['collision']} collisions, {c['timeout']} timeouts."
+    lines = [f"- {env.split('/')[1].removesuffix('-v0')}: {c['success']}/{c['episodes']} successes; violations "
+             f"{c['violation']}, collisions {c['collision']}, timeouts {c['timeout']}."
              for env, c in r["counts"].items()]
     return "\n".join(lines) + "\n"
 
@@ -623,7 +623,7 @@ def aws_trials() -> str:
     rows.append(["`rule-history`", "the reference on the same seeds", pct_ci(rh["metrics"], rh["ci95"], "success_rate"),
                  pct(rh["metrics"].get("go_sr")), pct(rh["metrics"]["violation_rate"]), pct(rh["metrics"]["timeout_rate"]),
                  "-", "-", f"`{AWS_TRIALS}/base`"])
-    head = ["trial", "change from `all_way_stop`", "success % [95% CI]", "Go SR %", "violation %", "timeout %",
+    head = ["trial", "change from the first `all_way_stop`", "success % [95% CI]", "Go SR %", "violation %", "timeout %",
             "success - base, points [95% CI]", "CPU-min", "source"]
     return _table(head, rows)
 
