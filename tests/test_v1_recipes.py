@@ -116,6 +116,22 @@ def test_the_shipped_recipes_equal_the_ones_their_published_cells_ran(cell: Path
     assert recipe_diff(stored, shipped.to_dict()) == []
 
 
+REPLACED = ("v1-ul-first", "v1-ul-second", "v1-aws-first")  # folders keeping a replaced recipe file and its cells
+
+
+@pytest.mark.parametrize("cell", sorted(p.parent for f in REPLACED for p in (ROOT / "docs/results" / f).glob("*/s*/recipe.json")),
+                         ids=lambda p: f"{p.parents[1].name}-{p.parent.name}-{p.name}")
+def test_a_replaced_recipe_file_equals_the_one_its_cells_ran(cell: Path) -> None:
+    """The recipe file kept beside the cells of a replaced recipe is what those cells ran (same check as above)."""
+    from compact_agent.train.pipeline import recipe_diff
+    from compact_agent.train.recipe import with_defaults
+
+    stored = with_defaults(json.loads((cell / "recipe.json").read_text()))
+    kept = load_recipe(cell.parents[1] / f"{stored['name']}.yaml",
+                       [f"seed={stored['seed']}", f"dataset.root={stored['dataset']['root']}"])
+    assert recipe_diff(stored, kept.to_dict()) == []
+
+
 def test_eval_cli_defaults_to_the_test_range() -> None:
     import argparse
 
