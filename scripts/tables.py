@@ -92,6 +92,7 @@ HEADLINE = [  # (policy label, source): the best shipped policy of each scenario
     ("pretrained:all-way-stop", ("pretrained", "all-way-stop")),
     ("rule-history", ("file", f"{V1}/all_way_stop/s0/rule-history.json")),
     ("rule-memoryless", ("file", f"{V1}/all_way_stop/s0/rule-memoryless.json")),
+    ("pretrained:unprotected-left-v2", ("pretrained", "unprotected-left-v2")),
     ("pretrained:unprotected-left", ("pretrained", "unprotected-left")),
     ("rule-history", ("file", f"{V1_UL_SECOND}/unprotected_left/s0/rule-history.json")),
     ("rule-memoryless", ("file", f"{V1_UL_SECOND}/unprotected_left/s0/rule-memoryless.json")),

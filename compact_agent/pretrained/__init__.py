@@ -22,7 +22,7 @@ INDEX = "index.json"
 WHEEL: tuple[str, ...] = (
     "occluded-crossing", "oc-dense-s0",
     "all-way-stop", "aws-compact-s0", "aws-dense-s0",
-    "unprotected-left", "ul-rh-compact-ppo-s0", "ul-rh-compact-s0", "ul-dense-s0",
+    "unprotected-left", "unprotected-left-v2", "ul-rh-compact-ppo-s0", "ul-rh-compact-s0", "ul-dense-s0",
 )
 
 
