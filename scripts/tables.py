@@ -59,6 +59,12 @@ def pct_ci(m: Mapping[str, Any], ci: Mapping[str, Any], key: str) -> str:
     return f"{pct(m[key])} [{pct(lo)}, {pct(hi)}]"
 
 
+def rate_count_ci(value: float, counts: Iterable[int], ci: Iterable[float]) -> str:
+    """`99.4% (497/500) [98.3, 99.8]`: a rate, its count and its Wilson 95% interval, in %."""
+    (k, n), (lo, hi) = counts, ci
+    return f"{100 * value:.1f}% ({k}/{n}) [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
 def diff_ci(row: Mapping[str, Any]) -> str:
     """`+12.3 [+8.0, +16.4]`: a paired difference of rates and its 95% interval, in points."""
     if row.get("diff") is None:
@@ -485,8 +491,7 @@ def long_tier_gap() -> str:
     names = {"rule-history-10s": "rule-history, 10 s track memory"}
 
     def rate(r: Mapping[str, Any]) -> str:
-        (k, n), (lo, hi) = r["counts"], r["ci95"]
-        return f"{100 * r['value']:.1f}% ({k}/{n}) [{100 * lo:.1f}, {100 * hi:.1f}]"
+        return rate_count_ci(r["value"], r["counts"], r["ci95"])
 
     def share(r: Mapping[str, Any]) -> str:
         return f"{100 * r['value']:.1f}% ({r['counts'][0]}/{r['counts'][1]})"
@@ -510,11 +515,10 @@ REFERENCES = ("expert", "rule-history", "rule-memoryless")
 
 
 def _count_ci(res: Mapping[str, Any], key: str) -> str:
-    """`99.4% (497/500) [98.3, 99.8]`: a rate, its count and its Wilson 95% interval."""
+    """One metric of an evaluation result as `rate_count_ci`; n/a where the metric has no population."""
     if res["metrics"].get(key) is None:
         return "n/a (no stop-required episodes)"
-    (k, n), (lo, hi) = res["counts"][key], res["ci95"][key]
-    return f"{100 * res['metrics'][key]:.1f}% ({k}/{n}) [{100 * lo:.1f}, {100 * hi:.1f}]"
+    return rate_count_ci(res["metrics"][key], res["counts"][key], res["ci95"][key])
 
 
 def reference_gap() -> str:

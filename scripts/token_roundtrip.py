@@ -52,12 +52,13 @@ def roundtrip(env_id: str, episodes: int, seed: int, horizon: int) -> dict[str, 
     )
 
     poses, v0 = windows(env_id, episodes, seed, horizon)
+    # One solve for every bin count: `fit` and `encode` would each solve the same poses again (same dt and solver).
     controls, _ = poses_to_controls(poses, v0=v0)
     cont = ade_fde(controls_to_poses(controls, poses[:, 0], v0), poses)
     out: dict[str, object] = {"windows": int(poses.shape[0]), "continuous_cm": [100 * x for x in cont]}
     for bins in BINS:
-        tok = TrajectoryTokenizer(horizon=horizon, n_curv_bins=bins).fit(poses, v0)
-        dec = tok.decode(tok.encode(poses, v0), poses[:, 0], v0)
+        tok = TrajectoryTokenizer(horizon=horizon, n_curv_bins=bins).fit_controls(controls)
+        dec = tok.decode(tok.quantize(controls), poses[:, 0], v0)
         out[f"bins_{bins}_cm"] = [100 * x for x in ade_fde(dec, poses)]
     return out
 

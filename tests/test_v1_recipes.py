@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -107,13 +109,18 @@ def test_ppo_only_recipes_equal_the_pipelines_ppo_phase(name: str) -> None:
 def test_the_shipped_recipes_equal_the_ones_their_published_cells_ran(cell: Path) -> None:
     """Each committed v1 cell stored its recipe as it ran (possibly in an older schema): the shipped recipe with
     the cell's two overrides is that recipe, key for key, once the stored one is converted."""
+    assert _differences(cell, shipped_recipe) == []
+
+
+def _differences(cell: Path, recipe_file: Callable[[str], Any]) -> list[Any]:
+    """The keys where a cell's stored recipe differs from `recipe_file(name)` with the cell's seed and data root."""
     from compact_agent.train.pipeline import recipe_diff
     from compact_agent.train.recipe import with_defaults
 
     stored = with_defaults(json.loads((cell / "recipe.json").read_text()))
-    shipped = load_recipe(shipped_recipe(stored["name"]),
-                          [f"seed={stored['seed']}", f"dataset.root={stored['dataset']['root']}"])
-    assert recipe_diff(stored, shipped.to_dict()) == []
+    loaded = load_recipe(recipe_file(stored["name"]),
+                         [f"seed={stored['seed']}", f"dataset.root={stored['dataset']['root']}"])
+    return recipe_diff(stored, loaded.to_dict())
 
 
 REPLACED = ("v1-ul-first", "v1-ul-second", "v1-aws-first")  # folders keeping a replaced recipe file and its cells
@@ -123,13 +130,7 @@ REPLACED = ("v1-ul-first", "v1-ul-second", "v1-aws-first")  # folders keeping a 
                          ids=lambda p: f"{p.parents[1].name}-{p.parent.name}-{p.name}")
 def test_a_replaced_recipe_file_equals_the_one_its_cells_ran(cell: Path) -> None:
     """The recipe file kept beside the cells of a replaced recipe is what those cells ran (same check as above)."""
-    from compact_agent.train.pipeline import recipe_diff
-    from compact_agent.train.recipe import with_defaults
-
-    stored = with_defaults(json.loads((cell / "recipe.json").read_text()))
-    kept = load_recipe(cell.parents[1] / f"{stored['name']}.yaml",
-                       [f"seed={stored['seed']}", f"dataset.root={stored['dataset']['root']}"])
-    assert recipe_diff(stored, kept.to_dict()) == []
+    assert _differences(cell, lambda name: cell.parents[1] / f"{name}.yaml") == []
 
 
 def test_eval_cli_defaults_to_the_test_range() -> None:
